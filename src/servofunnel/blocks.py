@@ -74,6 +74,10 @@ class SampleBlock:
             raise TypeError(f"block {self.name}: fn must be fn(t, x, inp, w, p) -> (x_next, out, log)")
         if fn.numel_in(1) != np.size(self.x0):
             raise ValueError(f"block {self.name}: x0 has {np.size(self.x0)} entries, fn expects {fn.numel_in(1)}")
+        if fn.numel_out(0) != fn.numel_in(1):
+            raise ValueError(
+                f"block {self.name}: x_next has {fn.numel_out(0)} entries, x has {fn.numel_in(1)}"
+            )
         if fn.numel_in(4) != np.size(self.p):
             raise ValueError(f"block {self.name}: p has {np.size(self.p)} entries, fn expects {fn.numel_in(4)}")
         if fn.numel_out(2) != len(self.log_names):
