@@ -1,0 +1,278 @@
+"""The two-degree-of-freedom controller: feedforward plus funnel feedback.
+
+.. math::
+
+    u_k = f_{act}\\, u_{ffw,k} + f_{fric} + u_{fb,k}
+
+``u_ffw`` comes from the servo-constraint inverse model of the nominal plant
+(:class:`~servofunnel.feedforward.ServoConstraintFeedforward`, solved online one step per
+sample, or read from a precomputed :class:`~servofunnel.feedforward.FeedforwardTable`);
+``u_fb`` from a feedback controller such as
+:class:`~servofunnel.feedback.FunnelController`. Either part may be omitted.
+
+The tuning factors are the paper's (SPEC §3): ``f_act`` scales the nominal torque to the
+actuator's input unit, ``f_fric`` is a constant offset compensating Coulomb friction.
+The paper writes ``f_fric`` as a constant, and so does this class by default
+(``friction_mode="constant"``); physically it compensates friction *in the direction of
+motion*, which ``friction_mode="reference"`` implements as
+``f_fric * sign(y_ref'(t))`` (zero while the reference is at rest). Both tuning factors
+belong to the feedforward branch and are ignored when there is none.
+
+All signals are logged under fixed names (``LOG_NAMES``); a part that is absent logs
+zeros (``psi`` logs NaN without a funnel), so results of every controller share one
+schema.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from .blocks import SampleBlock, make_block
+from .control import Controller, expand_names
+
+__all__ = ["LOG_FIELDS", "TwoDOFController"]
+
+#: Logged signals of the two-degree-of-freedom controller, in order; vector-valued ones
+#: (length m) are expanded with :func:`~servofunnel.control.expand_names`.
+LOG_FIELDS: tuple[tuple[str, bool], ...] = (
+    ("y_ref", True),
+    ("e", True),
+    ("psi", False),
+    ("gain", False),
+    ("outside", False),
+    ("u_ffw", True),
+    ("u_fb", True),
+    ("u", True),
+    ("newton_iters", False),
+)
+
+
+def _log_names(m: int) -> tuple[str, ...]:
+    names: list[str] = []
+    for base, vec in LOG_FIELDS:
+        names += expand_names(base, m) if vec else [base]
+    return tuple(names)
+
+
+class TwoDOFController(Controller):
+    """``u = f_act * u_ffw + f_fric + u_fb`` with either part optional.
+
+    Parameters
+    ----------
+    feedforward : ServoConstraintFeedforward or FeedforwardTable, optional
+        Online solver (``step`` solves one Newton step) or lookup table.
+    feedback : Controller, optional
+        Feedback controller with a ``reference`` attribute (e.g. ``FunnelController``).
+    f_act : float
+        Actuator scale applied to ``u_ffw`` (SPEC §3, P_ffw sets). Default 1.
+    f_fric : float
+        Friction offset added when a feedforward is present. Default 0.
+    friction_mode : {"constant", "reference"}
+        ``"constant"``: ``f_fric`` added as is (the paper); ``"reference"``:
+        ``f_fric * sign(y_ref')``.
+    reference : Reference, optional
+        The reference for the logged error when it cannot be taken from the parts.
+
+    Raises
+    ------
+    ValueError
+        If neither part is given, the parts disagree on ``m``, or a factor is not finite.
+    """
+
+    def __init__(
+        self,
+        feedforward: Any | None = None,
+        feedback: Controller | None = None,
+        *,
+        f_act: float = 1.0,
+        f_fric: float = 0.0,
+        friction_mode: str = "constant",
+        reference: Any | None = None,
+    ):
+        if feedforward is None and feedback is None:
+            raise ValueError("TwoDOFController needs a feedforward, a feedback, or both")
+        if not np.isfinite(f_act):
+            raise ValueError(f"f_act must be finite, got {f_act}")
+        if not np.isfinite(f_fric):
+            raise ValueError(f"f_fric must be finite, got {f_fric}")
+        if friction_mode not in ("constant", "reference"):
+            raise ValueError(f"friction_mode must be 'constant' or 'reference', got {friction_mode!r}")
+        self.feedforward = feedforward
+        self.feedback = feedback
+        self.f_act = float(f_act)
+        self.f_fric = float(f_fric) if feedforward is not None else 0.0
+        self.friction_mode = friction_mode
+        ref = reference
+        if ref is None and feedback is not None:
+            ref = getattr(feedback, "reference", None)
+        if ref is None and feedforward is not None:
+            ref = getattr(feedforward, "reference", None)
+        if ref is None:
+            raise ValueError("no reference: pass reference= or parts that carry one")
+        self.reference = ref
+        self.m = int(ref.m)
+        for part, label in ((feedforward, "feedforward"), (feedback, "feedback")):
+            if part is not None and getattr(part, "m", self.m) != self.m:
+                raise ValueError(f"{label} has m = {part.m}, the reference has m = {self.m}")
+        self.log_names = _log_names(self.m)
+        self._log = np.zeros(len(self.log_names))
+        self._views = self._make_views(self._log)
+        self._u = np.zeros(self.m)
+        self._dt: float | None = None
+
+    # ---------------------------------------------------------------- python path
+    def _make_views(self, buf: np.ndarray) -> dict[str, np.ndarray]:
+        views: dict[str, np.ndarray] = {}
+        i = 0
+        for base, vec in LOG_FIELDS:
+            k = self.m if vec else 1
+            views[base] = buf[i : i + k]
+            i += k
+        return views
+
+    def _friction_offset(self, t: float) -> float:
+        if self.friction_mode == "constant":
+            return self.f_fric
+        return self.f_fric * float(np.sign(self.reference(t, 1)[0]))
+
+    def reset(self, t0: float = 0.0, dt: float | None = None) -> None:
+        """Reset both parts for a run starting at ``t0`` with period ``dt``."""
+        self._dt = dt
+        self._log[:] = 0.0
+        if self.feedforward is not None and hasattr(self.feedforward, "reset"):
+            try:
+                self.feedforward.reset(t0)
+            except TypeError:
+                self.feedforward.reset()
+        if self.feedback is not None:
+            self.feedback.reset(t0, dt)
+
+    def step(self, t: float, y: np.ndarray) -> np.ndarray:
+        """Return ``u`` for ``[t, t + dt)`` from the measurement ``y`` at ``t``."""
+        v = self._views
+        if self.feedforward is not None:
+            ffw = self.feedforward
+            if hasattr(ffw, "solve"):  # online servo-constraint solver
+                v["u_ffw"][:] = ffw.step()
+                v["newton_iters"][0] = ffw.last_iterations
+            else:  # lookup table
+                v["u_ffw"][:] = ffw(t)
+        if self.feedback is not None:
+            self.feedback.step(t, y)
+            fb = self.feedback.last
+            v["u_fb"][:] = fb["u_fb"]
+            v["y_ref"][:] = fb["y_ref"]
+            v["e"][:] = fb["e"]
+            v["psi"][0] = fb["psi"][0]
+            v["gain"][0] = fb["gain"][0]
+            v["outside"][0] = fb["outside"][0]
+        else:
+            v["y_ref"][:] = self.reference(t)
+            v["e"][:] = np.asarray(y, dtype=float) - v["y_ref"]
+            v["psi"][0] = np.nan
+        u = v["u"]
+        u[:] = v["u_fb"]
+        if self.feedforward is not None:
+            u += self.f_act * v["u_ffw"] + self._friction_offset(t)
+        self._u[:] = u
+        return self._u
+
+    @property
+    def last(self) -> dict[str, np.ndarray]:
+        return self._views
+
+    # -------------------------------------------------------------- compiled path
+    def _feedforward_values(self, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ffw = self.feedforward
+        n = len(t_grid)
+        if ffw is None:
+            return np.zeros((n, self.m)), np.zeros(n)
+        if hasattr(ffw, "solve"):
+            dt = float(t_grid[1] - t_grid[0]) if n > 1 else float(ffw.dt)
+            if not np.isclose(dt, ffw.dt, rtol=1e-9, atol=0.0):
+                raise ValueError(
+                    f"online feedforward was built for dt = {ffw.dt}, the run samples at dt = {dt}"
+                )
+            traj = ffw.solve(float(t_grid[-1]))
+            k = np.minimum(np.arange(n), len(traj.t) - 1)
+            return np.asarray(traj.u)[k].reshape(n, self.m), np.asarray(traj.iterations)[k].reshape(n)
+        return np.asarray(ffw(t_grid), dtype=float).reshape(n, self.m), np.zeros(n)
+
+    def sample_block(self, dt: float) -> SampleBlock | None:
+        """Return the combined update as a symbolic block (``None`` if the feedback has none).
+
+        The feedforward enters as exogenous per-sample data: it does not depend on the
+        measurements, so solving it before the run gives exactly the inputs the online
+        solver computes step by step (same kernel, same grid).
+        """
+        m = self.m
+        fb_block = self.feedback.sample_block(dt) if self.feedback is not None else None
+        if self.feedback is not None and fb_block is None:
+            return None
+        fb_names = fb_block.log_names if fb_block is not None else ()
+        n_wfb = fb_block.n_w if fb_block is not None else 0
+        n_xfb = fb_block.n_x if fb_block is not None else 0
+        n_pfb = fb_block.fn.numel_in(4) if fb_block is not None else 0
+        idx = {name: i for i, name in enumerate(fb_names)}
+        has_ffw = self.feedforward is not None
+        const_fric = self.friction_mode == "constant"
+
+        def body(t, x, y, w, p):
+            u_ffw = w[0:m]
+            iters = w[m]
+            fric_sign = w[m + 1]
+            f_act, f_fric = p[0], p[1]
+            pfb = p[2 : 2 + n_pfb] if n_pfb else ca.SX(0, 1)
+            if fb_block is not None:
+                wfb = w[m + 2 : m + 2 + n_wfb] if n_wfb else ca.SX(0, 1)
+                x_next, u_fb, lfb = fb_block.fn(t, x, y, wfb, pfb)
+
+                def pick(name, k):
+                    names = expand_names(name, k)
+                    return ca.vertcat(*[lfb[idx[nm]] for nm in names])
+
+                y_ref, e = pick("y_ref", m), pick("e", m)
+                psi, gain, outside = pick("psi", 1), pick("gain", 1), pick("outside", 1)
+            else:
+                x_next = ca.SX(0, 1)
+                u_fb = ca.SX.zeros(m)
+                y_ref = w[m + 2 : m + 2 + m]
+                e = y - y_ref
+                psi, gain, outside = ca.SX(np.nan), ca.SX(0.0), ca.SX(0.0)
+            u = u_fb
+            if has_ffw:
+                u = u + f_act * u_ffw + f_fric * (1.0 if const_fric else fric_sign)
+            log = ca.vertcat(y_ref, e, psi, gain, outside, u_ffw, u_fb, u, iters)
+            return x_next, u, log
+
+        def exogenous(t_grid: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+            u_ffw, iters = self._feedforward_values(t_grid)
+            n = len(t_grid)
+            if const_fric:
+                sgn = np.ones(n)
+            else:
+                sgn = np.sign(np.asarray(self.reference(t_grid, 1)).reshape(n, m)[:, 0])
+            parts = [u_ffw, iters[:, None], sgn[:, None]]
+            if fb_block is not None:
+                parts.append(fb_block.exo(t_grid, rng))
+            else:
+                parts.append(np.asarray(self.reference(t_grid)).reshape(n, m))
+            return np.hstack(parts)
+
+        n_w = m + 2 + (n_wfb if fb_block is not None else m)
+        p_fb = fb_block.p if fb_block is not None else np.zeros(0)
+        return make_block(
+            "twodof",
+            n_x=n_xfb,
+            n_in=m,
+            n_w=n_w,
+            n_p=2 + n_pfb,
+            body=body,
+            x0=fb_block.x0 if fb_block is not None else None,
+            p=np.concatenate([[self.f_act, self.f_fric], p_fb]),
+            log_names=self.log_names,
+            exogenous=exogenous,
+        )

@@ -1,0 +1,180 @@
+"""The experiment file: one TOML file describes one run.
+
+.. code-block:: toml
+
+    name = "combined_P6_1kHz"
+    description = "funnel P_fb6 + feedforward P_ffw5, online at 1 kHz"
+    rate = 1000.0          # Hz
+    duration = 15.0        # s
+    seed = 0
+
+    [reference]            # y_ref(t): the paper's degree-15 transition
+    type = "polynomial"
+    y0 = 0.0
+    yf = 12.566370614359172
+    tf = 10.0
+
+    [bench]                # the simulated bench (keys of torsional_bench; defaults documented there)
+    preset = "torsional"
+    Fc = 2.0
+
+    [controller.feedforward]
+    mode = "online"        # or "table"
+    f_act = 0.08
+    f_fric = 0.16
+
+    [controller.feedback]
+    type = "funnel"
+    funnel = { type = "exponential", s = 5.0, q = 0.3, c = 0.3 }
+
+Every key, its type, default and accepted range is in :data:`EXPERIMENT`;
+``servofunnel validate FILE`` prints the resolved file, ``docs/experiment-file.md`` is
+generated from the schema by :func:`~servofunnel.experiments.config.describe`.
+"""
+
+from __future__ import annotations
+
+import math
+
+from ..bench.presets import TORSIONAL_DEFAULTS
+from .config import Field, ListOf, Section, Variant
+
+__all__ = ["EXPERIMENT"]
+
+
+def _bench_section() -> Section:
+    d = {k: v[0] for k, v in TORSIONAL_DEFAULTS.items()}
+    u = {k: v[1] for k, v in TORSIONAL_DEFAULTS.items()}
+
+    def num(key, **kw):
+        return Field(float, d[key], doc=f"{u[key]}; default from torsional_bench", **kw)
+
+    return Section(
+        {
+            "preset": Field(str, "torsional", choices=("torsional",), doc="bench preset"),
+            "I1": num("I1", gt=0),
+            "I2": num("I2", gt=0),
+            "k": num("k", gt=0),
+            "d": num("d", ge=0),
+            "gain": num("gain", gt=0),
+            "saturation": Field(float, d["saturation"], gt=0, doc="input units (|u| limit)"),
+            "lag": Field(float, d["lag"], ge=0, le=1.0, doc="s, first-order actuator lag (0: none)"),
+            "delay": Field(int, d["delay"], ge=0, le=100, doc="whole samples of transport delay"),
+            "Fc": num("Fc", ge=0),
+            "Fs": Field(float, None, ge=0, doc="N m, breakaway level (default: Fc)"),
+            "vs": num("vs", gt=0),
+            "viscous": num("viscous", ge=0),
+            "sensor": Field(str, d["sensor"], choices=("encoder", "ideal"), doc="measurement chain"),
+            "counts_per_rev": Field(float, d["counts_per_rev"], gt=0, doc="encoder counts/rev"),
+            "filter": Field(str, d["filter"], choices=("first_order", "butter2", "none"),
+                            doc="velocity low-pass filter"),
+            "cutoff_hz": num("cutoff_hz", gt=0),
+            "noise_std": num("noise_std", ge=0),
+            "method": Field(str, d["method"], choices=("euler", "heun", "rk3", "rk4"),
+                            doc="plant integrator (fixed step)"),
+            "substeps": Field(int, d["substeps"], ge=1, le=1000, doc="plant substeps per sample"),
+        },
+        doc="the simulated bench (see servofunnel.bench.torsional_bench for every default's source)",
+    )
+
+
+_REFERENCE = Variant(
+    "type",
+    {
+        "polynomial": Section(
+            {
+                "y0": Field(float, 0.0, doc="value before t0"),
+                "yf": Field(float, 4 * math.pi, doc="value after tf (rad/s for the paper)"),
+                "t0": Field(float, 0.0, ge=0, doc="s, start of the transition"),
+                "tf": Field(float, 10.0, gt=0, doc="s, end of the transition"),
+                "smoothness": Field(int, 7, ge=1, le=12, doc="vanishing derivatives at both ends"),
+            },
+            doc="smooth polynomial transition (the paper's: smoothness 7, degree 15)",
+        ),
+        "constant": Section({"value": Field(float, 0.0)}, doc="constant reference"),
+    },
+    default="polynomial",
+    doc="the output reference y_ref(t)",
+)
+
+_MODEL = Section(
+    {
+        "I1": Field(float, TORSIONAL_DEFAULTS["I1"][0], gt=0, doc="kg m^2, nominal"),
+        "I2": Field(float, TORSIONAL_DEFAULTS["I2"][0], gt=0, doc="kg m^2, nominal"),
+        "k": Field(float, TORSIONAL_DEFAULTS["k"][0], gt=0, doc="N m/rad, nominal"),
+        "d": Field(float, TORSIONAL_DEFAULTS["d"][0], ge=0, doc="N m s/rad, nominal"),
+    },
+    doc="the controller's nominal model (may differ from the bench's true values)",
+)
+
+_FEEDFORWARD = Section(
+    {
+        "mode": Field(str, "online", choices=("online", "table"),
+                      doc="online: one Newton step per sample; table: precomputed lookup table"),
+        "method": Field(str, "euler", choices=("euler", "bdf2"), doc="DAE discretisation"),
+        "table_rate": Field(float, None, gt=0, doc="Hz, rate of the lookup table (default: rate)"),
+        "interpolation": Field(str, "hold", choices=("hold", "linear"), doc="table read-out"),
+        "f_act": Field(float, 1.0, doc="actuator scale (SPEC P_ffw sets)"),
+        "f_fric": Field(float, 0.0, doc="friction offset (SPEC P_ffw sets)"),
+        "friction_mode": Field(str, "constant", choices=("constant", "reference"),
+                               doc="constant offset (paper) or f_fric*sign(y_ref')"),
+        "max_iter": Field(int, 10, ge=1, le=100, doc="Newton iterations per step"),
+        "tol": Field(float, 1e-10, gt=0, lt=1, doc="Newton residual tolerance"),
+        "model": _MODEL,
+    },
+    optional=True,
+    doc="servo-constraint feedforward (absent: no feedforward)",
+)
+
+_FUNNEL = Variant(
+    "type",
+    {
+        "exponential": Section(
+            {
+                "s": Field(float, 5.0, ge=0, doc="psi = s exp(-q t) + c"),
+                "q": Field(float, 0.1, ge=0, doc="1/s, decay rate"),
+                "c": Field(float, 0.3, gt=0, doc="final radius (inf psi > 0)"),
+            }
+        ),
+        "constant": Section({"c": Field(float, 1.0, gt=0, doc="radius")}),
+    },
+    default="exponential",
+    doc="funnel radius psi(t)",
+)
+
+_FEEDBACK = Variant(
+    "type",
+    {
+        "funnel": Section(
+            {
+                "funnel": _FUNNEL,
+                "on_boundary": Field(str, "saturate", choices=("saturate", "raise"),
+                                     doc="error on or outside the funnel: saturate the gain "
+                                         "and flag (the run then ends, see stop_on_exit), or raise"),
+                "max_gain": Field(float, 1e3, gt=1, doc="gain cap at the boundary"),
+            },
+            doc="funnel controller, relative degree one (SPEC section 4)",
+        ),
+    },
+    optional=True,
+    doc="feedback controller (absent: no feedback)",
+)
+
+EXPERIMENT = Section(
+    {
+        "name": Field(str, "", doc="run name (default: file stem)"),
+        "description": Field(str, "", doc="one line"),
+        "group": Field(str, "", doc="group in the paper reproduction"),
+        "rate": Field(float, gt=0, le=1e6, doc="Hz, control loop rate"),
+        "duration": Field(float, 15.0, gt=0, le=3600.0, doc="s"),
+        "seed": Field(int, 0, ge=0, doc="noise seed"),
+        "stop_on_exit": Field(bool, True, doc="end the run when the error leaves the funnel"),
+        "transient": Field(ListOf(float, 2, 2), [0.0, 10.0], ge=0, doc="s, metrics window"),
+        "stationary": Field(ListOf(float, 2, 2), [10.0, 15.0], ge=0, doc="s, metrics window"),
+        "reference": _REFERENCE,
+        "bench": _bench_section(),
+        "controller": Section({"feedforward": _FEEDFORWARD, "feedback": _FEEDBACK},
+                              doc="u = f_act u_ffw + f_fric + u_fb"),
+    },
+    doc="one run on the simulated bench",
+)
