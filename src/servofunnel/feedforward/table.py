@@ -1,0 +1,106 @@
+"""Lookup table over an offline feedforward solution (how the paper ran at 2 kHz).
+
+A :class:`~servofunnel.feedforward.servo.FeedforwardTrajectory` stores ``u[k]``, the input
+held over ``[t_k, t_{k+1})``; the scheme computes it as ``u_{k+1}``, the approximation of
+the continuous inverse-model input at ``t_{k+1}``. :class:`FeedforwardTable` reads it at
+arbitrary times:
+
+``"hold"``
+    ``u(t) = u[k]`` for ``t`` in ``[t_k, t_{k+1})``. At the solver's own rate this is
+    exactly the online feedforward. At a finer rate (``dt / L``) it repeats each value
+    ``L`` times: the plant receives the same piecewise-constant input as with the coarse
+    online feedforward, i.e. the input that brings the nominal model onto ``y_ref`` at
+    the coarse instants ``t_k`` (not in between).
+``"linear"``
+    Piecewise-linear interpolation through the points ``(t_{k+1}, u[k])`` (each value at
+    the time it approximates), constant ``u[0]`` on ``[t_0, t_1]``. At a finer rate this
+    is a smoother, ``O(dt)``-closer approximation of the continuous inverse input; it is
+    not the input the discrete scheme was solved for.
+
+Times outside ``[t_0, t_N + dt]`` (the span the table covers) raise ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .servo import FeedforwardTrajectory
+
+__all__ = ["FeedforwardTable"]
+
+
+class FeedforwardTable:
+    """Vectorised lookup of an offline feedforward trajectory.
+
+    Parameters
+    ----------
+    trajectory : FeedforwardTrajectory
+        The offline solution (:meth:`ServoConstraintFeedforward.solve`).
+    interpolation : {"hold", "linear"}
+        Read-out rule (module docstring).
+
+    Raises
+    ------
+    ValueError
+        If ``interpolation`` is not one of the two rules or the trajectory is empty.
+    """
+
+    def __init__(self, trajectory: FeedforwardTrajectory, interpolation: str = "hold"):
+        if interpolation not in ("hold", "linear"):
+            raise ValueError(f"interpolation must be 'hold' or 'linear', got {interpolation!r}")
+        if trajectory.t.size == 0:
+            raise ValueError("trajectory must have at least one grid point")
+        self.trajectory = trajectory
+        self.interpolation = interpolation
+        self.dt = float(trajectory.dt)
+        self.t0 = float(trajectory.t[0])
+        self.t_end = float(trajectory.t[-1]) + self.dt
+        self._u = np.asarray(trajectory.u, dtype=float)
+        self.m = self._u.shape[1]
+
+    def __call__(self, t) -> np.ndarray:
+        """Return the feedforward input at ``t``.
+
+        Parameters
+        ----------
+        t : float or array_like of shape (N,)
+            Times in ``[t_0, t_N + dt]``.
+
+        Returns
+        -------
+        numpy.ndarray
+            Shape ``(m,)`` for scalar ``t``, ``(N, m)`` for an array.
+
+        Raises
+        ------
+        ValueError
+            If a time lies outside the table's span or is not finite.
+        """
+        ta = np.asarray(t, dtype=float)
+        scalar = ta.ndim == 0
+        ta = ta.reshape(-1)
+        slack = 1e-9 * self.dt
+        if ta.size and (
+            not np.all(np.isfinite(ta))
+            or ta.min() < self.t0 - slack
+            or ta.max() > self.t_end + slack
+        ):
+            raise ValueError(
+                f"t must lie in the table's span [{self.t0}, {self.t_end}], got values in "
+                f"[{ta.min()}, {ta.max()}]"
+            )
+        K = self._u.shape[0]
+        s = (ta - self.t0) / self.dt
+        if self.interpolation == "hold":
+            # a tiny relative slack so that t_k computed as t0 + k dt selects u[k]
+            k = np.clip(np.floor(s + 1e-9).astype(int), 0, K - 1)
+            out = self._u[k]
+        else:
+            x = s - 1.0  # position on the knots (t_{k+1}, u[k]) in units of dt
+            k = np.clip(np.floor(x).astype(int), 0, max(K - 2, 0))
+            frac = np.clip(x - k, 0.0, 1.0)[:, None]
+            if K == 1:
+                out = np.repeat(self._u[:1], ta.size, axis=0)
+            else:
+                out = (1.0 - frac) * self._u[k] + frac * self._u[k + 1]
+        return out[0] if scalar else out
