@@ -454,19 +454,24 @@ class Result:
             "meta": meta,
         }
 
-    def save(self, directory: str | os.PathLike[str]) -> Path:
+    def save(self, directory: str | os.PathLike[str], *, complete: bool = True) -> Path:
         """Write the run to a directory (created if needed; existing files are replaced).
 
         Parameters
         ----------
         directory : str or os.PathLike
             The run directory.
+        complete : bool
+            Write the ``_COMPLETE`` marker at the end (default). Pass False when more
+            files (e.g. a figure) follow, and call :func:`servofunnel.io.mark_complete`
+            after the last one.
 
         Returns
         -------
         pathlib.Path
             The directory, containing ``timeseries.parquet``, ``run.json`` and, written
-            last, the ``_COMPLETE`` marker.
+            last, the ``_COMPLETE`` marker (if ``complete``). Any old marker is removed
+            before the first file is rewritten.
 
         Notes
         -----
@@ -484,7 +489,8 @@ class Result:
         table = pa.table({k: pa.array(np.ascontiguousarray(v)) for k, v in self._columns().items()})
         write_parquet_atomic(table, d / TIMESERIES_FILE)
         write_json_atomic(self._run_json(), d / RUN_FILE)
-        mark_complete(d)
+        if complete:
+            mark_complete(d)
         return d
 
     @classmethod

@@ -232,6 +232,15 @@ def test_incomplete_or_modified_directories_are_refused(tmp_path):
     assert not sfio.is_complete(d)
 
 
+def test_save_without_marking_for_files_that_follow(tmp_path):
+    d = make_result().save(tmp_path / "run")
+    make_result(10).save(d, complete=False)
+    assert not sfio.is_complete(d)
+    (d / "figure.png").write_bytes(b"png")
+    sfio.mark_complete(d)
+    assert len(Result.load(d)) == 10
+
+
 def test_a_crash_while_saving_leaves_the_directory_incomplete(tmp_path, monkeypatch):
     d = make_result().save(tmp_path / "run")
     old_json = (d / "run.json").read_bytes()

@@ -535,3 +535,16 @@ def test_bounds_accept_exactly_the_declared_interval(lo, width, x, closed):
 def test_float_overrides_are_exact(c):
     out = apply_overrides(MINIMAL, [f"controller.funnel.c={c!r}"], SCHEMA)
     assert validate(SCHEMA, out)["controller"]["funnel"]["c"] == c
+
+
+def test_importing_the_config_framework_does_not_import_the_simulator():
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; import servofunnel.experiments as E; "
+        "assert 'servofunnel.sim' not in sys.modules; "
+        "assert 'load_experiment' in dir(E) and E.validate is not None; print('ok')"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "ok"

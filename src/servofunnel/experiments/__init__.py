@@ -1,9 +1,21 @@
 """Experiments: TOML configs, their validation, and building a run from them.
 
-:mod:`servofunnel.experiments.config` is the generic, declarative schema framework
-(:class:`Field`, :class:`Section`, :class:`Variant`, :func:`validate`, overrides, TOML
-writing, Markdown reference). The concrete experiment schema is built on top of it.
+* :mod:`~servofunnel.experiments.config` -- the generic, declarative schema framework
+  (:class:`Field`, :class:`Section`, :class:`Variant`, :func:`validate`, overrides, TOML
+  writing, Markdown reference);
+* :mod:`~servofunnel.experiments.schema` -- the experiment file's schema built on it;
+* :mod:`~servofunnel.experiments.build` -- from a validated file to a bench, a controller,
+  a run and its files.
+
+The config framework is imported eagerly (it is light); the names of ``build`` (which
+pulls in the simulator and everything below it) are loaded on first access, so importing
+:mod:`servofunnel.experiments.config` stays cheap and free of import cycles.
 """
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
 
 from .config import (
     REQUIRED,
@@ -20,6 +32,22 @@ from .config import (
     validate,
 )
 
+_LAZY = {
+    "EXPERIMENT": "schema",
+    "Experiment": "build",
+    "build_bench": "build",
+    "build_controller": "build",
+    "build_reference": "build",
+    "dump_experiment": "build",
+    "experiment_path": "build",
+    "experiment_text": "build",
+    "list_experiments": "build",
+    "load_experiment": "build",
+    "run_experiment": "build",
+    "show_run": "build",
+    "simulate_experiment": "build",
+}
+
 __all__ = [
     "REQUIRED",
     "ConfigError",
@@ -33,4 +61,18 @@ __all__ = [
     "load_config",
     "load_toml",
     "validate",
+    *_LAZY,
 ]
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f".{module}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
