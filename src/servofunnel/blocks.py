@@ -71,21 +71,30 @@ class SampleBlock:
     def __post_init__(self):
         fn = self.fn
         if fn.n_in() != 5 or fn.n_out() != 3:
-            raise TypeError(f"block {self.name}: fn must be fn(t, x, inp, w, p) -> (x_next, out, log)")
+            raise TypeError(
+                f"block {self.name}: fn must be fn(t, x, inp, w, p) -> (x_next, out, log)"
+            )
         if fn.numel_in(1) != np.size(self.x0):
-            raise ValueError(f"block {self.name}: x0 has {np.size(self.x0)} entries, fn expects {fn.numel_in(1)}")
+            raise ValueError(
+                f"block {self.name}: x0 has {np.size(self.x0)} entries, fn expects {fn.numel_in(1)}"
+            )
         if fn.numel_out(0) != fn.numel_in(1):
             raise ValueError(
                 f"block {self.name}: x_next has {fn.numel_out(0)} entries, x has {fn.numel_in(1)}"
             )
         if fn.numel_in(4) != np.size(self.p):
-            raise ValueError(f"block {self.name}: p has {np.size(self.p)} entries, fn expects {fn.numel_in(4)}")
+            raise ValueError(
+                f"block {self.name}: p has {np.size(self.p)} entries, fn expects {fn.numel_in(4)}"
+            )
         if fn.numel_out(2) != len(self.log_names):
             raise ValueError(
-                f"block {self.name}: {len(self.log_names)} log names for {fn.numel_out(2)} log entries"
+                f"block {self.name}: {len(self.log_names)} log names "
+                f"for {fn.numel_out(2)} log entries"
             )
         if fn.numel_in(3) > 0 and self.exogenous is None:
-            raise ValueError(f"block {self.name}: fn takes {fn.numel_in(3)} exogenous inputs but none given")
+            raise ValueError(
+                f"block {self.name}: fn takes {fn.numel_in(3)} exogenous inputs but none given"
+            )
 
     @property
     def n_x(self) -> int:
@@ -139,7 +148,11 @@ def make_block(
     out = ca.reshape(ca.SX(out), -1, 1) if ca.SX(out).numel() else ca.SX(0, 1)
     log = ca.reshape(ca.SX(log), -1, 1) if ca.SX(log).numel() else ca.SX(0, 1)
     fn = ca.Function(
-        name, [t, xs, us, ws, ps], [x_next, out, log], ["t", "x", "inp", "w", "p"], ["x_next", "out", "log"]
+        name,
+        [t, xs, us, ws, ps],
+        [x_next, out, log],
+        ["t", "x", "inp", "w", "p"],
+        ["x_next", "out", "log"],
     )
     return SampleBlock(
         name=name,

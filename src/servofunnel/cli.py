@@ -27,8 +27,14 @@ def _parser() -> argparse.ArgumentParser:
     r = sub.add_parser("run", help="run one experiment file on the simulated bench")
     r.add_argument("file", type=Path)
     r.add_argument("--out", type=Path, required=True, help="output directory")
-    r.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a field by dotted path, e.g. controller.feedback.funnel.c=0.4")
+    r.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a field by dotted path, e.g. controller.feedback.funnel.c=0.4",
+    )
     r.add_argument("--no-figure", action="store_true", help="skip the figure")
 
     v = sub.add_parser("validate", help="check an experiment file and print the resolved config")
@@ -42,7 +48,9 @@ def _parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("reproduce", help="reproduce the paper on the simulated bench")
     rep.add_argument("--out", type=Path, default=Path("out/paper"))
     rep.add_argument("--jobs", type=int, default=0, help="worker processes (0: all cores)")
-    rep.add_argument("--no-sensitivity", action="store_true", help="skip the bench sensitivity study")
+    rep.add_argument(
+        "--no-sensitivity", action="store_true", help="skip the bench sensitivity study"
+    )
 
     d = sub.add_parser("demo", help="the main job: reproduce the paper into out/paper")
     d.add_argument("--out", type=Path, default=Path("out/paper"))

@@ -99,7 +99,9 @@ class TwoDOFController(Controller):
         if not np.isfinite(f_fric):
             raise ValueError(f"f_fric must be finite, got {f_fric}")
         if friction_mode not in ("constant", "reference"):
-            raise ValueError(f"friction_mode must be 'constant' or 'reference', got {friction_mode!r}")
+            raise ValueError(
+                f"friction_mode must be 'constant' or 'reference', got {friction_mode!r}"
+            )
         self.feedforward = feedforward
         self.feedback = feedback
         self.f_act = float(f_act)
@@ -198,7 +200,9 @@ class TwoDOFController(Controller):
                 )
             traj = ffw.solve(float(t_grid[-1]))
             k = np.minimum(np.arange(n), len(traj.t) - 1)
-            return np.asarray(traj.u)[k].reshape(n, self.m), np.asarray(traj.iterations)[k].reshape(n)
+            return np.asarray(traj.u)[k].reshape(n, self.m), np.asarray(traj.iterations)[k].reshape(
+                n
+            )
         return np.asarray(ffw(t_grid), dtype=float).reshape(n, self.m), np.zeros(n)
 
     def sample_block(self, dt: float) -> SampleBlock | None:

@@ -187,7 +187,9 @@ class Kernel:
 class KernelLibrary:
     """A set of functions compiled into one shared library (or held for the VM)."""
 
-    def __init__(self, functions: Sequence[ca.Function], lib: ctypes.CDLL | None, path: Path | None):
+    def __init__(
+        self, functions: Sequence[ca.Function], lib: ctypes.CDLL | None, path: Path | None
+    ):
         self.functions = {f.name(): f for f in functions}
         self.lib = lib
         self.path = path
@@ -247,7 +249,9 @@ def compile_functions(
     functions = [dense_function(f) for f in functions]
     if backend() == "casadi":
         if require_c:
-            raise CompileError("a C compiler is required (none found or SERVOFUNNEL_BACKEND=casadi)")
+            raise CompileError(
+                "a C compiler is required (none found or SERVOFUNNEL_BACKEND=casadi)"
+            )
         return KernelLibrary(functions, None, None)
     src = _generate(functions, extra_c)
     cflags = os.environ.get("SERVOFUNNEL_CFLAGS", "-O2").split()
@@ -265,7 +269,9 @@ def compile_functions(
             proc = subprocess.run(cmd, capture_output=True, text=True)
             if proc.returncode != 0:
                 os.unlink(tmp_so)
-                raise CompileError(f"C compilation failed ({' '.join(cmd)}):\n{proc.stderr[-4000:]}")
+                raise CompileError(
+                    f"C compilation failed ({' '.join(cmd)}):\n{proc.stderr[-4000:]}"
+                )
             os.replace(tmp_so, so)  # atomic: another process sees all or nothing
         lib = ctypes.CDLL(str(so))
         _loaded[key] = lib

@@ -224,13 +224,19 @@ class Simulator:
 
         xp = part(X, "plant", x_sl)
         qv = xp[: 2 * n]
-        xs_next, y, ls = sensor.fn(t, part(X, "sensor", x_sl), qv, part(W, "sensor", w_sl),
-                                   part(P, "sensor", p_sl))
+        xs_next, y, ls = sensor.fn(
+            t, part(X, "sensor", x_sl), qv, part(W, "sensor", w_sl), part(P, "sensor", p_sl)
+        )
         y_true = model.functions["h"](qv[:n], qv[n:], part(P, "model", p_sl))
 
         def rest(u, xc_next, lc):
-            xa_next, tau, la = actuator.fn(t, part(X, "actuator", x_sl), u,
-                                           part(W, "actuator", w_sl), part(P, "actuator", p_sl))
+            xa_next, tau, la = actuator.fn(
+                t,
+                part(X, "actuator", x_sl),
+                u,
+                part(W, "actuator", w_sl),
+                part(P, "actuator", p_sl),
+            )
             xp_next, _, lp = plant.fn(t, xp, tau, part(W, "plant", w_sl), part(P, "plant", p_sl))
             parts = [xp_next, xs_next]
             if ctrl is not None:
@@ -246,12 +252,18 @@ class Simulator:
             tuple(f"actuator.{s}" if s != "tau" else s for s in actuator.log_names)
             + tuple(f"sensor.{s}" for s in sensor.log_names)
             + tuple(f"plant.{s}" for s in plant.log_names)
-            + tuple(expand_names("q", n)) + tuple(expand_names("v", n))
+            + tuple(expand_names("q", n))
+            + tuple(expand_names("v", n))
             + ("diverged",)
         )
         if ctrl is not None:
-            xc_next, u, lc = ctrl.fn(t, part(X, "controller", x_sl), y, part(W, "controller", w_sl),
-                                     part(P, "controller", p_sl))
+            xc_next, u, lc = ctrl.fn(
+                t,
+                part(X, "controller", x_sl),
+                y,
+                part(W, "controller", w_sl),
+                part(P, "controller", p_sl),
+            )
             X_next, log = rest(u, xc_next, lc)
             names = (*yn, *ytn, *ctrl.log_names, *tail_names)
             fns = [ca.Function("sf_sample", [t, X, W, P], [X_next, log])]
@@ -271,9 +283,20 @@ class Simulator:
             if self._lib.lib is not None:
                 run = self._lib.symbol("sf_run")
                 run.restype = ctypes.c_int
-                run.argtypes = [ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_longlong,
-                                ctypes.c_void_p, ctypes.c_longlong, ctypes.c_void_p, ctypes.c_void_p,
-                                ctypes.c_longlong, ctypes.c_void_p, ctypes.c_longlong, ctypes.c_void_p]
+                run.argtypes = [
+                    ctypes.c_longlong,
+                    ctypes.c_void_p,
+                    ctypes.c_void_p,
+                    ctypes.c_longlong,
+                    ctypes.c_void_p,
+                    ctypes.c_longlong,
+                    ctypes.c_void_p,
+                    ctypes.c_void_p,
+                    ctypes.c_longlong,
+                    ctypes.c_void_p,
+                    ctypes.c_longlong,
+                    ctypes.c_void_p,
+                ]
                 self._run_c = run
             else:
                 self._run_c = None
@@ -329,9 +352,15 @@ class Simulator:
                     W[:, lay.w_slices[name]] = blk.exo(t_grid, rng)
         except Exception as exc:  # feedforward precompute failed (e.g. Newton)
             kind = "newton_failed" if type(exc).__name__ == "NewtonFailure" else "error"
-            ev = Event(t=float(getattr(exc, "t", 0.0)), kind=kind, message=str(exc),
-                       values={k: float(v) for k, v in getattr(exc, "values", {}).items()})
-            return self._result(t_grid[:0], np.zeros((0, len(lay.names))), kind, [ev], seed, duration)
+            ev = Event(
+                t=float(getattr(exc, "t", 0.0)),
+                kind=kind,
+                message=str(exc),
+                values={k: float(v) for k, v in getattr(exc, "values", {}).items()},
+            )
+            return self._result(
+                t_grid[:0], np.zeros((0, len(lay.names))), kind, [ev], seed, duration
+            )
         if "reference" in lay.w_slices:
             W[:, lay.w_slices["reference"]] = np.asarray(ref(t_grid)).reshape(N, -1)
         X = self.initial_state(q0, v0)
@@ -346,9 +375,14 @@ class Simulator:
         status = "ok"
         if status_code == 1:
             status = "nonfinite"
-            events.append(Event(t=float(t_grid[k_done - 1]), kind="nonfinite",
-                                message=f"plant state became non-finite after t = {t_grid[k_done - 1]:.6g} s",
-                                values={}))
+            events.append(
+                Event(
+                    t=float(t_grid[k_done - 1]),
+                    kind="nonfinite",
+                    message=f"plant state became non-finite after t = {t_grid[k_done - 1]:.6g} s",
+                    values={},
+                )
+            )
         elif status_code >= 2:
             status = kinds[status_code - 2]
         res = self._result(t_grid[:k_done], log, status, events, seed, duration, names=names)
@@ -373,9 +407,20 @@ class Simulator:
         if self._run_c is not None:
             k_done = ctypes.c_longlong(0)
             W = np.ascontiguousarray(W)
-            code = self._run_c(N, t_grid.ctypes.data, X.ctypes.data, lay.n_x, W.ctypes.data, lay.n_w,
-                               P.ctypes.data, log.ctypes.data, len(lay.names), stop.ctypes.data,
-                               len(stop), ctypes.byref(k_done))
+            code = self._run_c(
+                N,
+                t_grid.ctypes.data,
+                X.ctypes.data,
+                lay.n_x,
+                W.ctypes.data,
+                lay.n_w,
+                P.ctypes.data,
+                log.ctypes.data,
+                len(lay.names),
+                stop.ctypes.data,
+                len(stop),
+                ctypes.byref(k_done),
+            )
             if code < 0:
                 raise RuntimeError("compiled sample map returned an error")
             return log, code, k_done.value
@@ -413,7 +458,9 @@ class Simulator:
             lg = lg.reshape(-1)
             log[k, :n_head] = lg[:n_head]
             last = ctrl.last
-            flat = np.concatenate([np.atleast_1d(last[nm.split("[")[0]]) for nm in _unique_bases(cnames)])
+            flat = np.concatenate(
+                [np.atleast_1d(last[nm.split("[")[0]]) for nm in _unique_bases(cnames)]
+            )
             log[k, n_head : n_head + n_c] = flat
             log[k, n_head + n_c :] = lg[n_head:]
             hit = [j for j, i in enumerate(stop) if log[k, i] != 0.0]
@@ -429,7 +476,9 @@ class Simulator:
 
     def _result(self, t, log, status, events, seed, duration, names=None) -> Result:
         names = names or self._layout.names
-        signals = _group(tuple(names), log) if len(t) else {n: np.zeros(0) for n in _unique_bases(names)}
+        signals = (
+            _group(tuple(names), log) if len(t) else {n: np.zeros(0) for n in _unique_bases(names)}
+        )
         if "e" not in signals and "y_ref" in signals:
             signals["e"] = signals["y"] - signals["y_ref"]
         if "y_ref" in signals and "y_true" in signals:
@@ -437,18 +486,26 @@ class Simulator:
         if status == "left_funnel" and len(t):
             e = np.atleast_2d(signals["e"].T).T
             psi = signals.get("psi", np.full(len(t), np.nan))
-            events.append(Event(
-                t=float(t[-1]), kind="left_funnel",
-                message=f"|e| = {np.linalg.norm(e[-1]):.6g} reached psi = {psi[-1]:.6g} at t = {t[-1]:.6g} s",
-                values={"e_norm": float(np.linalg.norm(e[-1])), "psi": float(psi[-1])},
-            ))
+            events.append(
+                Event(
+                    t=float(t[-1]),
+                    kind="left_funnel",
+                    message=f"|e| = {np.linalg.norm(e[-1]):.6g} reached psi = {psi[-1]:.6g} "
+                    f"at t = {t[-1]:.6g} s",
+                    values={"e_norm": float(np.linalg.norm(e[-1])), "psi": float(psi[-1])},
+                )
+            )
         if status == "diverged" and len(t):
             yt = np.atleast_2d(signals["y_true"].T).T
-            events.append(Event(
-                t=float(t[-1]), kind="diverged",
-                message=f"|y_true| = {np.max(np.abs(yt[-1])):.6g} exceeded the divergence limit at t = {t[-1]:.6g} s",
-                values={"y_true": float(np.max(np.abs(yt[-1])))},
-            ))
+            events.append(
+                Event(
+                    t=float(t[-1]),
+                    kind="diverged",
+                    message=f"|y_true| = {np.max(np.abs(yt[-1])):.6g} exceeded the divergence "
+                    f"limit at t = {t[-1]:.6g} s",
+                    values={"y_true": float(np.max(np.abs(yt[-1])))},
+                )
+            )
         meta = {
             "rate": self.rate,
             "dt": self.dt,
@@ -605,6 +662,12 @@ def simulate(
     -------
     Result
     """
-    sim = Simulator(bench, controller, rate, substeps=substeps, stop_on_exit=stop_on_exit,
-                    divergence_limit=divergence_limit)
+    sim = Simulator(
+        bench,
+        controller,
+        rate,
+        substeps=substeps,
+        stop_on_exit=stop_on_exit,
+        divergence_limit=divergence_limit,
+    )
     return sim.run(duration, seed, q0=q0, v0=v0)

@@ -15,7 +15,7 @@ from ..combined import TwoDOFController
 from ..errors import UserError
 from ..feedback import ConstantFunnel, ExponentialFunnel, FunnelController
 from ..feedforward import FeedforwardTable, ServoConstraintFeedforward
-from ..io import is_complete, mark_complete
+from ..io import atomic_writer, is_complete, mark_complete
 from ..reference import ConstantReference, PolynomialTransition, Reference
 from ..results import Result
 from ..sim import Simulator
@@ -85,7 +85,9 @@ def experiment_text(name: str) -> str:
     return experiment_path(name).read_text()
 
 
-def load_experiment(source: str | Path | dict, overrides: list[str] | tuple[str, ...] = ()) -> Experiment:
+def load_experiment(
+    source: str | Path | dict, overrides: list[str] | tuple[str, ...] = ()
+) -> Experiment:
     """Read and validate an experiment (a TOML path, a shipped name, or a dict).
 
     Raises
@@ -159,23 +161,37 @@ def build_controller(cfg: dict, reference: Reference | None = None) -> TwoDOFCon
     if f is not None:
         nominal = torsional_oscillator(**f["model"])
         if f["mode"] == "online":
-            ffw_part = ServoConstraintFeedforward(nominal, ref, 1.0 / rate, method=f["method"],
-                                                  max_iter=f["max_iter"], tol=f["tol"])
+            ffw_part = ServoConstraintFeedforward(
+                nominal, ref, 1.0 / rate, method=f["method"], max_iter=f["max_iter"], tol=f["tol"]
+            )
         else:
             table_rate = f["table_rate"] or rate
-            solver = ServoConstraintFeedforward(nominal, ref, 1.0 / table_rate, method=f["method"],
-                                                max_iter=f["max_iter"], tol=f["tol"])
-            ffw_part = FeedforwardTable(solver.solve(float(cfg["duration"]) + 2.0 / table_rate),
-                                        interpolation=f["interpolation"])
+            solver = ServoConstraintFeedforward(
+                nominal,
+                ref,
+                1.0 / table_rate,
+                method=f["method"],
+                max_iter=f["max_iter"],
+                tol=f["tol"],
+            )
+            ffw_part = FeedforwardTable(
+                solver.solve(float(cfg["duration"]) + 2.0 / table_rate),
+                interpolation=f["interpolation"],
+            )
             ffw_part.reference = ref
             ffw_part.m = ref.m
     fb_part = None
     fb = c["feedback"]
     if fb is not None:
         fun = fb["funnel"]
-        funnel = (ExponentialFunnel(fun["s"], fun["q"], fun["c"]) if fun["type"] == "exponential"
-                  else ConstantFunnel(fun["c"]))
-        fb_part = FunnelController(ref, funnel, on_boundary=fb["on_boundary"], max_gain=fb["max_gain"])
+        funnel = (
+            ExponentialFunnel(fun["s"], fun["q"], fun["c"])
+            if fun["type"] == "exponential"
+            else ConstantFunnel(fun["c"])
+        )
+        fb_part = FunnelController(
+            ref, funnel, on_boundary=fb["on_boundary"], max_gain=fb["max_gain"]
+        )
     return TwoDOFController(
         ffw_part,
         fb_part,
@@ -194,9 +210,17 @@ def simulate_experiment(exp: Experiment) -> Result:
     sim = Simulator(bench, ctrl, cfg["rate"], stop_on_exit=cfg["stop_on_exit"])
     res = sim.run(cfg["duration"], cfg["seed"])
     meta = dict(res.meta)
-    meta.update(name=exp.name, description=cfg["description"], group=cfg["group"], config=cfg,
-                transient=list(cfg["transient"]), stationary=list(cfg["stationary"]))
-    return Result(t=res.t, signals=res.signals, status=res.status, events=list(res.events), meta=meta)
+    meta.update(
+        name=exp.name,
+        description=cfg["description"],
+        group=cfg["group"],
+        config=cfg,
+        transient=list(cfg["transient"]),
+        stationary=list(cfg["stationary"]),
+    )
+    return Result(
+        t=res.t, signals=res.signals, status=res.status, events=list(res.events), meta=meta
+    )
 
 
 def run_experiment(exp: Experiment, out: str | Path, *, figure: bool = True) -> Result:
@@ -207,7 +231,7 @@ def run_experiment(exp: Experiment, out: str | Path, *, figure: bool = True) -> 
     """
     out = Path(out)
     res = simulate_experiment(exp)
-    res.save(out)
+    res.save(out, complete=False)
     if figure:
         import matplotlib
 
@@ -216,9 +240,8 @@ def run_experiment(exp: Experiment, out: str | Path, *, figure: bool = True) -> 
 
         fig = res.plot()
         fig.suptitle(f"{exp.name}: {res.status}")
-        tmp = out / ".figure.png.tmp"
-        fig.savefig(tmp, dpi=110, format="png")
-        tmp.replace(out / "figure.png")
+        with atomic_writer(out / "figure.png") as fh:
+            fig.savefig(fh, dpi=110, format="png")
         plt.close(fig)
     mark_complete(out)
     return res
@@ -230,8 +253,11 @@ def show_run(directory: str | Path) -> str:
     if not (d / "run.json").exists():
         raise UserError(f"{d}: not a run directory (no run.json)")
     info = json.loads((d / "run.json").read_text())
-    lines = [f"run: {info.get('config', {}).get('name', d.name)}",
-             f"status: {info.get('status')}" + ("" if is_complete(d) else " (incomplete directory)")]
+    name = (info.get("config") or {}).get("name") or d.name
+    lines = [
+        f"run: {name}",
+        f"status: {info.get('status')}" + ("" if is_complete(d) else " (incomplete directory)"),
+    ]
     for ev in info.get("events", []):
         lines.append(f"event: {ev.get('kind')} at t = {ev.get('t')} s: {ev.get('message')}")
     for k, v in (info.get("metrics") or {}).items():

@@ -14,7 +14,7 @@
     yf = 12.566370614359172
     tf = 10.0
 
-    [bench]                # the simulated bench (keys of torsional_bench; defaults documented there)
+    [bench]                # keys of torsional_bench (defaults documented there)
     preset = "torsional"
     Fc = 2.0
 
@@ -58,23 +58,35 @@ def _bench_section() -> Section:
             "d": num("d", ge=0),
             "gain": num("gain", gt=0),
             "saturation": Field(float, d["saturation"], gt=0, doc="input units (|u| limit)"),
-            "lag": Field(float, d["lag"], ge=0, le=1.0, doc="s, first-order actuator lag (0: none)"),
+            "lag": Field(
+                float, d["lag"], ge=0, le=1.0, doc="s, first-order actuator lag (0: none)"
+            ),
             "delay": Field(int, d["delay"], ge=0, le=100, doc="whole samples of transport delay"),
             "Fc": num("Fc", ge=0),
             "Fs": Field(float, None, ge=0, doc="N m, breakaway level (default: Fc)"),
             "vs": num("vs", gt=0),
             "viscous": num("viscous", ge=0),
-            "sensor": Field(str, d["sensor"], choices=("encoder", "ideal"), doc="measurement chain"),
+            "sensor": Field(
+                str, d["sensor"], choices=("encoder", "ideal"), doc="measurement chain"
+            ),
             "counts_per_rev": Field(float, d["counts_per_rev"], gt=0, doc="encoder counts/rev"),
-            "filter": Field(str, d["filter"], choices=("first_order", "butter2", "none"),
-                            doc="velocity low-pass filter"),
+            "filter": Field(
+                str,
+                d["filter"],
+                choices=("first_order", "butter2", "none"),
+                doc="velocity low-pass filter",
+            ),
             "cutoff_hz": num("cutoff_hz", gt=0),
             "noise_std": num("noise_std", ge=0),
-            "method": Field(str, d["method"], choices=("euler", "heun", "rk3", "rk4"),
-                            doc="plant integrator (fixed step)"),
+            "method": Field(
+                str,
+                d["method"],
+                choices=("euler", "heun", "rk3", "rk4"),
+                doc="plant integrator (fixed step)",
+            ),
             "substeps": Field(int, d["substeps"], ge=1, le=1000, doc="plant substeps per sample"),
         },
-        doc="the simulated bench (see servofunnel.bench.torsional_bench for every default's source)",
+        doc="the simulated bench (servofunnel.bench.torsional_bench: every default's source)",
     )
 
 
@@ -109,15 +121,23 @@ _MODEL = Section(
 
 _FEEDFORWARD = Section(
     {
-        "mode": Field(str, "online", choices=("online", "table"),
-                      doc="online: one Newton step per sample; table: precomputed lookup table"),
+        "mode": Field(
+            str,
+            "online",
+            choices=("online", "table"),
+            doc="online: one Newton step per sample; table: precomputed lookup table",
+        ),
         "method": Field(str, "euler", choices=("euler", "bdf2"), doc="DAE discretisation"),
         "table_rate": Field(float, None, gt=0, doc="Hz, rate of the lookup table (default: rate)"),
         "interpolation": Field(str, "hold", choices=("hold", "linear"), doc="table read-out"),
         "f_act": Field(float, 1.0, doc="actuator scale (SPEC P_ffw sets)"),
         "f_fric": Field(float, 0.0, doc="friction offset (SPEC P_ffw sets)"),
-        "friction_mode": Field(str, "constant", choices=("constant", "reference"),
-                               doc="constant offset (paper) or f_fric*sign(y_ref')"),
+        "friction_mode": Field(
+            str,
+            "constant",
+            choices=("constant", "reference"),
+            doc="constant offset (paper) or f_fric*sign(y_ref')",
+        ),
         "max_iter": Field(int, 10, ge=1, le=100, doc="Newton iterations per step"),
         "tol": Field(float, 1e-10, gt=0, lt=1, doc="Newton residual tolerance"),
         "model": _MODEL,
@@ -148,9 +168,13 @@ _FEEDBACK = Variant(
         "funnel": Section(
             {
                 "funnel": _FUNNEL,
-                "on_boundary": Field(str, "saturate", choices=("saturate", "raise"),
-                                     doc="error on or outside the funnel: saturate the gain "
-                                         "and flag (the run then ends, see stop_on_exit), or raise"),
+                "on_boundary": Field(
+                    str,
+                    "saturate",
+                    choices=("saturate", "raise"),
+                    doc="error on or outside the funnel: saturate the gain "
+                    "and flag (the run then ends, see stop_on_exit), or raise",
+                ),
                 "max_gain": Field(float, 1e3, gt=1, doc="gain cap at the boundary"),
             },
             doc="funnel controller, relative degree one (SPEC section 4)",
@@ -173,8 +197,10 @@ EXPERIMENT = Section(
         "stationary": Field(ListOf(float, 2, 2), [10.0, 15.0], ge=0, doc="s, metrics window"),
         "reference": _REFERENCE,
         "bench": _bench_section(),
-        "controller": Section({"feedforward": _FEEDFORWARD, "feedback": _FEEDBACK},
-                              doc="u = f_act u_ffw + f_fric + u_fb"),
+        "controller": Section(
+            {"feedforward": _FEEDFORWARD, "feedback": _FEEDBACK},
+            doc="u = f_act u_ffw + f_fric + u_fb",
+        ),
     },
     doc="one run on the simulated bench",
 )
