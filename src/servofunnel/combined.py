@@ -122,8 +122,8 @@ class TwoDOFController(Controller):
         self.log_names = _log_names(self.m)
         self._log = np.zeros(len(self.log_names))
         self._views = self._make_views(self._log)
-        self._u = np.zeros(self.m)
         self._dt: float | None = None
+        self._step = None
 
     # ---------------------------------------------------------------- python path
     def _make_views(self, buf: np.ndarray) -> dict[str, np.ndarray]:
@@ -134,11 +134,6 @@ class TwoDOFController(Controller):
             views[base] = buf[i : i + k]
             i += k
         return views
-
-    def _friction_offset(self, t: float) -> float:
-        if self.friction_mode == "constant":
-            return self.f_fric
-        return self.f_fric * float(np.sign(self.reference(t, 1)[0]))
 
     def reset(self, t0: float = 0.0, dt: float | None = None) -> None:
         """Reset both parts for a run starting at ``t0`` with period ``dt``."""
@@ -151,36 +146,76 @@ class TwoDOFController(Controller):
                 self.feedforward.reset()
         if self.feedback is not None:
             self.feedback.reset(t0, dt)
+        self._step = self._bind()
+
+    def _bind(self):
+        """Build the per-sample function for this configuration (no lookups per step).
+
+        The feedback's logged signals are not copied: :attr:`last` refers to the
+        feedback's own buffers, so a step costs the two compiled calls plus a few
+        scalar operations.
+        """
+        views = self._make_views(self._log)
+        fb, ffw, ref = self.feedback, self.feedforward, self.reference
+        if fb is not None:
+            last = fb.last
+            for key in ("y_ref", "e", "psi", "gain", "outside", "u_fb"):
+                views[key] = last[key]
+        else:
+            views["psi"][0] = np.nan
+        self._views = views
+        u, u_ffw, u_fb, iters = views["u"], views["u_ffw"], views["u_fb"], views["newton_iters"]
+        y_ref, e = views["y_ref"], views["e"]
+        online = ffw is not None and hasattr(ffw, "solve")
+        ffw_step = ffw.step if online else None
+        fb_step = fb.step if fb is not None else None
+        f_act, f_fric = self.f_act, self.f_fric
+        const = self.friction_mode == "constant"
+        scalar = self.m == 1
+        has_ffw = ffw is not None
+
+        def step(t: float, y: np.ndarray) -> np.ndarray:
+            if online:
+                r = ffw_step()
+                if scalar:
+                    u_ffw[0] = r[0]
+                else:
+                    u_ffw[:] = r
+                iters[0] = ffw.last_iterations
+            elif has_ffw:
+                u_ffw[:] = ffw(t)
+            if fb_step is not None:
+                fb_step(t, y)
+            else:
+                y_ref[:] = ref(t)
+                np.subtract(y, y_ref, out=e)
+            if not has_ffw:
+                u[:] = u_fb
+                return u
+            off = f_fric if const else f_fric * float(np.sign(ref(t, 1)[0]))
+            if scalar:
+                u[0] = u_fb[0] + f_act * u_ffw[0] + off
+            else:
+                np.multiply(u_ffw, f_act, out=u)
+                np.add(u, u_fb, out=u)
+                np.add(u, off, out=u)
+            return u
+
+        return step
 
     def step(self, t: float, y: np.ndarray) -> np.ndarray:
-        """Return ``u`` for ``[t, t + dt)`` from the measurement ``y`` at ``t``."""
-        v = self._views
-        if self.feedforward is not None:
-            ffw = self.feedforward
-            if hasattr(ffw, "solve"):  # online servo-constraint solver
-                v["u_ffw"][:] = ffw.step()
-                v["newton_iters"][0] = ffw.last_iterations
-            else:  # lookup table
-                v["u_ffw"][:] = ffw(t)
-        if self.feedback is not None:
-            self.feedback.step(t, y)
-            fb = self.feedback.last
-            v["u_fb"][:] = fb["u_fb"]
-            v["y_ref"][:] = fb["y_ref"]
-            v["e"][:] = fb["e"]
-            v["psi"][0] = fb["psi"][0]
-            v["gain"][0] = fb["gain"][0]
-            v["outside"][0] = fb["outside"][0]
-        else:
-            v["y_ref"][:] = self.reference(t)
-            v["e"][:] = np.asarray(y, dtype=float) - v["y_ref"]
-            v["psi"][0] = np.nan
-        u = v["u"]
-        u[:] = v["u_fb"]
-        if self.feedforward is not None:
-            u += self.f_act * v["u_ffw"] + self._friction_offset(t)
-        self._u[:] = u
-        return self._u
+        """Return ``u`` for ``[t, t + dt)`` from the measurement ``y`` at ``t``.
+
+        The returned array is a view of the log buffer, overwritten by the next step.
+
+        Raises
+        ------
+        RuntimeError
+            If :meth:`reset` was never called.
+        """
+        if self._step is None:
+            raise RuntimeError("TwoDOFController.step called before reset()")
+        return self._step(t, y)
 
     @property
     def last(self) -> dict[str, np.ndarray]:

@@ -212,15 +212,17 @@ class Simulator:
             w_sl["reference"] = slice(iw, iw + m)
             iw += m
 
-        t = ca.SX.sym("t")
-        X = ca.SX.sym("X", ix)
-        W = ca.SX.sym("W", iw)
-        P = ca.SX.sym("P", ip)
-        U = ca.SX.sym("U", m)  # controller output (Python path only)
+        # composed in MX: each block stays its own (SX or MX) function in the generated
+        # code, and short-circuit branches inside blocks survive composition
+        t = ca.MX.sym("t")
+        X = ca.MX.sym("X", ix)
+        W = ca.MX.sym("W", iw)
+        P = ca.MX.sym("P", ip)
+        U = ca.MX.sym("U", m)  # controller output (Python path only)
 
         def part(v, name, sl):
             s = sl.get(name)
-            return v[s] if s is not None and s.stop > s.start else ca.SX(0, 1)
+            return v[s] if s is not None and s.stop > s.start else ca.MX(0, 1)
 
         xp = part(X, "plant", x_sl)
         qv = xp[: 2 * n]
@@ -269,7 +271,7 @@ class Simulator:
             fns = [ca.Function("sf_sample", [t, X, W, P], [X_next, log])]
             extra = _DRIVER_C
         else:
-            X_next, log = rest(U, None, ca.SX(0, 1))
+            X_next, log = rest(U, None, ca.MX(0, 1))
             names = (*yn, *ytn, *tail_names)
             fns = [
                 ca.Function("sf_measure", [t, X, W, P], [y]),

@@ -360,27 +360,46 @@ class Plant:
         stuck = ca.vertcat(*[ca.if_else(d2[j], 1.0, 0.0) for j in range(nf)])
         return q1, v1, stuck, J, stop, theta, any_stop
 
-    def _substep(self, q, v, tau, pm, pf, h):
-        """One substep with stick-slip friction; returns ``(q, v, stuck, friction impulse)``.
+    def _substep_function(self, h: float) -> ca.Function:
+        """One substep with stick-slip friction as a function with a real branch.
 
-        If a coordinate stops inside the substep, the substep is split at the (first)
-        crossing instant: slip up to the crossing, stuck there, then the remainder with a
-        fresh mode decision (stay stuck, or break away in the other direction).
+        ``substep(q, v, tau, pm, pf) -> (q, v, stuck, friction impulse)``. If a
+        coordinate stops inside the substep, the substep is split at the (first)
+        crossing instant: slip up to the crossing, stuck there, then the remainder with
+        a fresh mode decision (stay stuck, or break away in the other direction).
+
+        The split costs two more stage sequences but is rare (a stop or reversal), so it
+        is generated as a short-circuit conditional: the compiled code evaluates it only
+        in the substeps that need it, not in every substep as a symbolic ``if_else``
+        would.
         """
+        model = self.model
+        n, m = model.n, model.m
         nf = len(self.friction_index)
+        q, v = ca.SX.sym("q", n), ca.SX.sym("v", n)
+        tau, pm = ca.SX.sym("tau", m), ca.SX.sym("pm", model.p_default.size)
+        pfs = ca.SX.sym("pf", 4 * nf)
+        pf = [pfs[4 * j : 4 * j + 4] for j in range(nf)]
         qA, vA, stA, JA, stopA, thA, anyA = self._phase(q, v, tau, pm, pf, h)
         th = thA[0]
         for j in range(1, nf):
             th = ca.fmin(th, thA[j])
-        first = [ca.logic_and(stopA[j], thA[j] <= th) for j in range(nf)]
-        qB, vB, _, JB, _, _, _ = self._phase(q, v, tau, pm, pf, th * h, force_stop=first)
-        qC, vC, stC, JC, _, _, _ = self._phase(qB, vB, tau, pm, pf, (1.0 - th) * h)
-        return (
-            ca.if_else(anyA, qC, qA),
-            ca.if_else(anyA, vC, vA),
-            ca.if_else(anyA, stC, stA),
-            ca.if_else(anyA, JB + JC, JA),
+        first = ca.vertcat(*[ca.logic_and(stopA[j], thA[j] <= th) for j in range(nf)])
+        fA = ca.Function(
+            "plant_slip", [q, v, tau, pm, pfs], [ca.vertcat(qA, vA, stA, JA), th, first, anyA]
         )
+        ths, firsts = ca.SX.sym("th"), ca.SX.sym("first", nf)
+        fstop = [firsts[j] for j in range(nf)]
+        qB, vB, _, JB, _, _, _ = self._phase(q, v, tau, pm, pf, ths * h, force_stop=fstop)
+        qC, vC, stC, JC, _, _, _ = self._phase(qB, vB, tau, pm, pf, (1.0 - ths) * h)
+        fBC = ca.Function(
+            "plant_split", [q, v, tau, pm, pfs, ths, firsts], [ca.vertcat(qC, vC, stC, JB + JC)]
+        )
+        Q, V = ca.MX.sym("q", n), ca.MX.sym("v", n)
+        T, PM, PF = ca.MX.sym("tau", m), ca.MX.sym("pm", pm.numel()), ca.MX.sym("pf", 4 * nf)
+        outA, thM, firstM, anyM = fA(Q, V, T, PM, PF)
+        out = ca.if_else(anyM, fBC(Q, V, T, PM, PF, thM, firstM), outA, True)
+        return ca.Function("plant_substep", [Q, V, T, PM, PF], [out])
 
     def _substep_smooth(self, q, v, tau, pm, h):
         n = self.model.n
@@ -418,33 +437,49 @@ class Plant:
         nf = len(self.friction)
         h = dt / ns
 
-        def body(t, x, inp, w, p):
-            pm = p[:npm]
-            pf = [p[npm + 4 * j : npm + 4 * j + 4] for j in range(nf)]
-            q, v = x[:n], x[n : 2 * n]
-            stuck = x[2 * n :]
-            J = ca.SX.zeros(nf)
-            for k in range(ns):
-                tau = inp[k * m : (k + 1) * m]
-                if nf:
-                    q, v, stuck, Jk = self._substep(q, v, tau, pm, pf, h)
-                    J = J + Jk
-                else:
-                    q, v = self._substep_smooth(q, v, tau, pm, h)
-            log = J / dt if nf else ca.SX(0, 1)
-            return ca.vertcat(q, v, stuck), ca.SX(0, 1), log
+        log_names = tuple(expand_names("friction", nf)) if nf else ()
+        if not nf:
 
-        return make_block(
+            def body(t, x, inp, w, p):
+                pm = p[:npm]
+                q, v = x[:n], x[n : 2 * n]
+                for k in range(ns):
+                    q, v = self._substep_smooth(q, v, inp[k * m : (k + 1) * m], pm, h)
+                return ca.vertcat(q, v), ca.SX(0, 1), ca.SX(0, 1)
+
+            return make_block(
+                "plant",
+                n_x=self.n_x,
+                n_in=ns * m,
+                n_w=0,
+                n_p=self.block_p.size,
+                body=body,
+                x0=self.x0(),
+                p=self.block_p,
+                log_names=log_names,
+            )
+
+        sub = self._substep_function(h)
+        t = ca.MX.sym("t")
+        x = ca.MX.sym("x", self.n_x)
+        inp = ca.MX.sym("inp", ns * m)
+        w = ca.MX.sym("w", 0)
+        p = ca.MX.sym("p", self.block_p.size)
+        pm, pf = p[:npm], p[npm:]
+        q, v, stuck = x[:n], x[n : 2 * n], x[2 * n :]
+        J = ca.MX.zeros(nf)
+        for k in range(ns):
+            out = sub(q, v, inp[k * m : (k + 1) * m], pm, pf)
+            q, v = out[:n], out[n : 2 * n]
+            stuck, J = out[2 * n : 2 * n + nf], J + out[2 * n + nf :]
+        fn = ca.Function(
             "plant",
-            n_x=self.n_x,
-            n_in=ns * m,
-            n_w=0,
-            n_p=self.block_p.size,
-            body=body,
-            x0=self.x0(),
-            p=self.block_p,
-            log_names=tuple(expand_names("friction", nf)) if nf else (),
+            [t, x, inp, w, p],
+            [ca.vertcat(q, v, stuck), ca.MX(0, 1), J / dt],
+            ["t", "x", "inp", "w", "p"],
+            ["x_next", "out", "log"],
         )
+        return SampleBlock(name="plant", fn=fn, x0=self.x0(), p=self.block_p, log_names=log_names)
 
     def __repr__(self) -> str:
         fr = ", ".join(
