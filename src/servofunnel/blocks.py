@@ -113,7 +113,21 @@ class SampleBlock:
         return self.fn.numel_out(1)
 
     def exo(self, t_grid: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """Return the exogenous data for ``t_grid`` as an array ``(N, n_w)``."""
+        """Return the exogenous data for ``t_grid`` as an array ``(N, n_w)``.
+
+        Parameters
+        ----------
+        t_grid : numpy.ndarray, shape (N,)
+            The sample instants ``t_k`` of the run, in seconds.
+        rng : numpy.random.Generator
+            Random generator passed to :attr:`exogenous` (for noise); unused when
+            ``n_w == 0``.
+
+        Raises
+        ------
+        ValueError
+            If :attr:`exogenous` returns data that cannot be reshaped to ``(N, n_w)``.
+        """
         if self.n_w == 0:
             return np.zeros((len(t_grid), 0))
         w = np.asarray(self.exogenous(t_grid, rng), dtype=float).reshape(len(t_grid), self.n_w)
@@ -137,6 +151,40 @@ def make_block(
 
     ``body(t, x, inp, w, p)`` returns ``(x_next, out, log)`` as SX column vectors
     (``casadi.SX(0, 1)`` for empty ones).
+
+    Parameters
+    ----------
+    name : str
+        Component name; also the name of the generated ``casadi.Function``, so it must
+        be a valid C identifier.
+    n_x : int
+        Size of the discrete state ``x``, ``>= 0``.
+    n_in : int
+        Size of the per-sample input ``inp``, ``>= 0``.
+    n_w : int
+        Size of the exogenous per-sample data ``w``, ``>= 0``; ``exogenous`` is
+        required when ``n_w > 0``.
+    n_p : int
+        Size of the constant parameter vector ``p``, ``>= 0``.
+    body : callable
+        ``body(t, x, inp, w, p) -> (x_next, out, log)`` on SX symbols of sizes 1,
+        ``n_x``, ``n_in``, ``n_w`` and ``n_p``; ``x_next`` must have ``n_x`` entries
+        and ``log`` one entry per name in ``log_names`` (each is reshaped to a column).
+    x0 : array_like, shape (n_x,), optional
+        Initial discrete state; default zeros.
+    p : array_like, shape (n_p,), optional
+        Parameter values; default zeros.
+    log_names : sequence of str
+        Names of the ``log`` entries (default none).
+    exogenous : callable, optional
+        ``exogenous(t_grid, rng) -> array (N, n_w)``, the per-sample data ``w`` for a
+        run (see :class:`SampleBlock`); default ``None`` (only valid for ``n_w == 0``).
+
+    Raises
+    ------
+    TypeError, ValueError
+        From :class:`SampleBlock` if the sizes of ``x0``, ``p``, ``x_next`` or
+        ``log_names`` do not match, or ``exogenous`` is missing for ``n_w > 0``.
     """
     t = ca.SX.sym("t")
     xs = ca.SX.sym("x", n_x)

@@ -136,7 +136,17 @@ class TwoDOFController(Controller):
         return views
 
     def reset(self, t0: float = 0.0, dt: float | None = None) -> None:
-        """Reset both parts for a run starting at ``t0`` with period ``dt``."""
+        """Reset both parts for a run starting at ``t0`` with period ``dt``.
+
+        Parameters
+        ----------
+        t0 : float
+            Start time of the run in seconds (default 0); passed to the feedforward's
+            ``reset`` (when it takes a time) and to the feedback's.
+        dt : float or None
+            Sampling (control) period in seconds, ``> 0``, passed to the feedback's
+            ``reset``; ``None`` (default) leaves it unset.
+        """
         self._dt = dt
         self._log[:] = 0.0
         if self.feedforward is not None and hasattr(self.feedforward, "reset"):
@@ -208,6 +218,19 @@ class TwoDOFController(Controller):
 
         The returned array is a view of the log buffer, overwritten by the next step.
 
+        Parameters
+        ----------
+        t : float
+            Sampling time in seconds (the online feedforward advances one step per
+            call, so calls must follow its grid ``t0, t0 + dt, ...``).
+        y : numpy.ndarray, shape (m,)
+            Measured output at ``t``.
+
+        Returns
+        -------
+        numpy.ndarray, shape (m,)
+            The input ``u = f_act * u_ffw + f_fric + u_fb`` held on ``[t, t + dt)``.
+
         Raises
         ------
         RuntimeError
@@ -246,6 +269,12 @@ class TwoDOFController(Controller):
         The feedforward enters as exogenous per-sample data: it does not depend on the
         measurements, so solving it before the run gives exactly the inputs the online
         solver computes step by step (same kernel, same grid).
+
+        Parameters
+        ----------
+        dt : float
+            Sampling period in seconds, ``> 0``, passed to the feedback's
+            ``sample_block``.
         """
         m = self.m
         fb_block = self.feedback.sample_block(dt) if self.feedback is not None else None

@@ -88,6 +88,12 @@ def dense_function(fn: ca.Function) -> ca.Function:
 
     Generated C code writes sparse outputs in compressed form; the kernels here always
     exchange dense column-major arrays, so sparsity is removed once, symbolically.
+
+    Parameters
+    ----------
+    fn : casadi.Function
+        An SX or MX function; returned unchanged when all its inputs and outputs are
+        already dense, otherwise rebuilt with the same name, input and output names.
     """
     if all(fn.sparsity_out(i).is_dense() for i in range(fn.n_out())) and all(
         fn.sparsity_in(i).is_dense() for i in range(fn.n_in())
@@ -185,7 +191,21 @@ class Kernel:
 
 
 class KernelLibrary:
-    """A set of functions compiled into one shared library (or held for the VM)."""
+    """A set of functions compiled into one shared library (or held for the VM).
+
+    Usually built by :func:`compile_functions`.
+
+    Parameters
+    ----------
+    functions : sequence of casadi.Function
+        The (dense) functions in the library, looked up by their ``name()``.
+    lib : ctypes.CDLL or None
+        The loaded shared library holding them as generated C, or ``None`` when they
+        are evaluated by the CasADi VM.
+    path : pathlib.Path or None
+        Location of the shared library file (in the kernel cache), or ``None`` for the
+        VM backend.
+    """
 
     def __init__(
         self, functions: Sequence[ca.Function], lib: ctypes.CDLL | None, path: Path | None
@@ -195,11 +215,31 @@ class KernelLibrary:
         self.path = path
 
     def kernel(self, name: str) -> Kernel:
-        """Return a new :class:`Kernel` (own buffers) for the function ``name``."""
+        """Return a new :class:`Kernel` (own buffers) for the function ``name``.
+
+        Parameters
+        ----------
+        name : str
+            Name of one of the library's functions (``casadi.Function.name()``); an
+            unknown name raises ``KeyError``.
+        """
         return Kernel(self.functions[name], self.lib)
 
     def symbol(self, name: str):
-        """Return a raw ctypes symbol from the library (for extra C code)."""
+        """Return a raw ctypes symbol from the library (for extra C code).
+
+        Parameters
+        ----------
+        name : str
+            C symbol name: a generated CasADi function (``NAME``, ``NAME_work``, ...)
+            or a function defined in the ``extra_c`` passed to
+            :func:`compile_functions`. An unknown name raises ``AttributeError``.
+
+        Raises
+        ------
+        RuntimeError
+            If the library runs on the CasADi VM backend (no compiled library).
+        """
         if self.lib is None:
             raise RuntimeError("no compiled library (CasADi VM backend)")
         return getattr(self.lib, name)

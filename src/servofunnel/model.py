@@ -366,6 +366,17 @@ class MultibodyModel:
     def params(self, **values: float) -> np.ndarray:
         """Return the parameter vector with some entries replaced by name.
 
+        Parameters
+        ----------
+        **values : float
+            New values keyed by parameter name (one of :attr:`param_names`); every
+            parameter not named keeps its default from :attr:`p_default`.
+
+        Returns
+        -------
+        numpy.ndarray, shape (n_p,)
+            A fresh copy of the parameter vector, ordered as :attr:`param_names`.
+
         Raises
         ------
         ModelError
@@ -391,7 +402,23 @@ class MultibodyModel:
         return p
 
     def check_mass_matrix(self, q, p=None) -> None:
-        """Raise :class:`ModelError` unless ``M(q)`` is symmetric positive definite."""
+        """Raise :class:`ModelError` unless ``M(q)`` is symmetric positive definite.
+
+        Parameters
+        ----------
+        q : array_like, shape (n,)
+            Generalized coordinates at which ``M(q, p)`` is evaluated.
+        p : array_like, shape (n_p,), optional
+            Parameter vector (ordered as :attr:`param_names`); ``None`` (default) uses
+            :attr:`p_default`.
+
+        Raises
+        ------
+        ModelError
+            If ``p`` has the wrong length, or ``M(q)`` is not finite, not symmetric (to
+            ``1e-10`` relative to ``max(1, max |M|)``) or not positive definite (smallest
+            eigenvalue ``<= 1e-13`` times the largest).
+        """
         Mq = np.asarray(self.functions["M"](q, self._p(p)), dtype=float)
         if not np.all(np.isfinite(Mq)):
             raise ModelError(

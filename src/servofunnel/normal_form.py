@@ -206,14 +206,40 @@ class NormalForm:
         return self.minimum_phase == "minimum phase"
 
     def coordinates(self, x) -> tuple[np.ndarray, np.ndarray]:
-        """Return ``(xi, eta)`` for a state ``x`` (shape (n,) or (N, n))."""
+        """Return ``(xi, eta)`` for a state ``x``, i.e. ``[xi; eta] = T x``.
+
+        Parameters
+        ----------
+        x : array_like, shape (n,) or (N, n)
+            State of the original system (a single state or a stack of ``N`` states).
+
+        Returns
+        -------
+        xi : numpy.ndarray, shape (r m,) or (N, r m)
+            Output-derivative coordinates ``Xi x``.
+        eta : numpy.ndarray, shape (n - r m,) or (N, n - r m)
+            Internal-state coordinates ``N x``.
+        """
         x = np.asarray(x, dtype=float)
         z = x @ self.T.T
         k = self.Xi.shape[0]
         return z[..., :k], z[..., k:]
 
     def state(self, xi, eta) -> np.ndarray:
-        """Return ``x = T^{-1} [xi; eta]`` (shapes (r m,), (n - r m,) or stacked)."""
+        """Return ``x = T^{-1} [xi; eta]``, the inverse of :meth:`coordinates`.
+
+        Parameters
+        ----------
+        xi : array_like, shape (r m,) or (N, r m)
+            Output-derivative coordinates ``(y, ..., y^{(r-1)})``, block-major.
+        eta : array_like, shape (n - r m,) or (N, n - r m)
+            Internal-state coordinates; stacked like ``xi`` (same leading shape).
+
+        Returns
+        -------
+        numpy.ndarray, shape (n,) or (N, n)
+            State of the original system.
+        """
         z = np.concatenate([np.asarray(xi, dtype=float), np.asarray(eta, dtype=float)], axis=-1)
         return z @ self.T_inv.T
 

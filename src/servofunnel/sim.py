@@ -308,7 +308,17 @@ class Simulator:
 
     # ------------------------------------------------------------------ running
     def initial_state(self, q0=None, v0=None) -> np.ndarray:
-        """Return the composed initial state ``X_0`` for plant initial values ``(q0, v0)``."""
+        """Return the composed initial state ``X_0`` for plant initial values ``(q0, v0)``.
+
+        The sensor, controller and actuator parts start from their blocks' ``x0``.
+
+        Parameters
+        ----------
+        q0, v0 : array_like, shape (n,), optional
+            Plant coordinates and velocities (SI units of the model's coordinates);
+            ``None`` (default) uses the model's ``q0`` / ``v0``
+            (see :meth:`servofunnel.bench.plant.Plant.x0`).
+        """
         lay = self._layout
         X0 = np.zeros(lay.n_x)
         plant = self.bench.plant
@@ -320,7 +330,15 @@ class Simulator:
         return X0
 
     def parameters(self, y_ref_max: float) -> np.ndarray:
-        """Return the parameter vector ``p`` of the composed map."""
+        """Return the parameter vector ``p`` of the composed map.
+
+        Parameters
+        ----------
+        y_ref_max : float
+            Peak magnitude ``max |y_ref|`` of the run's reference (output units, >= 0);
+            sets the divergence limit ``1e3 * (1 + y_ref_max)`` unless
+            ``divergence_limit`` was given.
+        """
         lay = self._layout
         P = np.zeros(lay.n_p)
         for name, blk in self.blocks.items():
@@ -336,6 +354,22 @@ class Simulator:
         A run that leaves the funnel (when ``stop_on_exit``), diverges or produces a
         non-finite state ends early with that status and keeps every sample up to the
         event.
+
+        Parameters
+        ----------
+        duration : float
+            Simulated time in s (finite, > 0); the grid has ``round(duration / dt) + 1``
+            samples starting at ``t = 0``.
+        seed : int
+            Seed of all randomness (measurement noise); equal seeds give bit-equal runs.
+            Default 0.
+        q0, v0 : array_like, shape (n,), optional
+            Plant initial coordinates and velocities (default: the bench's, at rest).
+
+        Raises
+        ------
+        ValueError
+            If ``duration`` is not finite and > 0.
         """
         if not np.isfinite(duration) or duration <= 0:
             raise ValueError(f"duration must be > 0 s, got {duration}")
@@ -578,7 +612,18 @@ class BenchTwin:
         self.truth = sig
 
     def reset(self, seed: int = 0, *, q0=None, v0=None, duration: float = 3600.0) -> None:
-        """Start again at ``t = 0``; noise for up to ``duration`` seconds drawn from ``seed``."""
+        """Start again at ``t = 0``; noise for up to ``duration`` seconds drawn from ``seed``.
+
+        Parameters
+        ----------
+        seed : int
+            Seed of the measurement noise; equal seeds give bit-equal runs. Default 0.
+        q0, v0 : array_like, shape (n,), optional
+            Plant initial coordinates and velocities (default: the bench's, at rest).
+        duration : float
+            Length in s (> 0) of the precomputed noise; the twin can be stepped for
+            ``round(duration / dt)`` samples. Default 3600 s.
+        """
         sim = self._sim
         lay = sim._layout
         self.k = 0
@@ -606,6 +651,12 @@ class BenchTwin:
 
     def apply(self, u: np.ndarray) -> None:
         """Apply ``u_k`` (held over ``[t_k, t_{k+1})``) and advance the plant to ``t_{k+1}``.
+
+        Parameters
+        ----------
+        u : numpy.ndarray, shape (m,)
+            Controller output ``u_k`` in the actuator's input units (passed through the
+            bench's actuator: delay, saturation, gain).
 
         Raises
         ------

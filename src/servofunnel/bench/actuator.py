@@ -113,7 +113,21 @@ class Actuator:
         self.delay = int(delay)
 
     def params(self, m: int) -> np.ndarray:
-        """Return the block parameters ``[gain (m), saturation (m), T]`` for ``m`` inputs."""
+        """Return the block parameters ``[gain (m), saturation (m), T]`` for ``m`` inputs.
+
+        ``T`` (the lag time constant in s) is present only when :attr:`lag` is set; a
+        missing saturation is encoded as ``inf``.
+
+        Parameters
+        ----------
+        m : int
+            Number of inputs, ``>= 1``; scalar gain and saturation are broadcast to it.
+
+        Raises
+        ------
+        BenchError
+            If a vector gain or saturation does not have ``m`` entries.
+        """
         g = _vector("gain", self.gain, m)
         sat = (
             np.full(m, np.inf)
@@ -124,7 +138,14 @@ class Actuator:
         return np.concatenate(parts)
 
     def x0(self, m: int) -> np.ndarray:
-        """Return the initial state: empty delay line (zeros) and zero torque."""
+        """Return the initial state: empty delay line (zeros) and zero torque.
+
+        Parameters
+        ----------
+        m : int
+            Number of inputs, ``>= 1``; the state has ``delay * m`` delay-line entries
+            plus ``m`` lagged torques when :attr:`lag` is set.
+        """
         return np.zeros(self.delay * m + (m if self.lag is not None else 0))
 
     def sample_block(self, dt: float, n_sub: int, m: int) -> SampleBlock:

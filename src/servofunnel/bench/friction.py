@@ -124,6 +124,13 @@ class CoulombFriction:
     def resolve(self, coordinate_names: tuple[str, ...]) -> int:
         """Return the coordinate index for a model with these coordinate names.
 
+        Parameters
+        ----------
+        coordinate_names : tuple of str
+            The model's coordinate names (``MultibodyModel.coordinate_names``), in
+            order; :attr:`coordinate` is looked up among them if it is a name, or
+            checked against ``0 .. len(coordinate_names) - 1`` if it is an index.
+
         Raises
         ------
         BenchError

@@ -120,7 +120,14 @@ class LowPassFilter:
         return {"first_order": 1, "butter2": 2, "none": 0}[self.kind]
 
     def check(self, dt: float) -> None:
-        """Raise :class:`BenchError` unless the cutoff lies below the Nyquist frequency."""
+        """Raise :class:`BenchError` unless the cutoff lies below the Nyquist frequency.
+
+        Parameters
+        ----------
+        dt : float
+            Sampling period in s (> 0); the cutoff must satisfy
+            ``cutoff_hz < 1 / (2 dt)`` (not checked for ``kind="none"``).
+        """
         if self.kind != "none" and not self.cutoff_hz < 0.5 / dt:
             raise BenchError(
                 f"LowPassFilter.cutoff_hz must be below the Nyquist frequency {0.5 / dt:g} Hz "
@@ -143,7 +150,27 @@ class LowPassFilter:
         return b0, 2.0 * b0, b0, 2.0 * (1.0 - K * K) * b0, (1.0 - r2 * K + K * K) * b0
 
     def apply(self, z, r, fc, dt):
-        """One filter step on symbols: state ``z``, input ``r``, cutoff ``fc`` -> (z_next, y)."""
+        """One filter step on symbols: state ``z``, input ``r``, cutoff ``fc`` -> (z_next, y).
+
+        Parameters
+        ----------
+        z : casadi.SX, shape (n_state,)
+            Filter state at the previous sample (``y_{k-1}`` for ``first_order``, the
+            two direct-form-II-transposed states for ``butter2``, empty for ``none``).
+        r : casadi.SX
+            Scalar raw input ``r_k`` at this sample (the raw velocity, rad/s).
+        fc : casadi.SX or float
+            Cutoff frequency in Hz (> 0, below ``1 / (2 dt)``); may be a parameter symbol.
+        dt : float
+            Sampling period in s (> 0).
+
+        Returns
+        -------
+        z_next : casadi.SX, shape (n_state,)
+            The state after this sample.
+        y : casadi.SX
+            The filtered output ``y_k``.
+        """
         if self.kind == "none":
             return ca.SX(0, 1), r
         if self.kind == "first_order":
@@ -278,6 +305,14 @@ class EncoderVelocitySensor:
 
     def resolve(self, model: MultibodyModel) -> int:
         """Return the coordinate index, checking that the model's output is its velocity.
+
+        Parameters
+        ----------
+        model : MultibodyModel
+            The plant model; it must have one output, and ``h(q, v, p_default)`` must
+            equal ``v[coordinate]`` (checked at three random states). :attr:`coordinate`
+            is looked up in ``model.coordinate_names`` if it is a name, or checked
+            against ``0 .. model.n - 1`` if it is an index.
 
         Raises
         ------

@@ -157,6 +157,13 @@ class ExponentialFunnel(Funnel):
         return decay + self.c if order == 0 else decay
 
     def symbolic(self, t: ca.SX) -> ca.SX:
+        """Return ``psi(t) = s exp(-q t) + c`` as a scalar CasADi expression.
+
+        Parameters
+        ----------
+        t : casadi.SX
+            Scalar time symbol (or expression), in seconds.
+        """
         return self.s * ca.exp(-self.q * ca.SX(t)) + self.c
 
 
@@ -182,6 +189,14 @@ class ConstantFunnel(Funnel):
         return np.full(t.shape, self.c if order == 0 else 0.0)
 
     def symbolic(self, t: ca.SX) -> ca.SX:
+        """Return the constant ``psi(t) = c`` as a CasADi expression.
+
+        Parameters
+        ----------
+        t : casadi.SX
+            Scalar time symbol (or expression), in seconds; unused since ``psi`` is
+            constant.
+        """
         return ca.SX(self.c)
 
 

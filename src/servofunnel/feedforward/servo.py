@@ -136,6 +136,23 @@ class InconsistentInitialValues(ValueError):
 class NewtonFailure(RuntimeError):
     """A Newton solve did not reach the tolerance (or produced non-finite values).
 
+    Parameters
+    ----------
+    t : float
+        The target time ``t_{k+1}`` of the failed step, in seconds.
+    dt : float
+        The step (control period) in seconds; the step started at ``t - dt``.
+    iterations : int
+        Newton updates performed before giving up (``<= max_iter``).
+    residual : float
+        Final scaled residual norm ``||F||_S``.
+    tol : float
+        The solver's tolerance on ``||F||_S`` (reported in the message only).
+    max_iter : int
+        The solver's maximum number of Newton updates per step (message only).
+    reason : str
+        Why the solve failed; one of the strings listed under ``reason`` below.
+
     Attributes
     ----------
     t : float
