@@ -1,0 +1,321 @@
+"""Figures and a text summary of a study directory.
+
+* **stability map** (``stability.png``): the first grid axis (the sampling rate if it is
+  varied) across, the second one up, one panel per combination of the remaining grid
+  axes; each cell shows the share of its runs (Monte-Carlo draws, noise seeds) that kept
+  the error in the funnel, and, where runs left it, the median time they did;
+* **metric heat maps** (``metric_<name>.png``): the median of each metric over the runs
+  of a cell that held (a run that left the funnel ended early, its metrics cover a
+  shorter window);
+* **distributions** (``distributions.png``, Monte-Carlo studies): a histogram of each
+  metric and each drawn parameter against the stationary error, coloured by outcome.
+
+:func:`study_report` writes them into ``DIR/figures`` and returns the summary text
+(also written to ``DIR/summary.md``).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..io import atomic_write_text
+from .execute import METRICS
+from .store import StudyStore
+
+__all__ = ["axis_columns", "cell_table", "study_report"]
+
+_HELD = "ok"
+
+
+def axis_columns(df: Any, manifest: dict[str, Any]) -> tuple[Any, list[tuple[str, list[Any]]]]:
+    """One categorical column per grid axis, with its categories in plan order.
+
+    Parameters
+    ----------
+    df : pandas.DataFrame
+        The study results.
+    manifest : dict
+        The study manifest.
+
+    Returns
+    -------
+    (pandas.DataFrame, list of (column, categories))
+        The frame with added ``axis:<name>`` columns, and the axes.
+    """
+    df = df.copy()
+    axes = []
+    for ax in manifest["grid"]:
+        col = f"axis:{ax['name']}"
+        if ax["labels"]:
+            df[col] = df[ax["name"]]
+            cats = [c for c in ax["labels"] if c in set(df[col])]
+        elif len(ax["paths"]) == 1:
+            df[col] = df[ax["paths"][0]]
+            vals = [v for v in df[col].unique() if v is not None]
+            try:
+                cats = sorted(vals)
+            except TypeError:
+                cats = vals
+        else:
+            df[col] = [", ".join(f"{p.split('.')[-1]}={r[p]}" for p in ax["paths"])
+                       for _, r in df.iterrows()]
+            cats = list(dict.fromkeys(df[col]))
+        axes.append((col, cats))
+    return df, axes
+
+
+def cell_table(df: Any, axes: list[tuple[str, list[Any]]]) -> Any:
+    """Per grid cell: runs, share held, median time of leaving the funnel, median metrics.
+
+    Parameters
+    ----------
+    df : pandas.DataFrame
+        Results with ``axis:`` columns (see :func:`axis_columns`).
+    axes : list of (column, categories)
+        The grid axes.
+
+    Returns
+    -------
+    pandas.DataFrame
+        One row per cell: the axis columns, ``runs``, ``held`` (share of status ``ok``),
+        ``failed`` (status ``error``/``invalid``), ``t_left_median`` and the medians of
+        the metrics over the held runs.
+    """
+    import pandas as pd
+
+    cols = [c for c, _ in axes]
+    rows = []
+    groups = df.groupby(cols, sort=False, dropna=False) if cols else [((), df)]
+    for key, g in groups:
+        key = key if isinstance(key, tuple) else (key,)
+        held = g[g["status"] == _HELD]
+        left = g["t_left_funnel"].dropna()
+        row = dict(zip(cols, key, strict=True))
+        row.update(runs=len(g), held=len(held) / len(g),
+                   failed=int(g["status"].isin(["error", "invalid"]).sum()),
+                   t_left_median=float(left.median()) if len(left) else math.nan)
+        for m in METRICS:
+            row[m] = float(held[m].median()) if len(held) else math.nan
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:g}"
+    return str(v)
+
+
+def _grid_layout(axes: list[tuple[str, list[Any]]]):
+    if not axes:
+        return None, None, []
+    x = axes[0]
+    for i, (c, _) in enumerate(axes):
+        if c == "axis:rate":
+            x = axes[i]
+    rest = [a for a in axes if a is not x]
+    funnel = [a for a in rest if "funnel" in a[0]]
+    y = funnel[0] if funnel else (max(rest, key=lambda a: len(a[1])) if rest else None)
+    facets = [a for a in rest if a is not y]
+    return x, y, facets
+
+
+def _heat(ax: Any, grid: np.ndarray, text: list[list[str]], x: Any, y: Any, cmap: str,
+          vmin: float | None, vmax: float | None) -> Any:
+    im = ax.imshow(grid, origin="lower", aspect="auto", cmap=cmap, vmin=vmin, vmax=vmax)
+    ax.set_xticks(range(len(x[1])), [_fmt(v) for v in x[1]], rotation=45, fontsize=7)
+    ax.set_xlabel(x[0].removeprefix("axis:"))
+    if y is not None:
+        ax.set_yticks(range(len(y[1])), [_fmt(v) for v in y[1]], fontsize=7)
+        ax.set_ylabel(y[0].removeprefix("axis:"))
+    else:
+        ax.set_yticks([])
+    for i, row in enumerate(text):
+        for j, s in enumerate(row):
+            if s:
+                ax.text(j, i, s, ha="center", va="center", fontsize=6)
+    return im
+
+
+def _panels(cells: Any, x: Any, y: Any, facets: list, value: str, fmt_cell) -> list:
+    combos = list(itertools.product(*[f[1] for f in facets])) if facets else [()]
+    out = []
+    for combo in combos:
+        sub = cells
+        for (col, _), v in zip(facets, combo, strict=True):
+            sub = sub[sub[col] == v]
+        ny = len(y[1]) if y is not None else 1
+        grid = np.full((ny, len(x[1])), np.nan)
+        text = [["" for _ in x[1]] for _ in range(ny)]
+        for _, r in sub.iterrows():
+            j = x[1].index(r[x[0]]) if r[x[0]] in x[1] else None
+            i = y[1].index(r[y[0]]) if y is not None and r[y[0]] in y[1] else 0
+            if j is None:
+                continue
+            grid[i, j] = r[value]
+            text[i][j] = fmt_cell(r)
+        title = ", ".join(f"{c.removeprefix('axis:')}={_fmt(v)}"
+                          for (c, _), v in zip(facets, combo, strict=True))
+        out.append((title, grid, text))
+    return out
+
+
+def _figure(panels: list, x: Any, y: Any, cmap: str, label: str, suptitle: str,
+            vmin: float | None, vmax: float | None, ncol: int = 3) -> Any:
+    import matplotlib.pyplot as plt
+
+    n = len(panels)
+    ncol = max(1, min(n, ncol))
+    nrow = math.ceil(n / ncol)
+    fig, axs = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 3.4 * nrow + 0.6), squeeze=False)
+    im = None
+    for k, (title, grid, text) in enumerate(panels):
+        ax = axs[k // ncol][k % ncol]
+        im = _heat(ax, grid, text, x, y, cmap, vmin, vmax)
+        ax.set_title(title, fontsize=8)
+        if k % ncol:
+            ax.set_ylabel("")
+    for k in range(n, nrow * ncol):
+        axs[k // ncol][k % ncol].axis("off")
+    if im is not None:
+        fig.colorbar(im, ax=axs, shrink=0.8, label=label)
+    fig.suptitle(suptitle, fontsize=10)
+    return fig
+
+
+def _save(fig: Any, path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    tmp = path.with_name(f".{path.name}.tmp")
+    fig.savefig(tmp, dpi=110, format="png")
+    os.replace(tmp, path)
+    plt.close(fig)
+
+
+def _stability_cell(r: Any) -> str:
+    if r["failed"] == r["runs"]:
+        return "fail"
+    if r["held"] >= 1.0:
+        return "held"
+    s = f"{r['held']:.0%}" if r["held"] > 0 else ""
+    if math.isfinite(r["t_left_median"]):
+        s = (s + "\n" if s else "") + f"{r['t_left_median']:.1f}s"
+    return s
+
+
+def _distributions(df: Any, manifest: dict[str, Any], path: Path) -> None:
+    import matplotlib.pyplot as plt
+
+    drawn = [d["path"] for d in manifest["random"]]
+    ncol = max(len(METRICS), len(drawn))
+    fig, axs = plt.subplots(2, ncol, figsize=(3.4 * ncol, 6.2), squeeze=False)
+    held = df[df["status"] == _HELD]
+    for j, m in enumerate(METRICS):
+        ax = axs[0][j]
+        v = held[m].to_numpy(float)
+        v = v[np.isfinite(v)]
+        if len(v):
+            ax.hist(v, bins=min(40, max(5, len(v) // 5)), color="tab:blue")
+        ax.set_title(f"{m} (held runs: {len(held)}/{len(df)})", fontsize=8)
+    for j in range(len(METRICS), ncol):
+        axs[0][j].axis("off")
+    for j, p in enumerate(drawn):
+        ax = axs[1][j]
+        for status, g in df.groupby("status"):
+            colour = "tab:green" if status == _HELD else "tab:red"
+            ax.scatter(g[p], g["e_sum_s"], s=6, color=colour, label=status, alpha=0.6)
+        ax.set_xlabel(p, fontsize=8)
+        ax.set_ylabel("e_sum_s", fontsize=8)
+        ax.set_yscale("log")
+        ax.legend(fontsize=6)
+    for j in range(len(drawn), ncol):
+        axs[1][j].axis("off")
+    fig.suptitle(f"{manifest['name']}: Monte-Carlo distributions", fontsize=10)
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def study_report(directory: str | os.PathLike[str]) -> str:
+    """Draw a study's figures into ``DIR/figures`` and summarise it.
+
+    Parameters
+    ----------
+    directory : str or os.PathLike
+        A study directory written by :func:`~servofunnel.studies.execute.run_study`.
+
+    Returns
+    -------
+    str
+        The summary (Markdown): runs done and missing, outcomes, and the per-cell table
+        of the stability map. Also written to ``DIR/summary.md``.
+
+    Raises
+    ------
+    UserError
+        If ``directory`` is not a study directory.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    store = StudyStore(directory)
+    man = store.manifest()
+    df = store.read()
+    figdir = Path(directory) / "figures"
+    figdir.mkdir(exist_ok=True)
+    total = len(man["run_ids"])
+    lines = [f"# Study {man['name']}", ""]
+    if man.get("description"):
+        lines += [man["description"], ""]
+    lines.append(f"runs: {len(df)} of {total} done" + ("" if len(df) == total else
+                                                      f" ({total - len(df)} missing)"))
+    counts = df["status"].value_counts().to_dict() if len(df) else {}
+    lines.append("outcomes: " + (", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+                                 or "none"))
+    if len(df):
+        lines.append(f"compute time: {df['wall_time'].sum():.1f} s "
+                     f"({df['wall_time'].mean() * 1e3:.0f} ms per run)")
+    lines.append("")
+    if not len(df):
+        text = "\n".join(lines) + "\n"
+        atomic_write_text(Path(directory) / "summary.md", text)
+        return text
+    dfa, axes = axis_columns(df, man)
+    x, y, facets = _grid_layout(axes)
+    figures = []
+    if x is not None:
+        cells = cell_table(dfa, axes)
+        panels = _panels(cells, x, y, facets, "held", _stability_cell)
+        ncol = len(facets[-1][1]) if facets and len(facets[-1][1]) <= 4 else 3
+        fig = _figure(panels, x, y, "RdYlGn", "share of runs that stayed in the funnel",
+                      f"{man['name']}: stability map (cell text: median time of leaving the "
+                      "funnel)", 0.0, 1.0, ncol)
+        _save(fig, figdir / "stability.png")
+        figures.append("stability.png")
+        for m in METRICS:
+            cells_m = cells.assign(**{f"log_{m}": np.log10(cells[m].where(cells[m] > 0))})
+            panels = _panels(cells_m, x, y, facets, f"log_{m}",
+                             lambda r, m=m: f"{r[m]:.2g}" if math.isfinite(r[m]) else "")
+            fig = _figure(panels, x, y, "viridis", f"log10 median {m} (held runs)",
+                          f"{man['name']}: {m}", None, None, ncol)
+            _save(fig, figdir / f"metric_{m}.png")
+            figures.append(f"metric_{m}.png")
+        show = cells.rename(columns={c: c.removeprefix("axis:") for c, _ in axes})
+        lines.append("| " + " | ".join(show.columns) + " |")
+        lines.append("|" + "---|" * len(show.columns))
+        for _, r in show.iterrows():
+            lines.append("| " + " | ".join(
+                (f"{v:.3g}" if isinstance(v, float) else str(v)) for v in r) + " |")
+        lines.append("")
+    if man["random"]:
+        _distributions(df, man, figdir / "distributions.png")
+        figures.append("distributions.png")
+    lines.append("figures: " + ", ".join(f"figures/{f}" for f in figures))
+    text = "\n".join(lines) + "\n"
+    atomic_write_text(Path(directory) / "summary.md", text)
+    return text
