@@ -57,6 +57,10 @@ def _parser() -> argparse.ArgumentParser:
 
     ls = sub.add_parser("experiments", help="list the shipped experiment files")
     ls.add_argument("--copy", metavar="NAME", help="print one file, to copy and edit")
+
+    from .rt.cli import add_rt_commands
+
+    add_rt_commands(sub)
     return p
 
 
@@ -84,6 +88,17 @@ def _cmd_validate(a) -> int:
 def _cmd_show(a) -> int:
     from .experiments.build import show_run
 
+    if (a.dir / "log").is_dir():  # a real-time run's chunked log (possibly killed)
+        from .rt.log import load_log
+
+        res = load_log(a.dir)
+        print(f"run: {a.dir.name} (real-time log)\nstatus: {res.status}\nsamples: {len(res.t)}")
+        for ev in res.events:
+            print(f"event: {ev.kind} at t = {ev.t} s: {ev.message}")
+        if len(res.t) > 1:
+            for k, v in res.metrics().items():
+                print(f"{k}: {v:.6g}")
+        return 0
     print(show_run(a.dir), end="")
     return 0
 
@@ -119,6 +134,9 @@ def main(argv: list[str] | None = None) -> int:
         "demo": _cmd_reproduce,
         "experiments": _cmd_experiments,
     }
+    from .rt.cli import RT_HANDLERS
+
+    handlers.update(RT_HANDLERS)
     if args.command == "demo":
         args.jobs, args.no_sensitivity = 0, False
     try:
