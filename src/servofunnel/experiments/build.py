@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -10,11 +12,25 @@ from typing import Any
 
 import numpy as np
 
+from ..bench.plant import Plant
 from ..bench.presets import torsional_bench
 from ..combined import TwoDOFController
+from ..control import Controller
 from ..errors import UserError
-from ..feedback import ConstantFunnel, ExponentialFunnel, FunnelController
-from ..feedforward import FeedforwardTable, ServoConstraintFeedforward
+from ..feedback import (
+    ConstantFunnel,
+    ExponentialFunnel,
+    FunnelController,
+    FunnelControllerR,
+    SampledFunnelController,
+    sampled_funnel_design,
+)
+from ..feedforward import (
+    FeedforwardTable,
+    LearningError,
+    LearningFeedforward,
+    ServoConstraintFeedforward,
+)
 from ..io import atomic_writer, is_complete, mark_complete
 from ..reference import ConstantReference, PolynomialTransition, Reference
 from ..results import Result
@@ -33,6 +49,7 @@ __all__ = [
     "experiment_text",
     "list_experiments",
     "load_experiment",
+    "output_kind",
     "run_experiment",
     "show_run",
     "simulate_experiment",
@@ -125,6 +142,17 @@ def _cross_check(cfg: dict) -> None:
         raise ConfigError("controller.feedforward.table_rate", "applies to mode = 'table' only")
     if ffw is None and cfg["controller"]["feedback"] is None:
         raise ConfigError("controller", "needs a feedforward, a feedback, or both")
+    if ffw is not None and ffw["learning"] is not None and cfg["controller"]["feedback"] is None:
+        raise ConfigError(
+            "controller.feedforward.learning",
+            "needs a feedback (the funnel is the safeguard and the learning signal)",
+        )
+    if output_kind(cfg) == "angle" and cfg["bench"]["sensor"] != "ideal":
+        raise ConfigError(
+            "bench.sensor",
+            "the angle output (feedback relative_degree = 2) needs 'ideal' (the encoder chain "
+            f"models a velocity measurement), got {cfg['bench']['sensor']!r}",
+        )
 
 
 def dump_experiment(exp: Experiment) -> str:
@@ -140,26 +168,107 @@ def build_reference(cfg: dict) -> Reference:
     return PolynomialTransition(r["y0"], r["yf"], r["t0"], r["tf"], smoothness=r["smoothness"])
 
 
+def output_kind(cfg: dict) -> str:
+    """The torsional oscillator's output for a resolved config: ``"velocity"`` or ``"angle"``.
+
+    The feedback's ``relative_degree`` selects it (``sampled_funnel`` and ``funnel_r``):
+    1 is the paper's output ``phi1'``, 2 the angle ``phi1``; every other config uses the
+    velocity.
+    """
+    fb = cfg["controller"]["feedback"]
+    if fb is not None and fb.get("relative_degree", 1) == 2:
+        return "angle"
+    return "velocity"
+
+
 def build_bench(cfg: dict):
-    """The simulated bench of a resolved config."""
+    """The simulated bench of a resolved config.
+
+    For the angle output (:func:`output_kind`) the bench's model and plant are the same
+    torsional oscillator with ``y = phi1``; the sensor must then be ``"ideal"`` (the
+    encoder chain models a velocity measurement).
+    """
     b = dict(cfg["bench"])
     b.pop("preset")
     if b["Fs"] is None:
         b.pop("Fs")
     if b["lag"] == 0:
         b["lag"] = None
-    return torsional_bench(**b)
+    bench = torsional_bench(**b)
+    if output_kind(cfg) == "velocity":
+        return bench
+    if b["sensor"] != "ideal":
+        raise ConfigError(
+            "bench.sensor",
+            "the angle output (feedback relative_degree = 2) needs 'ideal' (the encoder chain "
+            f"models a velocity measurement), got {b['sensor']!r}",
+        )
+    model = torsional_oscillator(b["I1"], b["I2"], b["k"], b["d"], output="angle")
+    plant = Plant(model, friction=bench.plant.friction, method=b["method"], substeps=b["substeps"])
+    description = dict(bench.description)
+    description["output"] = {"value": "phi1", "unit": "rad", "source": "feedback.relative_degree"}
+    return dataclasses.replace(bench, model=model, plant=plant, description=description)
 
 
-def build_controller(cfg: dict, reference: Reference | None = None) -> TwoDOFController:
-    """The two-degree-of-freedom controller of a resolved config."""
+def _funnel(fun: dict):
+    if fun["type"] == "exponential":
+        return ExponentialFunnel(fun["s"], fun["q"], fun["c"])
+    return ConstantFunnel(fun["c"])
+
+
+def _feedback(fb: dict, ref: Reference) -> Controller:
+    kind = fb["type"]
+    funnel = _funnel(fb["funnel"])
+    if kind == "funnel":
+        return FunnelController(ref, funnel, on_boundary=fb["on_boundary"], max_gain=fb["max_gain"])
+    bandwidth = math.inf if fb["bandwidth"] is None else fb["bandwidth"]
+    if kind == "funnel_r":
+        return FunnelControllerR(
+            ref,
+            funnel,
+            relative_degree=fb["relative_degree"],
+            bandwidth=bandwidth,
+            scale=fb["scale"],
+            on_boundary=fb["on_boundary"],
+            max_gain=fb["max_gain"],
+        )
+    design = None
+    d = fb["design"]
+    if d is not None:
+        if d["g_max"] < d["g_min"]:
+            raise ConfigError(
+                "controller.feedback.design.g_max",
+                f"must be >= g_min = {d['g_min']}, got {d['g_max']}",
+            )
+        design = sampled_funnel_design(d["kappa0"], d["g_min"], d["g_max"], funnel, fb["lam"])
+    return SampledFunnelController(
+        ref,
+        funnel,
+        lam=fb["lam"],
+        beta=fb["beta"],
+        design=design,
+        relative_degree=fb["relative_degree"],
+        bandwidth=bandwidth,
+        on_tau_violation=d["on_tau_violation"] if d is not None else "warn",
+        on_boundary=fb["on_boundary"],
+        max_gain=fb["max_gain"],
+    )
+
+
+def build_controller(cfg: dict, reference: Reference | None = None) -> Controller:
+    """The controller of a resolved config.
+
+    A :class:`~servofunnel.combined.TwoDOFController`, or a
+    :class:`~servofunnel.feedforward.LearningFeedforward` when the feedforward has a
+    ``learning`` section.
+    """
     ref = reference or build_reference(cfg)
     rate = float(cfg["rate"])
     c = cfg["controller"]
     ffw_part = None
     f = c["feedforward"]
     if f is not None:
-        nominal = torsional_oscillator(**f["model"])
+        nominal = torsional_oscillator(**f["model"], output=output_kind(cfg))
         if f["mode"] == "online":
             ffw_part = ServoConstraintFeedforward(
                 nominal, ref, 1.0 / rate, method=f["method"], max_iter=f["max_iter"], tol=f["tol"]
@@ -180,18 +289,31 @@ def build_controller(cfg: dict, reference: Reference | None = None) -> TwoDOFCon
             )
             ffw_part.reference = ref
             ffw_part.m = ref.m
-    fb_part = None
     fb = c["feedback"]
-    if fb is not None:
-        fun = fb["funnel"]
-        funnel = (
-            ExponentialFunnel(fun["s"], fun["q"], fun["c"])
-            if fun["type"] == "exponential"
-            else ConstantFunnel(fun["c"])
-        )
-        fb_part = FunnelController(
-            ref, funnel, on_boundary=fb["on_boundary"], max_gain=fb["max_gain"]
-        )
+    fb_part = _feedback(fb, ref) if fb is not None else None
+    learn = f["learning"] if f is not None else None
+    if learn is not None:
+        if fb_part is None:
+            raise ConfigError(
+                "controller.feedforward.learning",
+                "needs a feedback (the funnel is the safeguard and the learning signal)",
+            )
+        try:
+            return LearningFeedforward(
+                ffw_part,
+                fb_part,
+                theta0=(f["f_act"], f["f_fric"]),
+                forgetting=learn["forgetting"],
+                p0=learn["p0"],
+                p_max=learn["p_max"],
+                lower=learn["lower"],
+                upper=learn["upper"],
+                direction_order=0 if output_kind(cfg) == "velocity" else 1,
+                v_eps=learn["v_eps"],
+                reference=ref,
+            )
+        except LearningError as exc:
+            raise ConfigError("controller.feedforward.learning", str(exc)) from None
     return TwoDOFController(
         ffw_part,
         fb_part,

@@ -141,6 +141,31 @@ _FEEDFORWARD = Section(
         "max_iter": Field(int, 10, ge=1, le=100, doc="Newton iterations per step"),
         "tol": Field(float, 1e-10, gt=0, lt=1, doc="Newton residual tolerance"),
         "model": _MODEL,
+        "learning": Section(
+            {
+                "forgetting": Field(
+                    float, 0.9995, gt=0, le=1, doc="RLS forgetting factor per sample"
+                ),
+                "p0": Field(
+                    ListOf(float, 2, 2), [0.1, 0.1], gt=0, doc="initial covariance diagonal"
+                ),
+                "p_max": Field(
+                    float, 0.2, gt=0, doc="covariance trace above which forgetting stops"
+                ),
+                "lower": Field(
+                    ListOf(float, 2, 2), [0.0, -1.0], doc="projection lower bounds (f_act, f_fric)"
+                ),
+                "upper": Field(
+                    ListOf(float, 2, 2), [1.0, 1.0], doc="projection upper bounds (f_act, f_fric)"
+                ),
+                "v_eps": Field(
+                    float, 0.5, gt=0, doc="speed below which learning pauses (smooth-sign width)"
+                ),
+            },
+            optional=True,
+            doc="learn f_act, f_fric online by RLS, starting from the values above "
+            "(servofunnel.feedforward.LearningFeedforward; needs a feedback)",
+        ),
     },
     optional=True,
     doc="servo-constraint feedforward (absent: no feedforward)",
@@ -178,6 +203,72 @@ _FEEDBACK = Variant(
                 "max_gain": Field(float, 1e3, gt=1, doc="gain cap at the boundary"),
             },
             doc="funnel controller, relative degree one (SPEC section 4)",
+        ),
+        "sampled_funnel": Section(
+            {
+                "funnel": _FUNNEL,
+                "lam": Field(float, 0.5, gt=0, lt=1, doc="activation threshold lambda"),
+                "beta": Field(float, 0.5, gt=0, doc="gain (input units); |u| <= beta/lambda"),
+                "relative_degree": Field(
+                    int,
+                    1,
+                    ge=1,
+                    le=2,
+                    doc="1: output phi1' (the paper's); 2: output phi1 (needs sensor = 'ideal')",
+                ),
+                "bandwidth": Field(
+                    float,
+                    None,
+                    gt=0,
+                    doc="rad/s, derivative observer (default: backward difference)",
+                ),
+                "on_boundary": Field(
+                    str, "saturate", choices=("saturate", "raise"), doc="error outside the funnel"
+                ),
+                "max_gain": Field(float, 1e3, gt=1, doc="clamp of alpha inside w_2"),
+                "design": Section(
+                    {
+                        "kappa0": Field(float, gt=0, doc="1/s, drift bound of w_r with u = 0"),
+                        "g_min": Field(float, gt=0, doc="high-frequency gain lower bound"),
+                        "g_max": Field(float, gt=0, doc="high-frequency gain upper bound"),
+                        "on_tau_violation": Field(
+                            str,
+                            "warn",
+                            choices=("warn", "raise", "ignore"),
+                            doc="1/rate above the admissible tau_max",
+                        ),
+                    },
+                    optional=True,
+                    doc="worst-case design (SPEC A.2): beta from the bounds unless given, "
+                    "and the sampling time checked against tau_max",
+                ),
+            },
+            doc="sampled-data funnel controller (SPEC A.2, servofunnel.feedback.sampled)",
+        ),
+        "funnel_r": Section(
+            {
+                "funnel": _FUNNEL,
+                "relative_degree": Field(
+                    int,
+                    2,
+                    ge=1,
+                    le=2,
+                    doc="1: output phi1' (the paper's); 2: output phi1 (needs sensor = 'ideal')",
+                ),
+                "bandwidth": Field(
+                    float,
+                    None,
+                    gt=0,
+                    doc="rad/s, derivative observer (default: backward difference)",
+                ),
+                "scale": Field(float, 1.0, gt=0, doc="input scale of u = -scale alpha w_r"),
+                "on_boundary": Field(
+                    str, "saturate", choices=("saturate", "raise"), doc="error outside the funnel"
+                ),
+                "max_gain": Field(float, 1e3, gt=1, doc="clamp of every alpha"),
+            },
+            doc="funnel controller of relative degree r (SPEC A.1, servofunnel.feedback."
+            "higher_order), output derivatives estimated",
         ),
     },
     optional=True,

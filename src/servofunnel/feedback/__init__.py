@@ -2,7 +2,11 @@
 
 * :mod:`.funnel`: funnel functions ``psi(t)`` (the paper's exponential funnel and its
   parameter sets, constant and user-defined funnels);
-* :mod:`.controller`: the funnel controller for relative degree one (SPEC section 4).
+* :mod:`.controller`: the funnel controller for relative degree one (SPEC section 4);
+* :mod:`.higher_order`: the funnel controller of any relative degree (SPEC A.1), with
+  measured or observer-estimated output derivatives;
+* :mod:`.sampled`: the sampled-data (zero-order-hold) funnel controller (SPEC A.2) and its
+  design helper.
 """
 
 from .controller import FunnelController, FunnelViolation, funnel_law
@@ -15,16 +19,33 @@ from .funnel import (
     FunnelError,
     paper_funnel,
 )
+from .higher_order import DerivativeObserver, FunnelControllerR, error_variables, funnel_alpha
+from .sampled import (
+    SampledFunnelController,
+    SampledFunnelDesign,
+    SamplingTimeError,
+    SamplingTimeWarning,
+    sampled_funnel_design,
+)
 
 __all__ = [
     "PAPER_FUNNELS",
     "CallableFunnel",
     "ConstantFunnel",
+    "DerivativeObserver",
     "ExponentialFunnel",
     "Funnel",
     "FunnelController",
+    "FunnelControllerR",
     "FunnelError",
     "FunnelViolation",
+    "SampledFunnelController",
+    "SampledFunnelDesign",
+    "SamplingTimeError",
+    "SamplingTimeWarning",
+    "error_variables",
+    "funnel_alpha",
     "funnel_law",
     "paper_funnel",
+    "sampled_funnel_design",
 ]

@@ -3,9 +3,12 @@
 :class:`ServoConstraintFeedforward` solves the servo-constraint DAE by implicit Euler or
 BDF2 with a compiled Newton driver, online (one step per control period) or offline
 (:meth:`~ServoConstraintFeedforward.solve` into a :class:`FeedforwardTrajectory`);
-:class:`FeedforwardTable` reads an offline solution as a lookup table.
+:class:`FeedforwardTable` reads an offline solution as a lookup table;
+:class:`LearningFeedforward` learns the tuning factors ``f_act``, ``f_fric`` online (RLS),
+safeguarded by a funnel feedback.
 """
 
+from .learning import LEARNING_LOG_NAMES, LearningError, LearningFeedforward
 from .servo import (
     FeedforwardTrajectory,
     InconsistentInitialValues,
@@ -15,9 +18,12 @@ from .servo import (
 from .table import FeedforwardTable
 
 __all__ = [
+    "LEARNING_LOG_NAMES",
     "FeedforwardTable",
     "FeedforwardTrajectory",
     "InconsistentInitialValues",
+    "LearningError",
+    "LearningFeedforward",
     "NewtonFailure",
     "ServoConstraintFeedforward",
 ]
