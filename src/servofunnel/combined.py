@@ -15,7 +15,9 @@ actuator's input unit, ``f_fric`` is a constant offset compensating Coulomb fric
 The paper writes ``f_fric`` as a constant, and so does this class by default
 (``friction_mode="constant"``); physically it compensates friction *in the direction of
 motion*, which ``friction_mode="reference"`` implements as
-``f_fric * sign(y_ref'(t))`` (zero while the reference is at rest). Both tuning factors
+``f_fric * sign(y_ref(t))`` for a velocity output such as the paper's ``y = phi1'``
+(the reference *is* the commanded velocity of the frictional coordinate; zero while it
+is zero). Both tuning factors
 belong to the feedforward branch and are ignored when there is none.
 
 All signals are logged under fixed names (``LOG_NAMES``); a part that is absent logs
@@ -72,7 +74,8 @@ class TwoDOFController(Controller):
         Friction offset added when a feedforward is present. Default 0.
     friction_mode : {"constant", "reference"}
         ``"constant"``: ``f_fric`` added as is (the paper); ``"reference"``:
-        ``f_fric * sign(y_ref')``.
+        ``f_fric * sign(y_ref)``, the commanded direction of motion when the output is
+        the velocity of the frictional coordinate.
     reference : Reference, optional
         The reference for the logged error when it cannot be taken from the parts.
 
@@ -202,7 +205,7 @@ class TwoDOFController(Controller):
             if not has_ffw:
                 u[:] = u_fb
                 return u
-            off = f_fric if const else f_fric * float(np.sign(ref(t, 1)[0]))
+            off = f_fric if const else f_fric * float(np.sign(ref(t)[0]))
             if scalar:
                 u[0] = u_fb[0] + f_act * u_ffw[0] + off
             else:
@@ -322,7 +325,7 @@ class TwoDOFController(Controller):
             if const_fric:
                 sgn = np.ones(n)
             else:
-                sgn = np.sign(np.asarray(self.reference(t_grid, 1)).reshape(n, m)[:, 0])
+                sgn = np.sign(np.asarray(self.reference(t_grid)).reshape(n, m)[:, 0])
             parts = [u_ffw, iters[:, None], sgn[:, None]]
             if fb_block is not None:
                 parts.append(fb_block.exo(t_grid, rng))

@@ -63,15 +63,16 @@ def test_friction_offset_only_with_feedforward_and_reference_mode():
     _ref, _, fb = parts()
     ctrl = TwoDOFController(None, fb, f_fric=0.5)
     assert ctrl.f_fric == 0.0  # the offset belongs to the feedforward branch
-    # reference mode: f_fric * sign(y_ref'), zero while the reference rests
-    const = ConstantReference(1.0)
-    ffw = ServoConstraintFeedforward(
-        torsional_oscillator(), const, DT, x0=(np.zeros(2), [1.0, 1.0])
-    )
-    c2 = TwoDOFController(ffw, None, f_fric=0.16, friction_mode="reference")
-    c2.reset(0.0, DT)
-    u = c2.step(0.0, np.array([1.0]))
-    assert u[0] == pytest.approx(c2.last["u_ffw"][0])
+    # reference mode: f_fric * sign(y_ref), the commanded direction of motion
+    for value, sign in ((1.0, 1.0), (-1.0, -1.0), (0.0, 0.0)):
+        const = ConstantReference(value)
+        ffw = ServoConstraintFeedforward(
+            torsional_oscillator(), const, DT, x0=(np.zeros(2), [value, value])
+        )
+        c2 = TwoDOFController(ffw, None, f_fric=0.16, friction_mode="reference")
+        c2.reset(0.0, DT)
+        u = c2.step(0.0, np.array([value]))
+        assert u[0] == pytest.approx(c2.last["u_ffw"][0] + 0.16 * sign)
 
 
 def test_table_feedforward_equals_online():
