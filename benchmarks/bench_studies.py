@@ -41,6 +41,14 @@ def study(samples: int) -> dict:
     }
 
 
+def load() -> str:
+    """The 1-minute load average (other jobs on a shared machine skew every figure)."""
+    try:
+        return f"{os.getloadavg()[0]:.2f}"
+    except OSError:  # pragma: no cover
+        return "n/a"
+
+
 def timed(doc: dict, workers: int) -> tuple[float, object]:
     clear_cache()
     with tempfile.TemporaryDirectory() as d:
@@ -61,10 +69,14 @@ def main() -> int:
     t1, s1 = timed(study(a.scaling_runs), 1)
     t2, s2 = timed(study(a.scaling_runs), 2)
     r1, r2 = s1.computed / t1, s2.computed / t2
+    print(f"load average before: {load()}")
     print(f"scaling study: {a.scaling_runs} runs of 15 s at 2 kHz")
-    print(f"  1 worker : {t1:7.2f} s  {r1:6.1f} runs/s  ({s1.batches} batches)")
-    print(f"  2 workers: {t2:7.2f} s  {r2:6.1f} runs/s  ({s2.batches} batches)")
-    print(f"  speed-up : {r2 / r1:.2f}x   (target >= 1.7x)")
+    for w, t, s, r in ((1, t1, s1, r1), (2, t2, s2, r2)):
+        print(f"  {w} worker{'s' if w > 1 else ' '}: {t:7.2f} s  {r:6.1f} runs/s  ({s.batches} "
+              f"batches; per run {s.compute_time / s.computed * 1e3:.0f} ms wall, "
+              f"{s.cpu_time / s.computed * 1e3:.0f} ms CPU)")
+    print(f"  speed-up : {r2 / r1:.2f}x   (target >= 1.7x; wall > CPU per run means the "
+          "workers waited for a core: the machine is shared)")
 
     tl, sl = timed(study(a.runs), cores)
     overhead = 1.0 - sl.compute_time / (min(cores, max(sl.batches, 1)) * tl)
@@ -72,6 +84,9 @@ def main() -> int:
           f"({sl.computed / tl:.1f} runs/s, {sl.batches} batches, "
           f"{sl.compute_time / sl.computed * 1e3:.0f} ms compute per run)   (target <= 60 s "
           "for 1000)")
+    print(f"  per run: {sl.compute_time / sl.computed * 1e3:.0f} ms wall, "
+          f"{sl.cpu_time / sl.computed * 1e3:.0f} ms CPU; CPU-bound estimate on {cores} free "
+          f"cores: {sl.cpu_time / cores:.1f} s; load average after: {load()}")
     print(f"  scheduling overhead <= {max(overhead, 0.0):.1%} of wall time x workers "
           "(target < 10 %)")
     return 0

@@ -176,14 +176,16 @@ def run_batch(batch: Sequence[tuple[str, dict, str]]) -> list[dict[str, Any]]:
         Per run: ``run_id``, ``status`` (``ok``, ``left_funnel``, ``diverged``,
         ``newton_failed``, ``nonfinite``, ``invalid`` or ``error``), the four metrics,
         ``t_left_funnel``, ``t_end`` (last sample), ``t_event``, ``error`` (text, empty
-        when none), ``wall_time`` (s) and ``worker`` (host:pid).
+        when none), ``wall_time`` and ``cpu_time`` (s, this thread's CPU time: on a
+        loaded machine the difference is time spent waiting for a core) and ``worker``
+        (host:pid).
     """
     from ..experiments.build import load_experiment
 
     worker = f"{socket.gethostname()}:{os.getpid()}"
     out = []
     for rid, doc, error in batch:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         if error:
             rec = {"status": "invalid", "error": error}
         else:
@@ -196,7 +198,8 @@ def run_batch(batch: Sequence[tuple[str, dict, str]]) -> list[dict[str, Any]]:
                 rec = {"status": "error", "error": f"{type(exc).__name__}: {exc}"}
         for k in (*METRICS, "t_left_funnel", "t_end", "t_event"):
             rec.setdefault(k, math.nan)
-        rec.update(run_id=rid, wall_time=time.perf_counter() - t0, worker=worker)
+        rec.update(run_id=rid, wall_time=time.perf_counter() - t0,
+                   cpu_time=time.thread_time() - c0, worker=worker)
         out.append(rec)
     return out
 
@@ -416,6 +419,8 @@ class StudySummary:
         Seconds spent computing.
     compute_time : float
         Sum of the runs' wall times (for the scheduling overhead).
+    cpu_time : float
+        Sum of the runs' CPU times.
     """
 
     directory: str
@@ -426,6 +431,7 @@ class StudySummary:
     batches: int
     wall_time: float
     compute_time: float
+    cpu_time: float = 0.0
 
 
 def run_study(
@@ -484,7 +490,7 @@ def run_study(
     groups = batches(todo, workers=n_workers, batch_size=size)
     bar = Progress(len(todo), len(plan) - len(todo), stream=progress)
     by_id = {r.run_id: r for r in plan.runs}
-    stats = {"failed": 0, "computed": 0, "compute": 0.0, "batches": 0}
+    stats = {"failed": 0, "computed": 0, "compute": 0.0, "cpu": 0.0, "batches": 0}
 
     def on_result(_i: int, records: list[dict[str, Any]]) -> None:
         rows = []
@@ -496,6 +502,7 @@ def run_study(
         stats["failed"] += failed
         stats["computed"] += len(records)
         stats["compute"] += sum(r["wall_time"] for r in records)
+        stats["cpu"] += sum(r["cpu_time"] for r in records)
         stats["batches"] += 1
         bar.update(len(records), failed)
 
@@ -507,4 +514,4 @@ def run_study(
         bar.close()
     return StudySummary(str(out), len(plan), len(plan) - len(todo), stats["computed"],
                         stats["failed"], stats["batches"], time.perf_counter() - t0,
-                        stats["compute"])
+                        stats["compute"], stats["cpu"])

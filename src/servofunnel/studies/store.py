@@ -8,8 +8,8 @@ Layout of a study directory::
 Every part has the same columns: ``run_id``, one column per labelled axis (its labels),
 one per varied path (the value of that field in the run's config; ``null`` where the run
 has no such field), ``status``, the four metrics, ``t_left_funnel``, ``t_end``,
-``t_event``, ``error``, ``wall_time``, ``worker``. A part is complete or absent (temporary
-files are renamed into place), so after any interruption the runs in the store are
+``t_event``, ``error``, ``wall_time``, ``cpu_time``, ``worker``. A part is complete or
+absent (temporary files are renamed into place), so after any interruption the runs in the store are
 exactly the runs in the part files, and a restart computes the missing ones only.
 """
 
@@ -31,7 +31,7 @@ __all__ = ["MANIFEST", "OUTCOME_COLUMNS", "StudyStore"]
 
 MANIFEST = "study.json"
 OUTCOME_COLUMNS: tuple[str, ...] = ("status", *METRICS, "t_left_funnel", "t_end", "t_event",
-                                    "error", "wall_time", "worker")
+                                    "error", "wall_time", "cpu_time", "worker")
 """Columns every part has after the varied values."""
 
 _FORMAT = "servofunnel-study"
@@ -105,7 +105,7 @@ class StudyStore:
         fields += [pa.field(c, pa.float64()) for c in (*METRICS, "t_left_funnel", "t_end",
                                                          "t_event")]
         fields += [pa.field("error", pa.string()), pa.field("wall_time", pa.float64()),
-                   pa.field("worker", pa.string())]
+                   pa.field("cpu_time", pa.float64()), pa.field("worker", pa.string())]
         self._schema = pa.schema(fields)
         manifest = {
             "format": _FORMAT,
