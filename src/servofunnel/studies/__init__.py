@@ -11,22 +11,29 @@ command-line faces.
 
 from __future__ import annotations
 
-from .execute import StudySummary, run_batch, run_study, simulate_cached
-from .plan import Plan, RunSpec, expand
-from .report import study_report
-from .schema import Study, load_study
-from .store import StudyStore
+import importlib
+from typing import Any
 
-__all__ = [
-    "Plan",
-    "RunSpec",
-    "Study",
-    "StudyStore",
-    "StudySummary",
-    "expand",
-    "load_study",
-    "run_batch",
-    "run_study",
-    "simulate_cached",
-    "study_report",
-]
+_EXPORTS = {
+    "Plan": "plan",
+    "RunSpec": "plan",
+    "expand": "plan",
+    "Study": "schema",
+    "load_study": "schema",
+    "StudyStore": "store",
+    "StudySummary": "execute",
+    "run_batch": "execute",
+    "run_study": "execute",
+    "simulate_cached": "execute",
+    "study_report": "report",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> Any:
+    # Lazy: ``servofunnel.studies.cli`` (imported by the main CLI to build its parser)
+    # must not pull in casadi and the simulator.
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
