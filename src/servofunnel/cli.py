@@ -59,8 +59,10 @@ def _parser() -> argparse.ArgumentParser:
     ls.add_argument("--copy", metavar="NAME", help="print one file, to copy and edit")
 
     from .rt.cli import add_rt_commands
+    from .studies.cli import add_study_commands
 
     add_rt_commands(sub)
+    add_study_commands(sub)
     return p
 
 
@@ -140,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command == "demo":
         args.jobs, args.no_sensitivity = 0, False
     try:
+        if getattr(args, "handler", None) is not None:  # sub-commands that carry their own
+            return args.handler(args)
         return handlers[args.command](args)
     except UserError as exc:
         print(f"servofunnel: error: {exc}", file=sys.stderr)
