@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from .findings import controller_type, exit_time
-from .results import Result
+from .results import Result, decimate
 
 __all__ = [
     "CONTROLLER_COLOURS",
@@ -60,37 +60,6 @@ def _first(res: Result, name: str) -> np.ndarray | None:
     if name not in res.names:
         return None
     return np.asarray(res[name], dtype=float).reshape(len(res), -1)[:, 0]
-
-
-def decimate(t: np.ndarray, x: np.ndarray, max_points: int = 4000) -> tuple[np.ndarray, np.ndarray]:
-    """Min-max decimation for drawing: keeps each bin's extremes, so chattering stays visible.
-
-    Parameters
-    ----------
-    t : numpy.ndarray, shape (N,)
-        Sample instants.
-    x : numpy.ndarray, shape (N,)
-        Signal.
-    max_points : int
-        Upper bound on the points returned (>= 4).
-
-    Returns
-    -------
-    (numpy.ndarray, numpy.ndarray)
-        The kept instants and values, in time order (the input itself if ``N <= max_points``).
-    """
-    n = t.size
-    if n <= max_points:
-        return t, x
-    k = math.ceil(2 * n / max(4, max_points))
-    m = n // k
-    xb = x[: m * k].reshape(m, k)
-    base = np.arange(m) * k
-    with np.errstate(invalid="ignore"):
-        i_min = base + np.nanargmin(np.where(np.isnan(xb), np.inf, xb), axis=1)
-        i_max = base + np.nanargmax(np.where(np.isnan(xb), -np.inf, xb), axis=1)
-    idx = np.unique(np.concatenate([i_min, i_max, np.arange(m * k, n), [0, n - 1]]))
-    return t[idx], x[idx]
 
 
 def _line(ax: Any, t: np.ndarray, x: np.ndarray, **kw: Any) -> None:

@@ -47,6 +47,7 @@ __all__ = [
     "EVENT_KINDS",
     "Event",
     "Result",
+    "decimate",
     "ResultError",
     "collect_versions",
 ]
@@ -150,9 +151,7 @@ class Event:
             if isinstance(v, list):
                 v = [math.nan if x is None else x for x in v]
             values[k] = v
-        return cls(
-            t=data["t"], kind=data["kind"], message=data.get("message", ""), values=values
-        )
+        return cls(t=data["t"], kind=data["kind"], message=data.get("message", ""), values=values)
 
 
 def collect_versions() -> dict[str, str]:
@@ -182,6 +181,37 @@ def _matlab_name(name: str) -> str:
 
 def _json_number(v: Any) -> float:
     return math.nan if v is None else float(v)
+
+
+def decimate(t: np.ndarray, x: np.ndarray, max_points: int = 4000) -> tuple[np.ndarray, np.ndarray]:
+    """Min-max decimation for drawing: keeps each bin's extremes, so chattering stays visible.
+
+    Parameters
+    ----------
+    t : numpy.ndarray, shape (N,)
+        Sample instants.
+    x : numpy.ndarray, shape (N,)
+        Signal.
+    max_points : int
+        Upper bound on the points returned (>= 4).
+
+    Returns
+    -------
+    (numpy.ndarray, numpy.ndarray)
+        The kept instants and values, in time order (the input itself if ``N <= max_points``).
+    """
+    n = t.size
+    if n <= max_points:
+        return t, x
+    k = math.ceil(2 * n / max(4, max_points))
+    m = n // k
+    xb = x[: m * k].reshape(m, k)
+    base = np.arange(m) * k
+    with np.errstate(invalid="ignore"):
+        i_min = base + np.nanargmin(np.where(np.isnan(xb), np.inf, xb), axis=1)
+        i_max = base + np.nanargmax(np.where(np.isnan(xb), -np.inf, xb), axis=1)
+    idx = np.unique(np.concatenate([i_min, i_max, np.arange(m * k, n), [0, n - 1]]))
+    return t[idx], x[idx]
 
 
 class Result:
@@ -552,8 +582,7 @@ class Result:
         t = columns.pop("t")
         if columns:
             raise ResultError(
-                f"{d / TIMESERIES_FILE}: columns not described in {RUN_FILE}: "
-                f"{', '.join(columns)}"
+                f"{d / TIMESERIES_FILE}: columns not described in {RUN_FILE}: {', '.join(columns)}"
             )
         meta = dict(run.get("meta") or {})
         if run.get("config") is not None:
@@ -696,15 +725,15 @@ class Result:
             for name in names:
                 arr = self._signals[name]
                 if arr.ndim == 1:
-                    ax.plot(t, arr, label=name)
+                    ax.plot(*decimate(t, arr), label=name)
                 else:
                     for i in range(arr.shape[1]):
-                        ax.plot(t, arr[:, i], label=f"{name}[{i}]")
+                        ax.plot(*decimate(t, arr[:, i]), label=f"{name}[{i}]")
             if "e" in names and "psi" in self._signals:
-                psi = self._signals["psi"].reshape(len(self), -1)[:, 0]
-                ax.fill_between(t, -psi, psi, color="0.85", zorder=0, label="±psi")
-                ax.plot(t, psi, color="0.4", lw=0.8)
-                ax.plot(t, -psi, color="0.4", lw=0.8)
+                tp, psi = decimate(t, self._signals["psi"].reshape(len(self), -1)[:, 0])
+                ax.fill_between(tp, -psi, psi, color="0.85", zorder=0, label="±psi")
+                ax.plot(tp, psi, color="0.4", lw=0.8)
+                ax.plot(tp, -psi, color="0.4", lw=0.8)
             for ev in self._events:
                 ax.axvline(ev.t, color="tab:red", ls="--", lw=0.8)
             ax.set_ylabel(label)

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import ctypes
 import platform
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -373,6 +374,7 @@ class Simulator:
         """
         if not np.isfinite(duration) or duration <= 0:
             raise ValueError(f"duration must be > 0 s, got {duration}")
+        self._t_start = time.perf_counter()
         lay = self._layout
         N = round(duration / self.dt) + 1
         t_grid = np.arange(N) * self.dt
@@ -548,6 +550,7 @@ class Simulator:
             "duration": float(duration),
             "seed": int(seed),
             "compiled": bool(self.compiled_controller),
+            "wall_time": time.perf_counter() - self._t_start,
             "backend": backend(),
             "bench": getattr(self.bench, "description", {}),
             "versions": _versions(),

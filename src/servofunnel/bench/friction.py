@@ -150,7 +150,7 @@ class CoulombFriction:
         return c
 
     @staticmethod
-    def slip_force(v, s, pf):
+    def slip_force(v, s, pf, stribeck: bool = True):
         """Friction force while slipping in direction ``s`` (held), symbolic or numeric.
 
         Parameters
@@ -161,10 +161,18 @@ class CoulombFriction:
             Slip direction ``+1`` or ``-1`` (held over the substep).
         pf : casadi.SX or sequence
             The parameters ``[Fc, Fs, vs, viscous]``.
+        stribeck : bool
+            Include the Stribeck term. A structural choice made when the plant is built
+            (``Fs != Fc``): without it the compiled substep has no ``exp`` per stage, and
+            ``Fs`` still sets the breakaway level.
 
         Returns
         -------
         The force ``-s (Fc + (Fs - Fc) exp(-(v/vs)^2)) - viscous v``.
         """
         Fc, Fs, vs, visc = pf[0], pf[1], pf[2], pf[3]
-        return -s * (Fc + (Fs - Fc) * ca.exp(-((v / vs) ** 2))) - visc * v
+        if not stribeck:
+            return -s * Fc - visc * v
+        # the argument is capped at 50 (exp(-50) = 2e-22): exp of a large negative argument
+        # takes glibc's slow underflow path, which dominated the compiled plant's cost
+        return -s * (Fc + (Fs - Fc) * ca.exp(-ca.fmin((v / vs) ** 2, 50.0))) - visc * v

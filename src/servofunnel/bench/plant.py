@@ -282,7 +282,13 @@ class Plant:
         def slip_forces(vv, d, s):
             return ca.vertcat(
                 *[
-                    ca.if_else(d[j], 0.0, CoulombFriction.slip_force(vv[i], s[j], pf[j]))
+                    ca.if_else(
+                        d[j],
+                        0.0,
+                        CoulombFriction.slip_force(
+                            vv[i], s[j], pf[j], self.friction[j].Fs != self.friction[j].Fc
+                        ),
+                    )
                     for j, i in enumerate(idx)
                 ]
             )
