@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from bench_feedforward import PlainNumpyStep  # noqa: E402
+from bench_feedforward import PlainNumpyStep
 
-from servofunnel import (  # noqa: E402
+from servofunnel import (
     ExponentialFunnel,
     FunnelController,
     ServoConstraintFeedforward,

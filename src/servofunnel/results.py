@@ -47,9 +47,9 @@ __all__ = [
     "EVENT_KINDS",
     "Event",
     "Result",
-    "decimate",
     "ResultError",
     "collect_versions",
+    "decimate",
 ]
 
 EVENT_KINDS: tuple[str, ...] = ("left_funnel", "diverged", "newton_failed", "nonfinite", "watchdog")

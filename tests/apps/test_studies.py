@@ -35,8 +35,12 @@ def small_study(**extra) -> dict:
         "set": {"duration": 2.0},
         "grid": [
             {"path": "rate", "values": [1000.0, 2000.0]},
-            {"name": "funnel", "paths": ["controller.feedback.funnel.q"],
-             "values": [[0.1], [0.3]], "labels": ["P_fb1", "P_fb6"]},
+            {
+                "name": "funnel",
+                "paths": ["controller.feedback.funnel.q"],
+                "values": [[0.1], [0.3]],
+                "labels": ["P_fb1", "P_fb6"],
+            },
         ],
     }
     doc.update(extra)
@@ -53,26 +57,42 @@ def write(tmp_path: Path, text: str, name: str = "study.toml") -> Path:
 B = 'base = "fb_P1_2kHz"\n'
 R = B + 'samples = 3\n[[random]]\npath = "bench.Fc"\n'
 BAD = {
-    "unknown path": (B + '[[grid]]\npath = "controller.fundel.c"\nvalues = [1.0]\n',
-                     "controller.fundel: unknown key"),
-    "empty axis": (B + '[[grid]]\npath = "rate"\nvalues = []\n',
-                   "grid[0].values: must not be empty"),
-    "bad std": (R + 'distribution = "normal"\nmean = 2.0\nstd = -1.0\n',
-                "random[0].std: must be > 0"),
-    "bad uniform": (R + 'distribution = "uniform"\nlow = 2.0\nhigh = 1.0\n',
-                    "random[0].high: must be > low"),
-    "unknown distribution": (R + 'distribution = "cauchy"\n',
-                             "random[0].distribution: must be one of"),
-    "random without samples": (B + '[[random]]\npath = "bench.Fc"\n'
-                               'distribution = "lognormal"\nmedian = 2.0\nsigma = 0.1\n',
-                               "samples: must be >= 1"),
-    "value out of range": (B + '[[grid]]\npath = "rate"\nvalues = [1000.0, -5.0]\n',
-                           "grid point rate=-5.0: rate: must be in (0, 1000000]"),
-    "unknown random path": (B + 'samples = 2\n[[random]]\npath = "bench.Fcc"\n'
-                            'distribution = "uniform"\nlow = 1.0\nhigh = 2.0\n',
-                            "did you mean 'Fc'"),
+    "unknown path": (
+        B + '[[grid]]\npath = "controller.fundel.c"\nvalues = [1.0]\n',
+        "controller.fundel: unknown key",
+    ),
+    "empty axis": (
+        B + '[[grid]]\npath = "rate"\nvalues = []\n',
+        "grid[0].values: must not be empty",
+    ),
+    "bad std": (
+        R + 'distribution = "normal"\nmean = 2.0\nstd = -1.0\n',
+        "random[0].std: must be > 0",
+    ),
+    "bad uniform": (
+        R + 'distribution = "uniform"\nlow = 2.0\nhigh = 1.0\n',
+        "random[0].high: must be > low",
+    ),
+    "unknown distribution": (
+        R + 'distribution = "cauchy"\n',
+        "random[0].distribution: must be one of",
+    ),
+    "random without samples": (
+        B + '[[random]]\npath = "bench.Fc"\n'
+        'distribution = "lognormal"\nmedian = 2.0\nsigma = 0.1\n',
+        "samples: must be >= 1",
+    ),
+    "value out of range": (
+        B + '[[grid]]\npath = "rate"\nvalues = [1000.0, -5.0]\n',
+        "grid point rate=-5.0: rate: must be in (0, 1000000]",
+    ),
+    "unknown random path": (
+        B + 'samples = 2\n[[random]]\npath = "bench.Fcc"\n'
+        'distribution = "uniform"\nlow = 1.0\nhigh = 2.0\n',
+        "did you mean 'Fc'",
+    ),
     "no base": ('[[grid]]\npath = "rate"\nvalues = [1.0]\n', "base: required"),
-    "unknown key": (B + 'repeat = 3\n', "repeat: unknown key"),
+    "unknown key": (B + "repeat = 3\n", "repeat: unknown key"),
 }
 
 
@@ -125,10 +145,15 @@ def test_plan_size_columns_and_stable_ids():
 def test_cases_unset_optional_table_and_resolved_columns():
     doc = small_study()
     doc["base"] = "combined_P6_2kHz"
-    doc["grid"] = [{"name": "controller", "cases": [
-        {"label": "feedback", "unset": ["controller.feedforward"]},
-        {"label": "combined", "set": {"controller.feedforward.f_act": 0.1}},
-    ]}]
+    doc["grid"] = [
+        {
+            "name": "controller",
+            "cases": [
+                {"label": "feedback", "unset": ["controller.feedforward"]},
+                {"label": "combined", "set": {"controller.feedforward.f_act": 0.1}},
+            ],
+        }
+    ]
     plan = expand(load_study(doc))
     by = {r.labels["controller"]: r for r in plan.runs}
     fb = load_experiment(by["feedback"].doc).config
@@ -142,11 +167,21 @@ def test_cases_unset_optional_table_and_resolved_columns():
 @given(n=st.integers(1, 12), extra=st.integers(0, 8), seed=st.integers(0, 2**31))
 def test_draws_stable_when_samples_grow_and_within_support(n, extra, seed):
     def doc(samples):
-        return {"base": "fb_P1_2kHz", "samples": samples, "seed": seed, "random": [
-            {"path": "bench.Fc", "distribution": "uniform", "low": 1.0, "high": 3.0},
-            {"path": "controller.feedback.funnel.c", "distribution": "lognormal",
-             "median": 0.4, "sigma": 0.2},
-        ]}
+        return {
+            "base": "fb_P1_2kHz",
+            "samples": samples,
+            "seed": seed,
+            "random": [
+                {"path": "bench.Fc", "distribution": "uniform", "low": 1.0, "high": 3.0},
+                {
+                    "path": "controller.feedback.funnel.c",
+                    "distribution": "lognormal",
+                    "median": 0.4,
+                    "sigma": 0.2,
+                },
+            ],
+        }
+
     a = expand(load_study(doc(n)), check=False)
     b = expand(load_study(doc(n + extra)), check=False)
     assert b.ids[:n] == a.ids
@@ -157,10 +192,15 @@ def test_draws_stable_when_samples_grow_and_within_support(n, extra, seed):
 
 
 def test_draw_statistics_match_the_distribution():
-    doc = {"base": "fb_P1_2kHz", "samples": 4000, "seed": 7, "random": [
-        {"path": "bench.Fc", "distribution": "normal", "mean": 2.0, "std": 0.25},
-        {"path": "bench.I1", "distribution": "lognormal", "median": 0.136, "sigma": 0.1},
-    ]}
+    doc = {
+        "base": "fb_P1_2kHz",
+        "samples": 4000,
+        "seed": 7,
+        "random": [
+            {"path": "bench.Fc", "distribution": "normal", "mean": 2.0, "std": 0.25},
+            {"path": "bench.I1", "distribution": "lognormal", "median": 0.136, "sigma": 0.1},
+        ],
+    }
     plan = expand(load_study(doc), check=False)
     fc = np.array([r.values["bench.Fc"] for r in plan.runs])
     i1 = np.array([r.values["bench.I1"] for r in plan.runs])
@@ -178,16 +218,21 @@ def test_batches_keep_structures_together_and_cover_every_run():
     mixed = sum(1 for g in groups if len({r.key for r in g}) > 1)
     assert mixed <= len({r.key for r in plan.runs})  # at most one seam per structure
     assert all(len(g) >= 1 for g in groups)
-    assert [len(g) for g in batches(plan.runs, workers=2, batch_size=10)][:-1] == \
-        [10] * (len(plan) // 10 - (len(plan) % 10 == 0))
+    assert [len(g) for g in batches(plan.runs, workers=2, batch_size=10)][:-1] == [10] * (
+        len(plan) // 10 - (len(plan) % 10 == 0)
+    )
 
 
 # ------------------------------------------------------------------ cached simulation
 @pytest.mark.parametrize("base", ["fb_P6_2kHz", "combined_P6_2kHz"])
 def test_cached_simulator_is_bit_identical_to_a_fresh_run(base):
     clear_cache()
-    for ov in (["bench.Fc=2.0"], ["bench.Fc=1.2", "bench.I1=0.15"], ["seed=5"],
-               ["controller.feedback.funnel.c=0.45", "bench.noise_std=0.03"]):
+    for ov in (
+        ["bench.Fc=2.0"],
+        ["bench.Fc=1.2", "bench.I1=0.15"],
+        ["seed=5"],
+        ["controller.feedback.funnel.c=0.45", "bench.noise_std=0.03"],
+    ):
         exp = load_experiment(base, ["duration=2.0", *ov])
         a = simulate_cached(exp.config)
         b = simulate_experiment(exp)
@@ -199,16 +244,27 @@ def test_cached_simulator_is_bit_identical_to_a_fresh_run(base):
 
 # ------------------------------------------------------------------ store, resume, failures
 def test_run_study_store_resume_and_failed_runs(tmp_path):
-    doc = small_study(samples=2, random=[{"path": "bench.I1", "distribution": "normal",
-                                          "mean": 0.0, "std": 0.05}])
+    doc = small_study(
+        samples=2, random=[{"path": "bench.I1", "distribution": "normal", "mean": 0.0, "std": 0.05}]
+    )
     out = tmp_path / "out"
     s1 = run_study(doc, out, workers=1, progress=None)
     plan = expand(load_study(doc))
     assert s1.total == len(plan) == 8 and s1.computed == 8
     df = StudyStore(out).read()
     assert sorted(df["run_id"]) == sorted(plan.ids)
-    for c in ("rate", "controller.feedback.funnel.q", "bench.I1", "funnel", "status", *METRICS,
-              "t_left_funnel", "error", "run_id", "wall_time"):
+    for c in (
+        "rate",
+        "controller.feedback.funnel.q",
+        "bench.I1",
+        "funnel",
+        "status",
+        *METRICS,
+        "t_left_funnel",
+        "error",
+        "run_id",
+        "wall_time",
+    ):
         assert c in df.columns
     # I1 drawn around 0: negative draws are invalid configs, recorded with their error
     bad = df[df["bench.I1"] <= 0]
@@ -228,8 +284,10 @@ def test_study_metrics_equal_single_experiment_runs(tmp_path):
     df = StudyStore(out).read()
     for _, row in df.iterrows():
         q = row["controller.feedback.funnel.q"]
-        exp = load_experiment("fb_P1_2kHz", ["duration=2.0", f"rate={row['rate']!r}",
-                                             f"controller.feedback.funnel.q={q!r}"])
+        exp = load_experiment(
+            "fb_P1_2kHz",
+            ["duration=2.0", f"rate={row['rate']!r}", f"controller.feedback.funnel.q={q!r}"],
+        )
         res = simulate_experiment(exp)
         assert row["status"] == res.status
         for m, v in res.metrics().items():
@@ -257,20 +315,43 @@ def test_progress_line_has_rate_and_eta():
 
 def test_killed_study_resumes_without_loss_or_duplicates(tmp_path):
     """SIGKILL the study (and its workers) after some parts are written, then resume."""
-    text = "\n".join([
-        'name = "killme"', 'base = "fb_P1_2kHz"', "repeats = 10", "batch_size = 1",
-        "set = { duration = 2.0 }",
-        '[[grid]]', 'path = "rate"', "values = [1000.0, 2000.0]",
-        '[[grid]]', 'name = "funnel"', 'paths = ["controller.feedback.funnel.q"]',
-        "values = [[0.1], [0.3]]", 'labels = ["P_fb1", "P_fb6"]', ""])
+    text = "\n".join(
+        [
+            'name = "killme"',
+            'base = "fb_P1_2kHz"',
+            "repeats = 10",
+            "batch_size = 1",
+            "set = { duration = 2.0 }",
+            "[[grid]]",
+            'path = "rate"',
+            "values = [1000.0, 2000.0]",
+            "[[grid]]",
+            'name = "funnel"',
+            'paths = ["controller.feedback.funnel.q"]',
+            "values = [[0.1], [0.3]]",
+            'labels = ["P_fb1", "P_fb6"]',
+            "",
+        ]
+    )
     f = write(tmp_path, text)
     plan = expand(load_study(f))
     assert len(plan) == 40  # one part per run
     out = tmp_path / "out"
-    cmd = [PY, "-m", "servofunnel.studies.cli", "study", str(f), "--out", str(out),
-           "--workers", "2", "--quiet"]
-    proc = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    cmd = [
+        PY,
+        "-m",
+        "servofunnel.studies.cli",
+        "study",
+        str(f),
+        "--out",
+        str(out),
+        "--workers",
+        "2",
+        "--quiet",
+    ]
+    proc = subprocess.Popen(
+        cmd, cwd=ROOT, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    )
     parts = out / "parts"
     try:
         deadline = time.monotonic() + 60
@@ -286,7 +367,10 @@ def test_killed_study_resumes_without_loss_or_duplicates(tmp_path):
     done_before = StudyStore(out).done_ids()
     s = run_study(f, out, workers=2, progress=None)
     assert s.skipped == len(done_before) and s.computed == len(plan) - len(done_before)
-    rows = [rid for p in sorted(parts.glob("part-*.parquet"))
-            for rid in pq.read_table(p, columns=["run_id"]).column("run_id").to_pylist()]
+    rows = [
+        rid
+        for p in sorted(parts.glob("part-*.parquet"))
+        for rid in pq.read_table(p, columns=["run_id"]).column("run_id").to_pylist()
+    ]
     assert len(rows) == len(plan)  # nothing computed twice
     assert set(rows) == set(plan.ids)  # nothing lost

@@ -46,15 +46,33 @@ def cluster(tmp_path_factory):
     address = f"tcp://127.0.0.1:{port}"
     log = tmp_path_factory.mktemp("dask")
     dask = str(BIN / "dask")
-    procs = [subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port),
-                               "--no-dashboard"], stdout=open(log / "s.log", "w"),
-                              stderr=subprocess.STDOUT)]
+    procs = [
+        subprocess.Popen(
+            [dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+            stdout=open(log / "s.log", "w"),
+            stderr=subprocess.STDOUT,
+        )
+    ]
     try:
         for i in range(2):
-            procs.append(subprocess.Popen(
-                [dask, "worker", address, "--nworkers", "1", "--nthreads", "1",
-                 "--no-dashboard", "--local-directory", str(log / f"w{i}")],
-                stdout=open(log / f"w{i}.log", "w"), stderr=subprocess.STDOUT))
+            procs.append(
+                subprocess.Popen(
+                    [
+                        dask,
+                        "worker",
+                        address,
+                        "--nworkers",
+                        "1",
+                        "--nthreads",
+                        "1",
+                        "--no-dashboard",
+                        "--local-directory",
+                        str(log / f"w{i}"),
+                    ],
+                    stdout=open(log / f"w{i}.log", "w"),
+                    stderr=subprocess.STDOUT,
+                )
+            )
         _wait_workers(address, 2)
         yield address
     finally:
@@ -74,10 +92,16 @@ STUDY = {
     "set": {"duration": 2.0},
     "repeats": 2,
     "batch_size": 2,
-    "grid": [{"path": "rate", "values": [1000.0, 2000.0]},
-             {"name": "controller", "cases": [
-                 {"label": "feedback", "unset": ["controller.feedforward"]},
-                 {"label": "combined", "set": {"controller.feedforward.f_act": 0.08}}]}],
+    "grid": [
+        {"path": "rate", "values": [1000.0, 2000.0]},
+        {
+            "name": "controller",
+            "cases": [
+                {"label": "feedback", "unset": ["controller.feedforward"]},
+                {"label": "combined", "set": {"controller.feedforward.f_act": 0.08}},
+            ],
+        },
+    ],
     "samples": 2,
     "random": [{"path": "bench.Fc", "distribution": "uniform", "low": 1.5, "high": 2.5}],
 }
@@ -113,5 +137,4 @@ def test_unreachable_scheduler_is_a_user_error(tmp_path, monkeypatch):
     monkeypatch.setattr(execute, "DASK_CONNECT_TIMEOUT", "1s")
 
     with pytest.raises(UserError, match="cannot connect"):
-        run_study(STUDY, tmp_path / "x", scheduler=f"tcp://127.0.0.1:{_free_port()}",
-                  progress=None)
+        run_study(STUDY, tmp_path / "x", scheduler=f"tcp://127.0.0.1:{_free_port()}", progress=None)

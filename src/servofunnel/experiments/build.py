@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from ..bench.plant import Plant
-from ..bench.presets import TORSIONAL_DEFAULTS, torsional_bench
+from ..bench.presets import torsional_bench
 from ..combined import TwoDOFController
 from ..control import Controller
 from ..errors import UserError
