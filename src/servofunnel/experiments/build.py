@@ -13,7 +13,7 @@ from typing import Any
 import numpy as np
 
 from ..bench.plant import Plant
-from ..bench.presets import torsional_bench
+from ..bench.presets import TORSIONAL_DEFAULTS, torsional_bench
 from ..combined import TwoDOFController
 from ..control import Controller
 from ..errors import UserError
@@ -194,7 +194,10 @@ def build_bench(cfg: dict):
         b.pop("Fs")
     if b["lag"] == 0:
         b["lag"] = None
-    bench = torsional_bench(**b)
+    # pass only what differs from the preset, so the bench description keeps the source
+    # ("paper", "inferred: ...", "assumed: ...") of every value the file did not change
+    changed = {k: v for k, v in b.items() if TORSIONAL_DEFAULTS[k][0] != v}
+    bench = torsional_bench(**changed)
     if output_kind(cfg) == "velocity":
         return bench
     if b["sensor"] != "ideal":
