@@ -54,7 +54,8 @@ _DRIVER_C = r"""
 #include <string.h>
 /* Run the generated sf_sample for up to N samples; stop early on an event.
    Returns 0 (all samples), 1 (non-finite state), 2 + j (stop flag j set), -1 (kernel error).
-   *k_done is the number of samples logged. */
+   *k_done is the number of samples logged. LOG is signal-major (nlog rows of N samples),
+   so every signal comes out as one contiguous array. */
 int sf_run(long long N, const double* t, double* x, long long nx, const double* W,
            long long nw, const double* P, double* LOG, long long nlog,
            const long long* stop_idx, long long n_stop, long long* k_done) {
@@ -66,14 +67,16 @@ int sf_run(long long N, const double* t, double* x, long long nx, const double* 
     long long* iw = (long long*)malloc(sizeof(long long) * (sz_iw > 1 ? sz_iw : 1));
     double* w = (double*)malloc(sizeof(double) * (sz_w > 1 ? sz_w : 1));
     double* xn = (double*)malloc(sizeof(double) * (nx > 1 ? nx : 1));
+    double* lk = (double*)malloc(sizeof(double) * (nlog > 1 ? nlog : 1));
     *k_done = 0;
     for (k = 0; k < N; ++k) {
         arg[0] = t + k; arg[1] = x; arg[2] = W + k * nw; arg[3] = P;
-        res[0] = xn; res[1] = LOG + k * nlog;
+        res[0] = xn; res[1] = lk;
         if (sf_sample(arg, res, iw, w, 0)) { status = -1; break; }
+        for (j = 0; j < nlog; ++j) LOG[j * N + k] = lk[j];
         *k_done = k + 1;
         for (j = 0; j < n_stop; ++j) {
-            if (LOG[k * nlog + stop_idx[j]] != 0.0) { status = 2 + (int)j; break; }
+            if (lk[stop_idx[j]] != 0.0) { status = 2 + (int)j; break; }
         }
         if (status) break;
         for (j = 0; j < nx; ++j) {
@@ -82,7 +85,7 @@ int sf_run(long long N, const double* t, double* x, long long nx, const double* 
         if (status) break;
         memcpy(x, xn, sizeof(double) * nx);
     }
-    free(arg); free(res); free(iw); free(w); free(xn);
+    free(arg); free(res); free(iw); free(w); free(xn); free(lk);
     return status;
 }
 """
@@ -91,18 +94,19 @@ _STOP_FLAGS = ("outside", "diverged")
 
 
 def _group(names: tuple[str, ...], log: np.ndarray) -> dict[str, np.ndarray]:
+    """``log`` is signal-major: ``log[i]`` holds signal ``names[i]`` for every sample."""
     """Regroup flat log columns ``a``, ``b[0]``, ``b[1]`` into named signals."""
     out: dict[str, list[tuple[int, np.ndarray]]] = {}
     for i, name in enumerate(names):
         if name.endswith("]") and "[" in name:
             base, idx = name[:-1].split("[", 1)
-            out.setdefault(base, []).append((int(idx), log[:, i]))
+            out.setdefault(base, []).append((int(idx), log[i]))
         else:
-            out.setdefault(name, []).append((-1, log[:, i]))
+            out.setdefault(name, []).append((-1, log[i]))
     signals: dict[str, np.ndarray] = {}
     for base, cols in out.items():
         if len(cols) == 1 and cols[0][0] == -1:
-            signals[base] = np.ascontiguousarray(cols[0][1])
+            signals[base] = cols[0][1]
         else:
             cols.sort(key=lambda c: c[0])
             signals[base] = np.column_stack([c[1] for c in cols])
@@ -409,7 +413,7 @@ class Simulator:
         else:
             log, status_code, k_done, names = self._run_python(t_grid, X, W, P)
         _, kinds = self._stop_indices(names)
-        log = log[:k_done]
+        log = log[:, :k_done]
         status = "ok"
         if status_code == 1:
             status = "nonfinite"
@@ -440,7 +444,7 @@ class Simulator:
     def _run_compiled(self, t_grid, X, W, P):
         lay = self._layout
         N = len(t_grid)
-        log = np.zeros((N, len(lay.names)))
+        log = np.zeros((len(lay.names), N))  # signal-major
         stop, _ = self._stop_indices(lay.names)
         if self._run_c is not None:
             k_done = ctypes.c_longlong(0)
@@ -465,9 +469,9 @@ class Simulator:
         K = self._kernel  # CasADi VM fallback: same loop in Python
         for k in range(N):
             xn, lg = K(t_grid[k], X, W[k], P)
-            log[k] = lg.reshape(-1)
+            log[:, k] = lg.reshape(-1)
             for j, i in enumerate(stop):
-                if log[k, i] != 0.0:
+                if log[i, k] != 0.0:
                     return log, 2 + j, k + 1
             xn = xn.reshape(-1)
             if not np.all(np.isfinite(xn)):
@@ -510,7 +514,7 @@ class Simulator:
                 code = 1
                 break
             X[:] = xn
-        return log, code, k + 1, names
+        return log.T, code, k + 1, names
 
     def _result(self, t, log, status, events, seed, duration, names=None) -> Result:
         names = names or self._layout.names

@@ -173,3 +173,22 @@ def test_bad_rate_and_duration_are_clear_errors():
     sim = Simulator(bench, _ffw_only(1000.0), 1000.0)
     with pytest.raises(ValueError, match="duration must be > 0"):
         sim.run(-1.0)
+
+
+def test_casadi_vm_fallback_matches_compiled(monkeypatch):
+    """Without a C compiler the same composed map runs on CasADi's VM, same result."""
+    bench = torsional_bench()
+    ref = paper_reference()
+
+    def make():
+        fb = FunnelController(ref, ExponentialFunnel(5.0, 0.3, 0.3), on_boundary="saturate")
+        ffw = ServoConstraintFeedforward(torsional_oscillator(), ref, 1e-3)
+        return TwoDOFController(ffw, fb, f_act=0.08, f_fric=0.16)
+
+    a = simulate(bench, make(), 1000.0, 0.3, seed=1)
+    monkeypatch.setenv("SERVOFUNNEL_BACKEND", "casadi")
+    sim = Simulator(bench, make(), 1000.0)
+    assert sim._lib.lib is None  # really the VM
+    b = sim.run(0.3, seed=1)
+    for name in ("y", "u", "tau", "q", "v"):
+        np.testing.assert_allclose(a[name], b[name], rtol=1e-9, atol=1e-12, err_msg=name)
