@@ -38,6 +38,9 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=60.0, help="run length in s (default 60)")
     ap.add_argument("--rate", type=float, default=2000.0, help="Hz (default 2000)")
     ap.add_argument("--cpu", action="store_true", help="pin bench to CPU 0, controller to CPU 1")
+    ap.add_argument("--on-fault", default="hold", choices=("hold", "zero", "stop"),
+                    help="controller fault policy (default hold: the benchmark measures timing, "
+                         "so a funnel exit caused by held samples does not end it early)")
     a = ap.parse_args()
     from servofunnel.rt.log import load_log
     from servofunnel.rt.timing import summarize
@@ -58,7 +61,7 @@ def main() -> None:
         port = int(line.rsplit(":", 1)[1])
         ctrl = subprocess.run([sys.executable, "-m", "servofunnel.rt.cli", "rt", exp, *sets,
                                "--bench", f"udp://127.0.0.1:{port}", "--out", str(tmp / "ctrl"),
-                               *cc], capture_output=True, text=True)
+                               "--on-fault", a.on_fault, *cc], capture_output=True, text=True)
         out_b, _ = bench.communicate()
         print(f"== controller (exit {ctrl.returncode}) ==\n{ctrl.stdout}{ctrl.stderr}")
         print(f"== bench (exit {bench.returncode}) ==\n{out_b}")

@@ -360,8 +360,9 @@ class _Cycle:
                     self._fault("newton_failed", t, f"feedforward while catching up: {exc}")
         self.last_seq = seq
         ok = False
+        scalar = self.m == 1  # scalar fast path: float tests instead of numpy reductions
         if self.fault is None:
-            if not np.all(np.isfinite(y)):
+            if not (math.isfinite(y[0]) if scalar else np.all(np.isfinite(y))):
                 self._fault("nonfinite", t, f"non-finite measurement y = {y.tolist()} at seq {seq}")
             else:
                 try:
@@ -377,7 +378,7 @@ class _Cycle:
                             f"{psi:.6g} at t = {t:.6g} s",
                             {"e_norm": float(np.linalg.norm(e)), "psi": psi},
                         )
-                    elif not np.all(np.isfinite(u)):
+                    elif not (math.isfinite(u[0]) if scalar else np.all(np.isfinite(u))):
                         self._fault(
                             "nonfinite", t, f"non-finite controller output u = {u.tolist()}"
                         )
@@ -399,7 +400,8 @@ class _Cycle:
                 flags |= P.CMD_HOLD
         if not self.stop:
             u = self.u
-            if opts.u_max < math.inf and np.any(np.abs(u) > opts.u_max):
+            over = abs(u[0]) > opts.u_max if scalar else np.any(np.abs(u) > opts.u_max)
+            if opts.u_max < math.inf and over:
                 np.clip(u, -opts.u_max, opts.u_max, out=u)
                 flags |= P.CMD_SATURATED
                 self.counts["saturated"] += 1
