@@ -19,3 +19,34 @@ def test_readme_has_examples():
 def test_readme_example_runs(code, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     exec(compile(code, str(README), "exec"), {"__name__": "__readme__"})
+
+
+def _section(title: str) -> str:
+    text = README.read_text()
+    start = text.index(title)
+    end = text.find("\n## ", start + 1)
+    return text[start : end if end > 0 else None]
+
+
+def test_readme_experiment_commands_run(tmp_path):
+    """The shell block of 'Running experiments' runs as written, and its error example holds."""
+    import os
+    import subprocess
+    import sys
+
+    sec = _section("## Running experiments")
+    block = re.findall(r"```sh\n(.*?)```", sec, flags=re.S)[0]
+    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
+    for line in block.splitlines():
+        cmd = line.split("#")[0].strip()
+        if not cmd:
+            continue
+        p = subprocess.run(cmd, shell=True, cwd=tmp_path, env=env, capture_output=True, text=True)
+        assert p.returncode == 0, f"{cmd}: {p.stderr}"
+    assert (tmp_path / "runs" / "mine" / "run.json").exists()
+    example = re.findall(r"```text\n\$ (.*?)\n(.*?)\n```", sec, flags=re.S)[0]
+    p = subprocess.run(
+        example[0], shell=True, cwd=tmp_path, env=env, capture_output=True, text=True
+    )
+    assert p.returncode == 2
+    assert p.stderr.strip() == example[1].strip()
