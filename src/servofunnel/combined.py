@@ -34,6 +34,7 @@ import numpy as np
 
 from .blocks import SampleBlock, make_block
 from .control import Controller, expand_names
+from .feedforward.table import feedforward_on_grid
 
 __all__ = ["LOG_FIELDS", "TwoDOFController"]
 
@@ -249,22 +250,10 @@ class TwoDOFController(Controller):
 
     # -------------------------------------------------------------- compiled path
     def _feedforward_values(self, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        ffw = self.feedforward
         n = len(t_grid)
-        if ffw is None:
+        if self.feedforward is None:
             return np.zeros((n, self.m)), np.zeros(n)
-        if hasattr(ffw, "solve"):
-            dt = float(t_grid[1] - t_grid[0]) if n > 1 else float(ffw.dt)
-            if not np.isclose(dt, ffw.dt, rtol=1e-9, atol=0.0):
-                raise ValueError(
-                    f"online feedforward was built for dt = {ffw.dt}, the run samples at dt = {dt}"
-                )
-            traj = ffw.solve(float(t_grid[-1]))
-            k = np.minimum(np.arange(n), len(traj.t) - 1)
-            return np.asarray(traj.u)[k].reshape(n, self.m), np.asarray(traj.iterations)[k].reshape(
-                n
-            )
-        return np.asarray(ffw(t_grid), dtype=float).reshape(n, self.m), np.zeros(n)
+        return feedforward_on_grid(self.feedforward, t_grid, self.m)
 
     def sample_block(self, dt: float) -> SampleBlock | None:
         """Return the combined update as a symbolic block (``None`` if the feedback has none).

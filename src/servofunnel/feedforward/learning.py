@@ -73,6 +73,7 @@ import numpy as np
 from ..blocks import SampleBlock, make_block
 from ..compiled import compile_functions
 from ..control import Controller
+from .table import feedforward_on_grid
 
 __all__ = ["LEARNING_LOG_NAMES", "LearningError", "LearningFeedforward"]
 
@@ -395,18 +396,8 @@ class LearningFeedforward(Controller):
 
     # ---------------------------------------------------------------- compiled path
     def _feedforward_values(self, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        ffw = self.feedforward
-        n = len(t_grid)
-        if hasattr(ffw, "solve"):
-            dt = float(t_grid[1] - t_grid[0]) if n > 1 else float(ffw.dt)
-            if not np.isclose(dt, ffw.dt, rtol=1e-9, atol=0.0):
-                raise LearningError(
-                    f"online feedforward was built for dt = {ffw.dt}, the run samples at dt = {dt}"
-                )
-            traj = ffw.solve(float(t_grid[-1]))
-            k = np.minimum(np.arange(n), len(traj.t) - 1)
-            return np.asarray(traj.u)[k].reshape(n), np.asarray(traj.iterations)[k].reshape(n)
-        return np.asarray(ffw(t_grid), dtype=float).reshape(n), np.zeros(n)
+        u, iters = feedforward_on_grid(self.feedforward, t_grid, 1)
+        return u.reshape(-1), iters
 
     def sample_block(self, dt: float) -> SampleBlock | None:
         """Return the whole update (feedforward, feedback, RLS) as one block.

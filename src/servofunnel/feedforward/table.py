@@ -26,7 +26,7 @@ import numpy as np
 
 from .servo import FeedforwardTrajectory
 
-__all__ = ["FeedforwardTable"]
+__all__ = ["FeedforwardTable", "feedforward_on_grid"]
 
 
 class FeedforwardTable:
@@ -104,3 +104,42 @@ class FeedforwardTable:
             else:
                 out = (1.0 - frac) * self._u[k] + frac * self._u[k + 1]
         return out[0] if scalar else out
+
+
+def feedforward_on_grid(feedforward, t_grid: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """The feedforward input held over each ``[t_k, t_k + dt)`` of a sampling grid.
+
+    Parameters
+    ----------
+    feedforward : ServoConstraintFeedforward or FeedforwardTable
+        An online solver (solved here once over the grid; it does not depend on
+        measurements, so this equals stepping it online sample by sample) or a table.
+    t_grid : numpy.ndarray, shape (N,)
+        The sample instants, equally spaced by the solver's ``dt`` for a solver.
+    m : int
+        Number of inputs.
+
+    Returns
+    -------
+    u : numpy.ndarray, shape (N, m)
+        The input for each sample.
+    iterations : numpy.ndarray, shape (N,)
+        Newton iterations of each step (zeros for a table).
+
+    Raises
+    ------
+    ValueError
+        If a solver's ``dt`` differs from the grid spacing.
+    """
+    n = len(t_grid)
+    if hasattr(feedforward, "solve"):
+        dt = float(t_grid[1] - t_grid[0]) if n > 1 else float(feedforward.dt)
+        if not np.isclose(dt, feedforward.dt, rtol=1e-9, atol=0.0):
+            raise ValueError(
+                f"online feedforward was built for dt = {feedforward.dt}, "
+                f"the run samples at dt = {dt}"
+            )
+        traj = feedforward.solve(float(t_grid[-1]))
+        k = np.minimum(np.arange(n), len(traj.t) - 1)
+        return np.asarray(traj.u)[k].reshape(n, m), np.asarray(traj.iterations)[k].reshape(n)
+    return np.asarray(feedforward(t_grid), dtype=float).reshape(n, m), np.zeros(n)
