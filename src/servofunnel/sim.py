@@ -256,7 +256,7 @@ class Simulator:
         yn = expand_names("y", model.n_out)
         ytn = expand_names("y_true", model.n_out)
         tail_names = (
-            tuple(f"actuator.{s}" if s != "tau" else s for s in actuator.log_names)
+            tuple(s if s.split("[")[0] == "tau" else f"actuator.{s}" for s in actuator.log_names)
             + tuple(f"sensor.{s}" for s in sensor.log_names)
             + tuple(f"plant.{s}" for s in plant.log_names)
             + tuple(expand_names("q", n))
