@@ -192,3 +192,36 @@ def test_casadi_vm_fallback_matches_compiled(monkeypatch):
     b = sim.run(0.3, seed=1)
     for name in ("y", "u", "tau", "q", "v"):
         np.testing.assert_allclose(a[name], b[name], rtol=1e-9, atol=1e-12, err_msg=name)
+
+
+def test_mimo_bench_and_funnel():
+    """Two inputs, two outputs: vector signals, Euclidean funnel, ZOH semantics hold.
+
+    Two masses joined by a spring, a force on each, both velocities tracked (to a common
+    final speed: diverging speeds would need an unbounded spring force).
+    """
+    import casadi as ca
+
+    from servofunnel import MultibodyModel, PolynomialTransition
+    from servofunnel.bench import Actuator, Bench, IdealSensor, Plant
+
+    q, v, u = ca.SX.sym("q", 2), ca.SX.sym("v", 2), ca.SX.sym("u", 2)
+    k, d = 20.0, 0.1
+    s = -k * (q[0] - q[1]) - d * (v[0] - v[1])
+    model = MultibodyModel(
+        q, v, u, ca.diag(ca.DM([1.0, 2.0])), ca.vertcat(s, -s), ca.DM.eye(2), v, name="two_mass"
+    )
+    bench = Bench(
+        model=model,
+        plant=Plant(model, substeps=2),
+        actuator=Actuator(gain=1.0, saturation=None, delay=0),
+        sensor=IdealSensor(noise_std=0.0),
+    )
+    ref = PolynomialTransition([0.0, 0.0], [1.0, 1.0], 0.0, 2.0)
+    fb = FunnelController(ref, ExponentialFunnel(1.0, 1.0, 0.1), on_boundary="saturate")
+    res = simulate(bench, TwoDOFController(None, fb), 5000.0, 3.0)
+    assert res.status == "ok"
+    assert res.u.shape == (len(res.t), 2) and res.tau.shape == (len(res.t), 2)
+    assert np.all(np.linalg.norm(res.e, axis=1) < res.psi)
+    np.testing.assert_allclose(res.tau, res.u, rtol=0, atol=0)  # gain 1, no delay: tau = u
+    assert np.linalg.norm(res.e[-1]) < 0.1
