@@ -616,6 +616,11 @@ _REQUIRED: dict[str, tuple[str, ...]] = {
 def required_runs(finding_id: str) -> tuple[str, ...]:
     """The runs finding ``finding_id`` (``"F1"`` ... ``"F6"``) is evaluated on.
 
+    Parameters
+    ----------
+    finding_id : str
+        ``"F1"`` ... ``"F6"``.
+
     Raises
     ------
     FindingsError

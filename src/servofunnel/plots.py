@@ -461,5 +461,11 @@ def figure_to_png_bytes(fig: Any, dpi: int = 110) -> bytes:
 
 
 def kinds_of(results: Mapping[str, Result]) -> dict[str, str]:
-    """Run name -> controller structure (:func:`.findings.controller_type`)."""
+    """Run name -> controller structure (:func:`.findings.controller_type`).
+
+    Parameters
+    ----------
+    results : mapping of str to Result
+        Runs by name.
+    """
     return {n: controller_type(r) for n, r in results.items()}

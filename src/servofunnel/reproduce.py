@@ -138,7 +138,13 @@ class Progress:
                 self._quarter = q
 
     def update(self, n: int = 1) -> None:
-        """Advance by ``n`` steps."""
+        """Advance by ``n`` steps.
+
+        Parameters
+        ----------
+        n : int
+            Steps done since the last update.
+        """
         with self._lock:
             self.n = min(self.total, self.n + n)
             self._draw()
@@ -217,7 +223,13 @@ class SensitivityStudy:
     wall: float = 0.0
 
     def holds_at(self, finding_id: str) -> list[tuple[str, Any]]:
-        """The settings ``(parameter, value)`` at which ``finding_id`` holds."""
+        """The settings ``(parameter, value)`` at which ``finding_id`` holds.
+
+        Parameters
+        ----------
+        finding_id : str
+            ``"F1"`` ... ``"F6"``.
+        """
         j = self.finding_ids.index(finding_id)
         return [(p, v) for (p, v, _), row in zip(self.rows, self.verdicts) if row[j]]
 

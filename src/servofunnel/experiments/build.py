@@ -58,7 +58,17 @@ __all__ = [
 
 @dataclass(frozen=True)
 class Experiment:
-    """A validated experiment: its name, resolved config and source file."""
+    """A validated experiment: its name, resolved config and source file.
+
+    Attributes
+    ----------
+    name : str
+        The run name (the file's ``name``, else the file stem).
+    config : dict
+        The resolved config: every field of :data:`~.schema.EXPERIMENT`, defaults filled in.
+    source : str
+        Where it came from (a path, or ``"<dict>"``).
+    """
 
     name: str
     config: dict[str, Any]
@@ -88,7 +98,18 @@ def list_experiments() -> list[tuple[str, str]]:
 
 
 def experiment_path(name: str) -> Path:
-    """Path of a shipped experiment file (``name`` with or without ``.toml``)."""
+    """Path of a shipped experiment file.
+
+    Parameters
+    ----------
+    name : str
+        A shipped experiment's name (with or without ``.toml``).
+
+    Raises
+    ------
+    UserError
+        If no such file ships, naming the ones that do.
+    """
     stem = name[:-5] if name.endswith(".toml") else name
     f = _data_dir() / f"{stem}.toml"
     if not f.is_file():
@@ -98,7 +119,13 @@ def experiment_path(name: str) -> Path:
 
 
 def experiment_text(name: str) -> str:
-    """The text of a shipped experiment file, to copy and edit."""
+    """The text of a shipped experiment file, to copy and edit.
+
+    Parameters
+    ----------
+    name : str
+        A shipped experiment's name (with or without ``.toml``).
+    """
     return experiment_path(name).read_text()
 
 
@@ -106,6 +133,17 @@ def load_experiment(
     source: str | Path | dict, overrides: list[str] | tuple[str, ...] = ()
 ) -> Experiment:
     """Read and validate an experiment (a TOML path, a shipped name, or a dict).
+
+    Parameters
+    ----------
+    source : str, pathlib.Path or dict
+        A TOML file, the name of a shipped experiment, or an already parsed document.
+    overrides : sequence of str
+        ``dotted.key=value`` items applied before validation (as ``--set``).
+
+    Returns
+    -------
+    Experiment
 
     Raises
     ------
@@ -156,12 +194,24 @@ def _cross_check(cfg: dict) -> None:
 
 
 def dump_experiment(exp: Experiment) -> str:
-    """The resolved experiment as TOML text (every default written out)."""
+    """The resolved experiment as TOML text (every default written out).
+
+    Parameters
+    ----------
+    exp : Experiment
+        The experiment.
+    """
     return dump_toml(exp.config)
 
 
 def build_reference(cfg: dict) -> Reference:
-    """The reference of a resolved config."""
+    """The reference of a resolved config.
+
+    Parameters
+    ----------
+    cfg : dict
+        A resolved experiment config (:attr:`Experiment.config`).
+    """
     r = cfg["reference"]
     if r["type"] == "constant":
         return ConstantReference(r["value"])
@@ -174,6 +224,11 @@ def output_kind(cfg: dict) -> str:
     The feedback's ``relative_degree`` selects it (``sampled_funnel`` and ``funnel_r``):
     1 is the paper's output ``phi1'``, 2 the angle ``phi1``; every other config uses the
     velocity.
+
+    Parameters
+    ----------
+    cfg : dict
+        A resolved experiment config (:attr:`Experiment.config`).
     """
     fb = cfg["controller"]["feedback"]
     if fb is not None and fb.get("relative_degree", 1) == 2:
@@ -187,6 +242,11 @@ def build_bench(cfg: dict):
     For the angle output (:func:`output_kind`) the bench's model and plant are the same
     torsional oscillator with ``y = phi1``; the sensor must then be ``"ideal"`` (the
     encoder chain models a velocity measurement).
+
+    Parameters
+    ----------
+    cfg : dict
+        A resolved experiment config (:attr:`Experiment.config`).
     """
     b = dict(cfg["bench"])
     b.pop("preset")
@@ -264,6 +324,13 @@ def build_controller(cfg: dict, reference: Reference | None = None) -> Controlle
     A :class:`~servofunnel.combined.TwoDOFController`, or a
     :class:`~servofunnel.feedforward.LearningFeedforward` when the feedforward has a
     ``learning`` section.
+
+    Parameters
+    ----------
+    cfg : dict
+        A resolved experiment config (:attr:`Experiment.config`).
+    reference : Reference, optional
+        The reference to use (default: built from ``cfg``).
     """
     ref = reference or build_reference(cfg)
     rate = float(cfg["rate"])
@@ -328,7 +395,17 @@ def build_controller(cfg: dict, reference: Reference | None = None) -> Controlle
 
 
 def simulate_experiment(exp: Experiment) -> Result:
-    """Build and simulate an experiment; the result carries the resolved config."""
+    """Build and simulate an experiment; the result carries the resolved config.
+
+    Parameters
+    ----------
+    exp : Experiment
+        The experiment.
+
+    Returns
+    -------
+    Result
+    """
     cfg = exp.config
     bench = build_bench(cfg)
     ctrl = build_controller(cfg)
@@ -353,6 +430,19 @@ def run_experiment(exp: Experiment, out: str | Path, *, figure: bool = True) -> 
 
     Files are written atomically and the directory is marked complete last, so an
     interrupted run never leaves a directory that looks finished.
+
+    Parameters
+    ----------
+    exp : Experiment
+        The experiment.
+    out : str or pathlib.Path
+        The run directory (created; existing files are replaced).
+    figure : bool
+        Also draw ``figure.png`` (input, output, error with its funnel).
+
+    Returns
+    -------
+    Result
     """
     out = Path(out)
     res = simulate_experiment(exp)
@@ -373,7 +463,18 @@ def run_experiment(exp: Experiment, out: str | Path, *, figure: bool = True) -> 
 
 
 def show_run(directory: str | Path) -> str:
-    """Status, events and metrics of a run directory as text."""
+    """Status, events and metrics of a run directory as text.
+
+    Parameters
+    ----------
+    directory : str or pathlib.Path
+        A directory written by :func:`run_experiment`.
+
+    Raises
+    ------
+    UserError
+        If it holds no ``run.json``.
+    """
     d = Path(directory)
     if not (d / "run.json").exists():
         raise UserError(f"{d}: not a run directory (no run.json)")

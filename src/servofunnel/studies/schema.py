@@ -192,6 +192,8 @@ class Study:
         See :data:`STUDY`.
     source : str
         The study file (``""`` for a dict).
+    raw : dict
+        The study document as parsed (kept for the store's ``study.json``).
     """
 
     name: str
