@@ -50,3 +50,20 @@ def test_readme_experiment_commands_run(tmp_path):
     )
     assert p.returncode == 2
     assert p.stderr.strip() == example[1].strip()
+
+
+def test_readme_beyond_the_paper_commands_run(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    block = re.findall(r"```sh\n(.*?)```", _section("## Beyond the paper"), flags=re.S)[0]
+    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
+    for line in block.splitlines():
+        cmd = line.split("#")[0].strip()
+        if cmd:
+            p = subprocess.run(
+                cmd, shell=True, cwd=tmp_path, env=env, capture_output=True, text=True
+            )
+            assert p.returncode == 0, f"{cmd}: {p.stderr}"
+            assert "status ok" in p.stdout, p.stdout
