@@ -18,63 +18,16 @@ Compared with the offline simulation of the same experiment (same bench, seed, r
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import time
 
 import numpy as np
+from rt_procs import EXP, start_bench, start_rt
 
 from servofunnel.experiments.build import build_bench, load_experiment, simulate_experiment
 from servofunnel.rt.log import load_log
 from servofunnel.sim import BenchTwin
 
-EXP = "combined_P6_1kHz"
 DUR = 3.0
-
-
-def start_bench(out, *args):
-    """Start ``bench serve`` on a free port; return (process, port)."""
-    p = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "servofunnel.rt.cli",
-            "bench",
-            "serve",
-            EXP,
-            "--out",
-            str(out),
-            "--wait",
-            "30",
-            *args,
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    line = p.stdout.readline()
-    assert line.startswith("listening on udp://127.0.0.1:"), line
-    return p, int(line.rsplit(":", 1)[1])
-
-
-def start_rt(out, port, *args):
-    return subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "servofunnel.rt.cli",
-            "rt",
-            EXP,
-            "--bench",
-            f"udp://127.0.0.1:{port}",
-            "--out",
-            str(out),
-            *args,
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
 
 
 def finish(p, timeout=60):

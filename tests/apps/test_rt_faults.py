@@ -8,60 +8,13 @@ import random
 import select
 import signal
 import socket
-import subprocess
-import sys
 import threading
 import time
 
 import numpy as np
+from rt_procs import start_bench, start_rt
 
 from servofunnel.rt.log import load_log
-
-EXP = "combined_P6_1kHz"
-
-
-def start_bench(out, *args):
-    p = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "servofunnel.rt.cli",
-            "bench",
-            "serve",
-            EXP,
-            "--out",
-            str(out),
-            "--wait",
-            "30",
-            *args,
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    line = p.stdout.readline()
-    assert line.startswith("listening on udp://127.0.0.1:"), line
-    return p, int(line.rsplit(":", 1)[1])
-
-
-def start_rt(out, port, *args):
-    return subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "servofunnel.rt.cli",
-            "rt",
-            EXP,
-            "--bench",
-            f"udp://127.0.0.1:{port}",
-            "--out",
-            str(out),
-            *args,
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
 
 
 class Proxy(threading.Thread):
