@@ -391,15 +391,17 @@ class Plant:
         for j in range(1, nf):
             th = ca.fmin(th, thA[j])
         first = ca.vertcat(*[ca.logic_and(stopA[j], thA[j] <= th) for j in range(nf)])
-        fA = ca.Function(
-            "plant_slip", [q, v, tau, pm, pfs], [ca.vertcat(qA, vA, stA, JA), th, first, anyA]
-        )
+        # common subexpressions (e.g. the first stage and the crossing's start slope) once
+        outA = ca.cse([ca.vertcat(qA, vA, stA, JA), th, first, anyA])
+        fA = ca.Function("plant_slip", [q, v, tau, pm, pfs], outA)
         ths, firsts = ca.SX.sym("th"), ca.SX.sym("first", nf)
         fstop = [firsts[j] for j in range(nf)]
         qB, vB, _, JB, _, _, _ = self._phase(q, v, tau, pm, pf, ths * h, force_stop=fstop)
         qC, vC, stC, JC, _, _, _ = self._phase(qB, vB, tau, pm, pf, (1.0 - ths) * h)
         fBC = ca.Function(
-            "plant_split", [q, v, tau, pm, pfs, ths, firsts], [ca.vertcat(qC, vC, stC, JB + JC)]
+            "plant_split",
+            [q, v, tau, pm, pfs, ths, firsts],
+            [ca.cse(ca.vertcat(qC, vC, stC, JB + JC))],
         )
         Q, V = ca.MX.sym("q", n), ca.MX.sym("v", n)
         T, PM, PF = ca.MX.sym("tau", m), ca.MX.sym("pm", pm.numel()), ca.MX.sym("pf", 4 * nf)
