@@ -123,7 +123,13 @@ class TwoDOFController(Controller):
         for part, label in ((feedforward, "feedforward"), (feedback, "feedback")):
             if part is not None and getattr(part, "m", self.m) != self.m:
                 raise ValueError(f"{label} has m = {part.m}, the reference has m = {self.m}")
-        self.log_names = _log_names(self.m)
+        fixed = {base for base, _ in LOG_FIELDS}
+        # the feedback's own extra signals (e.g. ||w|| of a sampled-data funnel) are kept,
+        # after the fixed fields
+        self._fb_extra = tuple(
+            n for n in (getattr(feedback, "log_names", ()) or ()) if n.split("[")[0] not in fixed
+        )
+        self.log_names = _log_names(self.m) + self._fb_extra
         self._log = np.zeros(len(self.log_names))
         self._views = self._make_views(self._log)
         self._dt: float | None = None
@@ -175,6 +181,8 @@ class TwoDOFController(Controller):
             last = fb.last
             for key in ("y_ref", "e", "psi", "gain", "outside", "u_fb"):
                 views[key] = last[key]
+            for name in self._fb_extra:
+                views[name] = last[name]
         else:
             views["psi"][0] = np.nan
         self._views = views
@@ -305,7 +313,8 @@ class TwoDOFController(Controller):
             u = u_fb
             if has_ffw:
                 u = u + f_act * u_ffw + f_fric * (1.0 if const_fric else fric_sign)
-            log = ca.vertcat(y_ref, e, psi, gain, outside, u_ffw, u_fb, u, iters)
+            extra = [lfb[idx[nm]] for nm in self._fb_extra] if fb_block is not None else []
+            log = ca.vertcat(y_ref, e, psi, gain, outside, u_ffw, u_fb, u, iters, *extra)
             return x_next, u, log
 
         def exogenous(t_grid: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -120,3 +120,29 @@ def test_errors_are_clear():
     ctrl = TwoDOFController(ffw, fb)
     with pytest.raises(RuntimeError, match="before reset"):
         ctrl.step(0.0, np.zeros(1))
+
+
+def test_feedback_extra_signals_are_logged_on_both_paths():
+    """A feedback's own signals (sampled-data funnel: ||w||, active) reach the log."""
+    from servofunnel.bench import torsional_bench
+    from servofunnel.feedback import SampledFunnelController
+    from servofunnel.sim import simulate
+
+    class PythonOnly(TwoDOFController):
+        def sample_block(self, dt):
+            return None
+
+    ref = paper_reference()
+
+    def fb():
+        return SampledFunnelController(
+            ref, ExponentialFunnel(5.0, 0.3, 0.3), lam=0.3, beta=0.5, on_boundary="saturate"
+        )
+
+    ctrl = TwoDOFController(None, fb())
+    assert "w_norm" in ctrl.log_names and "active" in ctrl.log_names
+    a = simulate(torsional_bench(), ctrl, 1000.0, 1.0)
+    b = simulate(torsional_bench(), PythonOnly(None, fb()), 1000.0, 1.0)
+    for name in ("w_norm", "active", "u"):
+        np.testing.assert_allclose(a[name], b[name], rtol=1e-9, atol=1e-12, err_msg=name)
+    assert np.max(a["w_norm"]) > 0
