@@ -104,10 +104,13 @@ def main() -> None:
     t0 = time.perf_counter()
     sim = Simulator(bench, controller(ref), RATE)
     build = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = sim.run(DURATION, seed=0)
+    first = time.perf_counter() - t0
     times = []
-    for _ in range(a.repeat):
+    for k in range(a.repeat):
         t0 = time.perf_counter()
-        res = sim.run(DURATION, seed=0)
+        res = sim.run(DURATION, seed=k)
         times.append(time.perf_counter() - t0)
     run = float(np.median(times))
 
@@ -117,15 +120,16 @@ def main() -> None:
         RATE,
     )
     t0 = time.perf_counter()
-    res_py = py_sim.run(DURATION, seed=0)
+    res_py = py_sim.run(DURATION, seed=a.repeat - 1)
     py_run = time.perf_counter() - t0
     same = np.allclose(res.u, res_py.u, rtol=1e-9, atol=1e-12)
 
     print(f"servofunnel, 15 s at 2 kHz, full bench ({len(res.t)} samples, status {res.status})")
     print(f"  build (codegen + compile or cache hit) : {build * 1e3:9.1f} ms")
+    print(f"  first run (includes solving the feedforward) : {first * 1e3:9.2f} ms")
     print(
-        f"  run, compiled sample map (median of {a.repeat}): {run * 1e3:9.2f} ms "
-        f"= {DURATION / run:7.0f}x real time"
+        f"  run, compiled sample map (median of {a.repeat} seeds, feedforward table reused): "
+        f"{run * 1e3:9.2f} ms = {DURATION / run:7.0f}x real time"
     )
     print(
         f"  run, Python step() path              : {py_run * 1e3:9.1f} ms "
