@@ -44,6 +44,7 @@ from . import __version__
 from .blocks import SampleBlock
 from .compiled import backend, compile_functions
 from .control import Controller, expand_names
+from .feedforward import NewtonFailure
 from .results import Event, Result
 
 __all__ = ["BenchTwin", "Simulator", "simulate"]
@@ -392,16 +393,15 @@ class Simulator:
                 blk = self.blocks.get(name)
                 if blk is not None and blk.n_w:
                     W[:, lay.w_slices[name]] = blk.exo(t_grid, rng)
-        except Exception as exc:  # feedforward precompute failed (e.g. Newton)
-            kind = "newton_failed" if type(exc).__name__ == "NewtonFailure" else "error"
+        except NewtonFailure as exc:  # the feedforward, solved before the run, failed
             ev = Event(
-                t=float(getattr(exc, "t", 0.0)),
-                kind=kind,
+                t=float(exc.t),
+                kind="newton_failed",
                 message=str(exc),
-                values={k: float(v) for k, v in getattr(exc, "values", {}).items()},
+                values={"iterations": float(exc.iterations), "residual": float(exc.residual)},
             )
             return self._result(
-                t_grid[:0], np.zeros((0, len(lay.names))), kind, [ev], seed, duration
+                t_grid[:0], np.zeros((len(lay.names), 0)), "newton_failed", [ev], seed, duration
             )
         if "reference" in lay.w_slices:
             W[:, lay.w_slices["reference"]] = np.asarray(ref(t_grid)).reshape(N, -1)

@@ -225,3 +225,30 @@ def test_mimo_bench_and_funnel():
     assert np.all(np.linalg.norm(res.e, axis=1) < res.psi)
     np.testing.assert_allclose(res.tau, res.u, rtol=0, atol=0)  # gain 1, no delay: tau = u
     assert np.linalg.norm(res.e[-1]) < 0.1
+
+
+def test_newton_failure_of_the_feedforward_is_a_result_not_a_crash():
+    """A feedforward step that does not converge ends the run with its time and residual."""
+    import casadi as ca
+
+    from servofunnel import MultibodyModel, PolynomialTransition
+    from servofunnel.bench import Actuator, Bench, IdealSensor, Plant
+
+    q, v, u = ca.SX.sym("q"), ca.SX.sym("v"), ca.SX.sym("u")
+    pendulum = MultibodyModel(
+        q, v, u, ca.SX(1.0), -9.81 * ca.sin(q), ca.SX(1.0), q, name="pendulum"
+    )
+    bench = Bench(
+        model=pendulum,
+        plant=Plant(pendulum),
+        sensor=IdealSensor(),
+        actuator=Actuator(gain=1.0, saturation=None, delay=0),
+    )
+    ref = PolynomialTransition(0.0, 1.0, 0.0, 1.0)
+    ffw = ServoConstraintFeedforward(pendulum, ref, 1e-3, max_iter=1, tol=1e-15)
+    res = simulate(bench, TwoDOFController(ffw, None), 1000.0, 1.0)
+    assert res.status == "newton_failed"
+    (ev,) = res.events
+    assert ev.kind == "newton_failed" and ev.t > 0
+    assert ev.values["iterations"] == 1 and ev.values["residual"] > 1e-15
+    assert f"{ev.t:.6g}" in ev.message or "t=" in ev.message
