@@ -383,26 +383,36 @@ class Simulator:
         lay = self._layout
         N = round(duration / self.dt) + 1
         t_grid = np.arange(N) * self.dt
-        rng = np.random.default_rng(seed)
         W = np.zeros((N, lay.n_w))
         events: list[Event] = []
         ref = getattr(self.controller, "reference", None)
         y_ref_max = float(np.max(np.abs(ref(t_grid)))) if ref is not None else 0.0
+        failure: Event | None = None
         try:
-            for name in ("plant", "sensor", "controller", "actuator"):
-                blk = self.blocks.get(name)
-                if blk is not None and blk.n_w:
-                    W[:, lay.w_slices[name]] = blk.exo(t_grid, rng)
-        except NewtonFailure as exc:  # the feedforward, solved before the run, failed
-            ev = Event(
+            self._fill_exogenous(W, t_grid, np.random.default_rng(seed))
+        except NewtonFailure as exc:
+            # The feedforward, solved before the run, has no input for the step ending at
+            # exc.t: run the samples before it (as the online solver would have), then end
+            # with the failure, its time and residual.
+            failure = Event(
                 t=float(exc.t),
                 kind="newton_failed",
                 message=str(exc),
                 values={"iterations": float(exc.iterations), "residual": float(exc.residual)},
             )
-            return self._result(
-                t_grid[:0], np.zeros((len(lay.names), 0)), "newton_failed", [ev], seed, duration
-            )
+            N = max(0, min(N, round((exc.t - t_grid[0]) / self.dt) - 1))
+            t_grid, W = t_grid[:N], W[:N]
+            if N:
+                self._fill_exogenous(W, t_grid, np.random.default_rng(seed))
+            else:
+                return self._result(
+                    t_grid,
+                    np.zeros((len(lay.names), 0)),
+                    "newton_failed",
+                    [failure],
+                    seed,
+                    duration,
+                )
         if "reference" in lay.w_slices:
             W[:, lay.w_slices["reference"]] = np.asarray(ref(t_grid)).reshape(N, -1)
         X = self.initial_state(q0, v0)
@@ -427,8 +437,19 @@ class Simulator:
             )
         elif status_code >= 2:
             status = kinds[status_code - 2]
+        if failure is not None and status == "ok":
+            status = "newton_failed"
+            events.append(failure)
         res = self._result(t_grid[:k_done], log, status, events, seed, duration, names=names)
         return res
+
+    def _fill_exogenous(self, W: np.ndarray, t_grid: np.ndarray, rng) -> None:
+        """Per-sample data of every block on ``t_grid``, into the columns of ``W``."""
+        lay = self._layout
+        for name in ("plant", "sensor", "controller", "actuator"):
+            blk = self.blocks.get(name)
+            if blk is not None and blk.n_w:
+                W[:, lay.w_slices[name]] = blk.exo(t_grid, rng)
 
     def _stop_indices(self, names: tuple[str, ...]) -> tuple[np.ndarray, list[str]]:
         """Log columns whose non-zero value ends a run, and the status each one means."""

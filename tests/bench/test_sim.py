@@ -251,4 +251,7 @@ def test_newton_failure_of_the_feedforward_is_a_result_not_a_crash():
     (ev,) = res.events
     assert ev.kind == "newton_failed" and ev.t > 0
     assert ev.values["iterations"] == 1 and ev.values["residual"] > 1e-15
+    # the samples before the failing step ran and are kept, as online in the loop
+    assert len(res.t) == round(ev.t / 1e-3) - 1 and res.t[-1] < ev.t
+    assert np.all(np.isfinite(res.u_ffw)) and res.y_ref[-1] > 0
     assert f"{ev.t:.6g}" in ev.message or "t=" in ev.message
