@@ -34,7 +34,7 @@ from __future__ import annotations
 import ctypes
 import platform
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import casadi as ca
@@ -177,6 +177,7 @@ class Simulator:
         self.dt = 1.0 / self.rate
         self.divergence_limit = divergence_limit
         self.stop_on_exit = bool(stop_on_exit)
+        self._signatures: dict[str, str] | None = None
         self.model = bench.model
         sensor, actuator, plant = bench.blocks(self.dt, substeps)
         self.blocks = {"sensor": sensor, "actuator": actuator, "plant": plant}
@@ -311,6 +312,58 @@ class Simulator:
         else:
             self._measure = self._lib.kernel("sf_measure")
             self._advance = self._lib.kernel("sf_advance")
+
+    def rebind(self, bench: Any, controller: Controller, *, check_plant: bool = True) -> str | None:
+        """Bind this compiled map to another bench and controller of the same structure.
+
+        Building a simulator costs more than a run (the plant's symbolic block is long
+        and its code is generated and hashed). A study that varies only numbers (true
+        parameters, gains, the funnel, noise) can reuse the compiled map: the new pair's
+        blocks must generate exactly the same code (compared as serialised CasADi
+        functions); their parameter vectors, initial states and exogenous data are then
+        taken from the new pair.
+
+        Parameters
+        ----------
+        bench : Bench
+            The new bench.
+        controller : Controller
+            The new controller (must have a symbolic block, as the bound one).
+        check_plant : bool
+            Also build and compare the new plant block (the expensive one). Pass
+            ``False`` only when the plant's structure is known to be unchanged, e.g. after
+            one successful check for the same plant configuration.
+
+        Returns
+        -------
+        str or None
+            ``None`` if rebound; else the name of the first block that differs
+            (``"controller"``, ``"sensor"``, ``"actuator"``, ``"plant"``) and nothing
+            is changed.
+        """
+        if not self.compiled_controller:
+            return "controller"
+        cblock = controller.sample_block(self.dt)
+        if cblock is None:
+            return "controller"
+        substeps = bench.plant.substeps
+        new = {
+            "sensor": bench.sensor.sample_block(self.dt, bench.model, bench.plant.p),
+            "actuator": bench.actuator.sample_block(self.dt, substeps, bench.model.m),
+            "controller": cblock,
+        }
+        if check_plant:
+            new["plant"] = bench.plant.sample_block(self.dt, substeps)
+        if self._signatures is None:
+            self._signatures = {k: blk.fn.serialize() for k, blk in self.blocks.items()}
+        for k, blk in new.items():  # the cheap blocks first, the plant last
+            if blk.fn.serialize() != self._signatures[k]:
+                return k
+        old = self.blocks["plant"]
+        new["plant"] = replace(old, p=bench.plant.block_p, x0=bench.plant.x0())
+        self.bench, self.model, self.controller = bench, bench.model, controller
+        self.blocks = {k: new[k] for k in self.blocks}
+        return None
 
     # ------------------------------------------------------------------ running
     def initial_state(self, q0=None, v0=None) -> np.ndarray:

@@ -255,3 +255,23 @@ def test_newton_failure_of_the_feedforward_is_a_result_not_a_crash():
     assert len(res.t) == round(ev.t / 1e-3) - 1 and res.t[-1] < ev.t
     assert np.all(np.isfinite(res.u_ffw)) and res.y_ref[-1] > 0
     assert f"{ev.t:.6g}" in ev.message or "t=" in ev.message
+
+
+def test_rebind_reuses_the_map_for_new_numbers_only():
+    ref = paper_reference()
+
+    def ctrl(c=0.3):
+        fb = FunnelController(ref, ExponentialFunnel(5.0, 0.3, c), on_boundary="saturate")
+        return TwoDOFController(None, fb)
+
+    sim = Simulator(torsional_bench(), ctrl(), 1000.0)
+    # new numbers (true inertia, friction level, funnel): same code, rebound
+    bench2 = torsional_bench(I1=0.15, Fc=1.5)
+    assert sim.rebind(bench2, ctrl(0.4)) is None
+    a = sim.run(1.0, seed=3)
+    b = simulate(bench2, ctrl(0.4), 1000.0, 1.0, seed=3)
+    for name in ("y", "u", "q", "v", "psi"):
+        assert np.array_equal(a[name], b[name]), name
+    # a new structure (two samples of delay instead of one) is refused, nothing changes
+    assert sim.rebind(torsional_bench(delay=2), ctrl()) == "actuator"
+    assert sim.bench is bench2

@@ -38,8 +38,14 @@ from typing import Any
 
 from ..errors import UserError
 
-__all__ = ["Progress", "StudySummary", "execute_batches", "run_batch", "run_study",
-           "simulate_cached"]
+__all__ = [
+    "Progress",
+    "StudySummary",
+    "execute_batches",
+    "run_batch",
+    "run_study",
+    "simulate_cached",
+]
 
 METRICS: tuple[str, ...] = ("u_sum_t", "e_sum_t", "sigma2_u_s", "e_sum_s")
 """The four metrics of every run (SPEC section 8)."""
@@ -53,14 +59,9 @@ _local = threading.local()
 @dataclasses.dataclass
 class _Entry:
     sim: Any
-    signatures: dict[str, str]
     bench_cfg: dict[str, Any]
     plant_verified: bool = False
     reuse_ok: bool = True
-
-
-def _signature(block: Any) -> str:
-    return block.fn.serialize()
 
 
 def _cache() -> dict[str, _Entry]:
@@ -82,33 +83,20 @@ def _fresh(cfg: dict, bench: Any, ctrl: Any) -> Any:
 
 
 def _rebind(entry: _Entry, cfg: dict, bench: Any, ctrl: Any) -> Any | None:
-    """The cached simulator bound to a new bench and controller, or None if unsafe."""
-    sim = entry.sim
-    dt = sim.dt
-    substeps = bench.plant.substeps
-    blocks = {
-        "sensor": bench.sensor.sample_block(dt, bench.model, bench.plant.p),
-        "actuator": bench.actuator.sample_block(dt, substeps, bench.model.m),
-    }
-    cblock = ctrl.sample_block(dt)
-    if cblock is None:
-        return None
-    blocks["controller"] = cblock
-    for name, blk in blocks.items():
-        if _signature(blk) != entry.signatures[name]:
-            return None
-    old_plant = sim.blocks["plant"]
-    if cfg["bench"] != entry.bench_cfg and not entry.plant_verified:
-        if _signature(bench.plant.sample_block(dt, substeps)) != entry.signatures["plant"]:
+    """The cached simulator bound to a new bench and controller, or None if unsafe.
+
+    The plant block (the expensive one) is compared once per new bench configuration of
+    a structure; see :meth:`Simulator.rebind <servofunnel.sim.Simulator.rebind>`.
+    """
+    check_plant = cfg["bench"] != entry.bench_cfg and not entry.plant_verified
+    differs = entry.sim.rebind(bench, ctrl, check_plant=check_plant)
+    if differs is not None:
+        if differs == "plant":
             entry.reuse_ok = False
-            return None
+        return None
+    if check_plant:
         entry.plant_verified = True
-    blocks["plant"] = dataclasses.replace(old_plant, p=bench.plant.block_p, x0=bench.plant.x0())
-    sim.bench = bench
-    sim.model = bench.model
-    sim.controller = ctrl
-    sim.blocks = {k: blocks[k] for k in sim.blocks}
-    return sim
+    return entry.sim
 
 
 def simulate_cached(cfg: dict) -> Any:
@@ -139,8 +127,7 @@ def simulate_cached(cfg: dict) -> Any:
     if sim is None:
         sim = _fresh(cfg, bench, ctrl)
         if sim.compiled_controller and (entry is None or entry.reuse_ok):
-            sigs = {name: _signature(blk) for name, blk in sim.blocks.items()}
-            cache[key] = _Entry(sim, sigs, dict(cfg["bench"]))
+            cache[key] = _Entry(sim, dict(cfg["bench"]))
     return sim.run(cfg["duration"], cfg["seed"])
 
 
@@ -156,8 +143,12 @@ def _outcome(res: Any) -> dict[str, Any]:
             t_event, message = float(ev.t), ev.message
     out: dict[str, Any] = {"status": str(res.status)}
     out.update({k: float(m.get(k, math.nan)) for k in METRICS})
-    out.update(t_left_funnel=t_left, t_end=float(res.t[-1]) if len(res.t) else math.nan,
-               t_event=t_event, error=message if res.status not in ("ok", "left_funnel") else "")
+    out.update(
+        t_left_funnel=t_left,
+        t_end=float(res.t[-1]) if len(res.t) else math.nan,
+        t_event=t_event,
+        error=message if res.status not in ("ok", "left_funnel") else "",
+    )
     return out
 
 
@@ -198,8 +189,12 @@ def run_batch(batch: Sequence[tuple[str, dict, str]]) -> list[dict[str, Any]]:
                 rec = {"status": "error", "error": f"{type(exc).__name__}: {exc}"}
         for k in (*METRICS, "t_left_funnel", "t_end", "t_event"):
             rec.setdefault(k, math.nan)
-        rec.update(run_id=rid, wall_time=time.perf_counter() - t0,
-                   cpu_time=time.thread_time() - c0, worker=worker)
+        rec.update(
+            run_id=rid,
+            wall_time=time.perf_counter() - t0,
+            cpu_time=time.thread_time() - c0,
+            worker=worker,
+        )
         out.append(rec)
     return out
 
@@ -219,8 +214,9 @@ class Progress:
         Seconds between redraws.
     """
 
-    def __init__(self, total: int, done: int = 0, stream: Any = sys.stderr,
-                 min_interval: float = 0.2) -> None:
+    def __init__(
+        self, total: int, done: int = 0, stream: Any = sys.stderr, min_interval: float = 0.2
+    ) -> None:
         self.total = int(total)
         self.skipped = int(done)
         self.count = 0
@@ -264,8 +260,10 @@ class Progress:
         bar = "#" * int(frac * width) + "." * (width - int(frac * width))
         extra = f", {self.skipped} already done" if self.skipped else ""
         fail = f", {self.failed} failed" if self.failed else ""
-        return (f"[{bar}] {self.count}/{self.total} runs{extra}{fail}  {rate:.1f} runs/s  "
-                f"ETA {_fmt_time(eta)}  elapsed {_fmt_time(el)}")
+        return (
+            f"[{bar}] {self.count}/{self.total} runs{extra}{fail}  {rate:.1f} runs/s  "
+            f"ETA {_fmt_time(eta)}  elapsed {_fmt_time(el)}"
+        )
 
     def _draw(self, final: bool) -> None:
         if self.stream is None:
@@ -363,8 +361,9 @@ def _run_dask(payloads: Sequence[Any], on_result: Callable, address: str) -> Non
     try:
         from distributed import Client, as_completed
     except ImportError:  # pragma: no cover - dask is an optional dependency
-        raise UserError("--scheduler needs dask.distributed (pip install 'dask[distributed]')"
-                        ) from None
+        raise UserError(
+            "--scheduler needs dask.distributed (pip install 'dask[distributed]')"
+        ) from None
     try:
         client = Client(address, timeout=DASK_CONNECT_TIMEOUT)
     except (OSError, TimeoutError) as exc:
@@ -508,10 +507,19 @@ def run_study(
 
     t0 = time.perf_counter()
     try:
-        execute_batches([as_payload(g) for g in groups], on_result, workers=workers,
-                        scheduler=scheduler)
+        execute_batches(
+            [as_payload(g) for g in groups], on_result, workers=workers, scheduler=scheduler
+        )
     finally:
         bar.close()
-    return StudySummary(str(out), len(plan), len(plan) - len(todo), stats["computed"],
-                        stats["failed"], stats["batches"], time.perf_counter() - t0,
-                        stats["compute"], stats["cpu"])
+    return StudySummary(
+        str(out),
+        len(plan),
+        len(plan) - len(todo),
+        stats["computed"],
+        stats["failed"],
+        stats["batches"],
+        time.perf_counter() - t0,
+        stats["compute"],
+        stats["cpu"],
+    )
