@@ -67,3 +67,19 @@ def test_readme_beyond_the_paper_commands_run(tmp_path):
             )
             assert p.returncode == 0, f"{cmd}: {p.stderr}"
             assert "status ok" in p.stdout, p.stdout
+
+
+def test_readme_realtime_commands_run(tmp_path):
+    """The real-time block runs as one script: twin in the background, controller, show."""
+    import os
+    import subprocess
+    import sys
+
+    block = re.findall(r"```sh\n(.*?)```", _section("## On a real bench"), flags=re.S)[0]
+    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
+    script = "set -e\n" + "\n".join(line.split("#")[0] for line in block.splitlines())
+    p = subprocess.run(
+        ["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
+    )
+    assert p.returncode == 0, p.stderr
+    assert "status: ok" in p.stdout and "samples: 3001" in p.stdout
