@@ -84,7 +84,8 @@ def test_readme_realtime_commands_run(tmp_path):
         ["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
     )
     assert p.returncode == 0, p.stderr
-    status = re.search(r"status: (\w+)", p.stdout).group(1)
-    samples = int(re.search(r"samples: (\d+)", p.stdout).group(1))
+    shown = p.stdout[p.stdout.index("(real-time log)") :]  # what `show` printed
+    status = re.search(r"^status: (\w+)", shown, flags=re.M).group(1)
+    samples = int(re.search(r"^samples: (\d+)", shown, flags=re.M).group(1))
     assert status in ("ok", "left_funnel"), p.stdout
-    assert samples == 3001 if status == "ok" else samples > 0
+    assert (samples == 3001) if status == "ok" else (samples > 0), p.stdout
