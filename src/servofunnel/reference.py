@@ -65,13 +65,19 @@ def _check_order(order: int, max_order: int, who: str) -> int:
     return order
 
 
-def _as_times(t) -> tuple[np.ndarray, bool]:
-    """Return ``t`` as a float array ``(N,)`` and whether it was a scalar."""
+def _as_times(t, error: type[Exception] | None = None) -> tuple[np.ndarray, bool]:
+    """Return ``t`` as a float array ``(N,)`` and whether it was a scalar.
+
+    ``error`` is the exception type raised for a bad shape (default
+    :class:`ReferenceValueError`); funnel functions pass their own.
+    """
     arr = np.asarray(t, dtype=float)
     if arr.ndim == 0:
         return arr.reshape(1), True
     if arr.ndim != 1:
-        raise ReferenceValueError(f"t must be a scalar or a 1-D array, got shape {arr.shape}")
+        raise (error or ReferenceValueError)(
+            f"t must be a scalar or a 1-D array, got shape {arr.shape}"
+        )
     return arr, False
 
 

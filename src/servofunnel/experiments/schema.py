@@ -187,6 +187,21 @@ _FUNNEL = Variant(
     doc="funnel radius psi(t)",
 )
 
+
+def _relative_degree(default: int) -> Field:
+    return Field(
+        int,
+        default,
+        ge=1,
+        le=2,
+        doc="1: output phi1' (the paper's); 2: output phi1 (needs sensor = 'ideal')",
+    )
+
+
+_BANDWIDTH = Field(
+    float, None, gt=0, doc="rad/s, derivative observer (default: backward difference)"
+)
+
 _FEEDBACK = Variant(
     "type",
     {
@@ -209,19 +224,8 @@ _FEEDBACK = Variant(
                 "funnel": _FUNNEL,
                 "lam": Field(float, 0.5, gt=0, lt=1, doc="activation threshold lambda"),
                 "beta": Field(float, 0.5, gt=0, doc="gain (input units); |u| <= beta/lambda"),
-                "relative_degree": Field(
-                    int,
-                    1,
-                    ge=1,
-                    le=2,
-                    doc="1: output phi1' (the paper's); 2: output phi1 (needs sensor = 'ideal')",
-                ),
-                "bandwidth": Field(
-                    float,
-                    None,
-                    gt=0,
-                    doc="rad/s, derivative observer (default: backward difference)",
-                ),
+                "relative_degree": _relative_degree(1),
+                "bandwidth": _BANDWIDTH,
                 "on_boundary": Field(
                     str, "saturate", choices=("saturate", "raise"), doc="error outside the funnel"
                 ),
@@ -248,19 +252,8 @@ _FEEDBACK = Variant(
         "funnel_r": Section(
             {
                 "funnel": _FUNNEL,
-                "relative_degree": Field(
-                    int,
-                    2,
-                    ge=1,
-                    le=2,
-                    doc="1: output phi1' (the paper's); 2: output phi1 (needs sensor = 'ideal')",
-                ),
-                "bandwidth": Field(
-                    float,
-                    None,
-                    gt=0,
-                    doc="rad/s, derivative observer (default: backward difference)",
-                ),
+                "relative_degree": _relative_degree(2),
+                "bandwidth": _BANDWIDTH,
                 "scale": Field(float, 1.0, gt=0, doc="input scale of u = -scale alpha w_r"),
                 "on_boundary": Field(
                     str, "saturate", choices=("saturate", "raise"), doc="error outside the funnel"

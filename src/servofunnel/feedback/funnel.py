@@ -19,6 +19,8 @@ from math import isfinite
 import casadi as ca
 import numpy as np
 
+from ..reference import _as_times
+
 __all__ = [
     "PAPER_FUNNELS",
     "CallableFunnel",
@@ -45,12 +47,7 @@ def _real(value, name: str) -> float:
 
 
 def _times(t) -> tuple[np.ndarray, bool]:
-    arr = np.asarray(t, dtype=float)
-    if arr.ndim == 0:
-        return arr.reshape(1), True
-    if arr.ndim != 1:
-        raise FunnelError(f"t must be a scalar or a 1-D array, got shape {arr.shape}")
-    return arr, False
+    return _as_times(t, FunnelError)
 
 
 def _check_order(order) -> int:
