@@ -16,16 +16,16 @@ import time
 
 import numpy as np
 
-from servofunnel.combined import TwoDOFController
-from servofunnel.feedback import (
+from servofunnel.core.feedback import (
     FunnelController,
     FunnelControllerR,
     SampledFunnelController,
     paper_funnel,
 )
-from servofunnel.feedforward import LearningFeedforward, ServoConstraintFeedforward
-from servofunnel.reference import paper_reference
-from servofunnel.systems import torsional_oscillator
+from servofunnel.core.feedforward import LearningFeedforward, ServoConstraintFeedforward
+from servofunnel.core.reference import paper_reference
+from servofunnel.core.systems import torsional_oscillator
+from servofunnel.core.twodof import TwoDOFController
 
 
 def _time(ctrl, n: int, dt: float, meas) -> np.ndarray:

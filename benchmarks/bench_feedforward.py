@@ -20,9 +20,9 @@ import time
 import casadi as ca
 import numpy as np
 
-from servofunnel.feedforward import ServoConstraintFeedforward
-from servofunnel.model import MultibodyModel
-from servofunnel.reference import paper_reference
+from servofunnel.core.feedforward import ServoConstraintFeedforward
+from servofunnel.core.model import MultibodyModel
+from servofunnel.core.reference import paper_reference
 
 I1, I2, K, D = 0.136, 0.12, 33.6, 0.016
 

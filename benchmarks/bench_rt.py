@@ -52,14 +52,14 @@ def main() -> None:
         tmp = Path(tmp)
         cb = ["--cpu", "0"] if a.cpu else []
         cc = ["--cpu", "1"] if a.cpu else []
-        bench = subprocess.Popen([sys.executable, "-m", "servofunnel.rt.cli", "bench", "serve", exp,
+        bench = subprocess.Popen([sys.executable, "-m", "servofunnel.cli.rt", "bench", "serve", exp,
                                   *sets, "--out", str(tmp / "bench"), "--watchdog", "1.0", *cb],
                                  stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         line = bench.stdout.readline()
         if not line.startswith("listening on"):
             raise SystemExit(f"bench did not start: {line}{bench.stdout.read()}")
         port = int(line.rsplit(":", 1)[1])
-        ctrl = subprocess.run([sys.executable, "-m", "servofunnel.rt.cli", "rt", exp, *sets,
+        ctrl = subprocess.run([sys.executable, "-m", "servofunnel.cli.rt", "rt", exp, *sets,
                                "--bench", f"udp://127.0.0.1:{port}", "--out", str(tmp / "ctrl"),
                                "--on-fault", a.on_fault, *cc], capture_output=True, text=True)
         out_b, _ = bench.communicate()

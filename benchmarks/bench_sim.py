@@ -35,8 +35,8 @@ from servofunnel import (
     torsional_oscillator,
     torsional_reduced_linear,
 )
-from servofunnel.bench import torsional_bench
-from servofunnel.sim import Simulator
+from servofunnel.sim.bench import torsional_bench
+from servofunnel.sim.simulator import Simulator
 
 RATE, DURATION = 2000.0, 15.0
 

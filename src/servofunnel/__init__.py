@@ -4,43 +4,75 @@ Output tracking control of underactuated multibody systems: a funnel feedback
 controller combined with a feedforward computed from servo-constraints (an inverse-model
 DAE solved one implicit-Euler/Newton step per control period).
 
-Layers (see ``docs/architecture.md``): core numerics (``model``, ``normal_form``,
-``reference``, ``feedback``, ``feedforward``, ``combined``, ``systems``), bench and
-simulation (``bench``, ``sim``, ``results``, ``metrics``), experiments, applications
-(``reproduce``, ``rt``, ``studies``) and the CLI. Importing this package loads the core
-only; import the upper layers explicitly.
+The package is arranged by layer (``docs/architecture.md``); a module imports only from its
+own layer or below:
+
+1. :mod:`servofunnel.core` - models, references, controllers, feedforward (no I/O);
+2. :mod:`servofunnel.sim` - the digital twin, the sampled-data simulator, results, metrics;
+3. :mod:`servofunnel.config` - the declarative schema framework for TOML files;
+4. :mod:`servofunnel.experiments` - experiment files and building a run from one;
+5. :mod:`servofunnel.rt`, :mod:`servofunnel.studies` - the real-time loop and studies;
+6. :mod:`servofunnel.paper` - the paper's findings, reproduction and report;
+7. :mod:`servofunnel.cli` - the command line.
+
+Importing this package loads the core; the simulation names below (``simulate``,
+``torsional_bench``, ...) load the simulator on first use.
 """
 
 __version__ = "0.1.0"
 
-from .combined import TwoDOFController
-from .control import Controller
-from .errors import UserError
-from .feedback import (
+from servofunnel import _legacy
+from servofunnel._lazy import lazy_exports
+from servofunnel.core.feedback import (
     ConstantFunnel,
     ExponentialFunnel,
     FunnelController,
+    FunnelControllerR,
     FunnelViolation,
+    SampledFunnelController,
     paper_funnel,
+    sampled_funnel_design,
 )
-from .feedforward import (
+from servofunnel.core.feedforward import (
     FeedforwardTable,
     InconsistentInitialValues,
+    LearningFeedforward,
     NewtonFailure,
     ServoConstraintFeedforward,
 )
-from .model import LinearSystem, ModelError, MultibodyModel
-from .normal_form import byrnes_isidori
-from .reference import (
+from servofunnel.core.model import LinearSystem, ModelError, MultibodyModel
+from servofunnel.core.normal_form import byrnes_isidori
+from servofunnel.core.protocols import Controller
+from servofunnel.core.reference import (
     CallableReference,
     ConstantReference,
     PolynomialTransition,
     Reference,
     paper_reference,
 )
-from .systems import mass_spring_chain, torsional_oscillator, torsional_reduced_linear
+from servofunnel.core.systems import (
+    mass_spring_chain,
+    torsional_oscillator,
+    torsional_reduced_linear,
+)
+from servofunnel.core.twodof import TwoDOFController
+from servofunnel.errors import UserError
+
+_legacy.install()
+
+_SIM = {
+    "simulate": "servofunnel.sim.simulator",
+    "Simulator": "servofunnel.sim.simulator",
+    "BenchTwin": "servofunnel.sim.simulator",
+    "Result": "servofunnel.sim.results",
+    "Bench": "servofunnel.sim.bench",
+    "torsional_bench": "servofunnel.sim.bench",
+}
+__getattr__, __dir__ = lazy_exports(__name__, _SIM, globals())
 
 __all__ = [
+    "Bench",
+    "BenchTwin",
     "CallableReference",
     "ConstantFunnel",
     "ConstantReference",
@@ -48,15 +80,20 @@ __all__ = [
     "ExponentialFunnel",
     "FeedforwardTable",
     "FunnelController",
+    "FunnelControllerR",
     "FunnelViolation",
     "InconsistentInitialValues",
+    "LearningFeedforward",
     "LinearSystem",
     "ModelError",
     "MultibodyModel",
     "NewtonFailure",
     "PolynomialTransition",
     "Reference",
+    "Result",
+    "SampledFunnelController",
     "ServoConstraintFeedforward",
+    "Simulator",
     "TwoDOFController",
     "UserError",
     "__version__",
@@ -64,6 +101,9 @@ __all__ = [
     "mass_spring_chain",
     "paper_funnel",
     "paper_reference",
+    "sampled_funnel_design",
+    "simulate",
+    "torsional_bench",
     "torsional_oscillator",
     "torsional_reduced_linear",
 ]

@@ -10,8 +10,8 @@ import pytest
 import sympy as sp
 from sympy.physics import mechanics as me
 
-from servofunnel.model import LinearSystem, ModelError, MultibodyModel
-from servofunnel.systems import mass_spring_chain, torsional_oscillator
+from servofunnel.core.model import LinearSystem, ModelError, MultibodyModel
+from servofunnel.core.systems import mass_spring_chain, torsional_oscillator
 
 RNG = np.random.default_rng(20240611)
 

@@ -9,8 +9,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
-from servofunnel.model import LinearSystem
-from servofunnel.normal_form import (
+from servofunnel.core.model import LinearSystem
+from servofunnel.core.normal_form import (
     NormalForm,
     NormalFormError,
     byrnes_isidori,

@@ -1,4 +1,4 @@
-"""Tests of servofunnel.reference: exact coefficients, derivatives, symbolic forms."""
+"""Tests of servofunnel.core.reference: exact coefficients, derivatives, symbolic forms."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import sympy as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from servofunnel.reference import (
+from servofunnel.core.reference import (
     ANY_ORDER,
     MAX_SMOOTHNESS,
     CallableReference,

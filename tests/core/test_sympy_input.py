@@ -10,8 +10,8 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from sympy.physics import mechanics as me
 
-from servofunnel.model import ModelError
-from servofunnel.sympy_input import (
+from servofunnel.core.model import ModelError
+from servofunnel.core.sympy_input import (
     SympyTranslationError,
     casadi_symbols,
     symbol_name,

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from servofunnel.model import ModelError
-from servofunnel.normal_form import byrnes_isidori
-from servofunnel.systems import (
+from servofunnel.core.model import ModelError
+from servofunnel.core.normal_form import byrnes_isidori
+from servofunnel.core.systems import (
     TORSIONAL_NOMINAL,
     chain_flat_input,
     chain_flat_state,

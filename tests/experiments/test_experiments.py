@@ -10,14 +10,14 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from servofunnel.cli import main
+from servofunnel.cli.main import main
 from servofunnel.experiments.build import (
     build_controller,
     experiment_path,
     list_experiments,
     load_experiment,
 )
-from servofunnel.metrics import paper_metrics
+from servofunnel.sim.metrics import paper_metrics
 
 SHIPPED = [name for name, _ in list_experiments()]
 

@@ -1,6 +1,6 @@
 """Experiments: TOML configs, their validation, and building a run from them.
 
-* :mod:`~servofunnel.experiments.config` -- the generic, declarative schema framework
+* :mod:`~servofunnel.config.schema` -- the generic, declarative schema framework
   (:class:`Field`, :class:`Section`, :class:`Variant`, :func:`validate`, overrides, TOML
   writing, Markdown reference);
 * :mod:`~servofunnel.experiments.schema` -- the experiment file's schema built on it;
@@ -9,7 +9,7 @@
 
 The config framework is imported eagerly (it is light); the names of ``build`` (which
 pulls in the simulator and everything below it) are loaded on first access, so importing
-:mod:`servofunnel.experiments.config` stays cheap and free of import cycles.
+:mod:`servofunnel.config.schema` stays cheap and free of import cycles.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from .config import (
+from servofunnel.config.schema import (
     REQUIRED,
     ConfigError,
     Field,

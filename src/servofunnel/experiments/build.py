@@ -12,12 +12,8 @@ from typing import Any
 
 import numpy as np
 
-from ..bench.plant import Plant
-from ..bench.presets import TORSIONAL_DEFAULTS, torsional_bench
-from ..combined import TwoDOFController
-from ..control import Controller
-from ..errors import UserError
-from ..feedback import (
+from servofunnel.config.schema import ConfigError, apply_overrides, dump_toml, load_toml, validate
+from servofunnel.core.feedback import (
     ConstantFunnel,
     ExponentialFunnel,
     FunnelController,
@@ -25,19 +21,23 @@ from ..feedback import (
     SampledFunnelController,
     sampled_funnel_design,
 )
-from ..feedforward import (
+from servofunnel.core.feedforward import (
     FeedforwardTable,
     LearningError,
     LearningFeedforward,
     ServoConstraintFeedforward,
 )
-from ..io import atomic_writer, is_complete, mark_complete
-from ..reference import ConstantReference, PolynomialTransition, Reference
-from ..results import Result
-from ..sim import Simulator
-from ..systems import torsional_oscillator
-from .config import ConfigError, apply_overrides, dump_toml, load_toml, validate
-from .schema import EXPERIMENT
+from servofunnel.core.protocols import Controller
+from servofunnel.core.reference import ConstantReference, PolynomialTransition, Reference
+from servofunnel.core.systems import torsional_oscillator
+from servofunnel.core.twodof import TwoDOFController
+from servofunnel.errors import UserError
+from servofunnel.experiments.schema import EXPERIMENT
+from servofunnel.sim.bench.plant import Plant
+from servofunnel.sim.bench.presets import TORSIONAL_DEFAULTS, torsional_bench
+from servofunnel.sim.files import atomic_writer, is_complete, mark_complete
+from servofunnel.sim.results import Result
+from servofunnel.sim.simulator import Simulator
 
 __all__ = [
     "Experiment",
@@ -321,8 +321,8 @@ def _feedback(fb: dict, ref: Reference) -> Controller:
 def build_controller(cfg: dict, reference: Reference | None = None) -> Controller:
     """The controller of a resolved config.
 
-    A :class:`~servofunnel.combined.TwoDOFController`, or a
-    :class:`~servofunnel.feedforward.LearningFeedforward` when the feedforward has a
+    A :class:`~servofunnel.core.twodof.TwoDOFController`, or a
+    :class:`~servofunnel.core.feedforward.LearningFeedforward` when the feedforward has a
     ``learning`` section.
 
     Parameters

@@ -29,15 +29,15 @@
 
 Every key, its type, default and accepted range is in :data:`EXPERIMENT`;
 ``servofunnel validate FILE`` prints the resolved file, ``docs/experiment-file.md`` is
-generated from the schema by :func:`~servofunnel.experiments.config.describe`.
+generated from the schema by :func:`~servofunnel.config.schema.describe`.
 """
 
 from __future__ import annotations
 
 import math
 
-from ..bench.presets import TORSIONAL_DEFAULTS
-from .config import Field, ListOf, Section, Variant
+from servofunnel.config.schema import Field, ListOf, Section, Variant
+from servofunnel.sim.bench.presets import TORSIONAL_DEFAULTS
 
 __all__ = ["EXPERIMENT"]
 
@@ -86,7 +86,7 @@ def _bench_section() -> Section:
             ),
             "substeps": Field(int, d["substeps"], ge=1, le=1000, doc="plant substeps per sample"),
         },
-        doc="the simulated bench (servofunnel.bench.torsional_bench: every default's source)",
+        doc="the simulated bench (servofunnel.sim.bench.torsional_bench: every default's source)",
     )
 
 
@@ -164,7 +164,7 @@ _FEEDFORWARD = Section(
             },
             optional=True,
             doc="learn f_act, f_fric online by RLS, starting from the values above "
-            "(servofunnel.feedforward.LearningFeedforward; needs a feedback)",
+            "(servofunnel.core.feedforward.LearningFeedforward; needs a feedback)",
         ),
     },
     optional=True,
@@ -247,7 +247,7 @@ _FEEDBACK = Variant(
                     "and the sampling time checked against tau_max",
                 ),
             },
-            doc="sampled-data funnel controller (SPEC A.2, servofunnel.feedback.sampled)",
+            doc="sampled-data funnel controller (SPEC A.2, servofunnel.core.feedback.sampled)",
         ),
         "funnel_r": Section(
             {
@@ -260,7 +260,7 @@ _FEEDBACK = Variant(
                 ),
                 "max_gain": Field(float, 1e3, gt=1, doc="clamp of every alpha"),
             },
-            doc="funnel controller of relative degree r (SPEC A.1, servofunnel.feedback."
+            doc="funnel controller of relative degree r (SPEC A.1, servofunnel.core.feedback."
             "higher_order), output derivatives estimated",
         ),
     },

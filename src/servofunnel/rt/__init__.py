@@ -7,14 +7,14 @@
 * :mod:`~servofunnel.rt.server` - the digital twin served in real time (:func:`serve`);
 * :mod:`~servofunnel.rt.timing` - per-cycle timing and ``cyclictest``-like summaries;
 * :mod:`~servofunnel.rt.log` - the chunked log that survives a kill (:func:`load_log`);
-* :mod:`~servofunnel.rt.cli` - the ``rt`` and ``bench serve`` commands.
+* :mod:`~servofunnel.cli.rt` - the ``rt`` and ``bench serve`` commands.
 """
 
 from __future__ import annotations
 
-from .log import ChunkLog, load_log
-from .loop import LoopOptions, RealtimeSetup, RTRunError, run_controller
-from .server import serve
+from servofunnel.rt.log import ChunkLog, load_log
+from servofunnel.rt.loop import LoopOptions, RealtimeSetup, RTRunError, run_controller
+from servofunnel.rt.server import serve
 
 __all__ = [
     "ChunkLog",

@@ -8,7 +8,7 @@ Layout of a real-time run directory ``DIR``::
     DIR/run.json               status, events, counters; rewritten at every chunk, so
                                ``servofunnel show DIR`` works while running and after a kill
     DIR/timeseries.parquet     written at a clean close (with run.json in the
-    DIR/_COMPLETE              :class:`~servofunnel.results.Result` format, then _COMPLETE)
+    DIR/_COMPLETE              :class:`~servofunnel.sim.results.Result` format, then _COMPLETE)
 
 Rows are collected in a preallocated array; every ``chunk`` rows the array is written to
 a temporary file and renamed atomically to its part name, so a part is either absent or
@@ -16,7 +16,7 @@ complete. The data is then in the kernel's page cache: a ``SIGKILL`` of the writ
 only the rows of the unfinished chunk (a power loss may lose more: parts are not
 ``fsync``-ed inside the loop, which would cost milliseconds; the final close is).
 
-:func:`load_log` reads either form back as a :class:`~servofunnel.results.Result`: the
+:func:`load_log` reads either form back as a :class:`~servofunnel.sim.results.Result`: the
 complete directory through :meth:`Result.load`, an interrupted one from its parts, with
 an ``incomplete`` event saying where the log ends.
 """
@@ -31,8 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from ..io import is_complete, jsonable, write_json_atomic
-from ..results import Event, Result, ResultError
+from servofunnel.sim.files import is_complete, jsonable, write_json_atomic
+from servofunnel.sim.results import Event, Result, ResultError
 
 __all__ = ["ChunkLog", "load_log", "rows_to_result"]
 

@@ -11,7 +11,7 @@ Two clocking modes (protocol in ``docs/rt-protocol.md``):
   request for sample ``k``, waits for its measurement until ``reply_timeout`` after the
   deadline, and replies.
 
-Sampling semantics are those of :mod:`servofunnel.sim`: a measurement that never arrives
+Sampling semantics are those of :mod:`servofunnel.sim.simulator`: a measurement that never arrives
 (lost, or dropped as stale) is a skipped sample; before the next one the online
 feedforward is advanced over the skipped steps (it does not depend on measurements), so
 controller and bench stay on the same ``t_k`` grid. Duplicated and out-of-order
@@ -19,7 +19,7 @@ measurements (``seq`` not above the last one handled) are dropped and counted; m
 datagrams are ignored and counted.
 
 Safety, per cycle, in this order: a non-finite measurement, a
-:class:`~servofunnel.feedforward.NewtonFailure`, or the error leaving the funnel
+:class:`~servofunnel.core.feedforward.NewtonFailure`, or the error leaving the funnel
 (``controller.last["outside"]``, or a ``FunnelViolation``) triggers the fault policy
 (``"hold"`` the last good command, ``"zero"``, or ``"stop"`` the run); a fault latches
 for the rest of the run and is logged as an event with its reason. Every command is then
@@ -44,12 +44,12 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import UserError
-from ..feedforward import NewtonFailure
-from ..results import Event
-from . import protocol as P
-from .log import ChunkLog
-from .timing import TimingArrays, format_summary, timing_report
+from servofunnel.core.feedforward import NewtonFailure
+from servofunnel.errors import UserError
+from servofunnel.rt import protocol as P
+from servofunnel.rt.log import ChunkLog
+from servofunnel.rt.timing import TimingArrays, format_summary, timing_report
+from servofunnel.sim.results import Event
 
 __all__ = [
     "FAULT_POLICIES",

@@ -1,7 +1,7 @@
 """The simulated bench as a UDP server: the digital twin in real time.
 
 :func:`serve` waits for a controller's hello, then runs a
-:class:`~servofunnel.sim.BenchTwin` of the experiment's bench at the experiment's rate:
+:class:`~servofunnel.sim.simulator.BenchTwin` of the experiment's bench at the experiment's rate:
 
 * **bench-clocked** (default): at every absolute deadline ``T0 + k dt`` (sleep, then spin
   the last ``spin_us``) the bench sends measurement ``k``. A command answering ``k``
@@ -40,11 +40,11 @@ from typing import Any
 
 import numpy as np
 
-from ..results import Event
-from . import protocol as P
-from .log import ChunkLog
-from .loop import RealtimeSetup, RTRunError, _raise_terminate, _Terminate, wait_until
-from .timing import format_summary, summarize
+from servofunnel.rt import protocol as P
+from servofunnel.rt.log import ChunkLog
+from servofunnel.rt.loop import RealtimeSetup, RTRunError, _raise_terminate, _Terminate, wait_until
+from servofunnel.rt.timing import format_summary, summarize
+from servofunnel.sim.results import Event
 
 __all__ = ["serve"]
 
@@ -205,8 +205,8 @@ def serve(
     RTRunError
         On an invalid option or when no hello arrives within ``wait`` seconds.
     """
-    from ..experiments.build import build_bench
-    from ..sim import BenchTwin
+    from servofunnel.experiments.build import build_bench
+    from servofunnel.sim.simulator import BenchTwin
 
     cfg = exp.config
     rate = float(cfg["rate"])

@@ -32,7 +32,7 @@ __all__ = sorted(_EXPORTS)
 
 
 def __getattr__(name: str) -> Any:
-    # Lazy: ``servofunnel.studies.cli`` (imported by the main CLI to build its parser)
+    # Lazy: ``servofunnel.cli.studies`` (imported by the main CLI to build its parser)
     # must not pull in casadi and the simulator.
     if name in _EXPORTS:
         return getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)

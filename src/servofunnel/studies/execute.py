@@ -8,14 +8,14 @@ the same code runs on a process pool or on any Dask cluster.
 
 Per-process simulator cache
 ---------------------------
-Building a :class:`~servofunnel.sim.Simulator` costs more than running it (the bench's
+Building a :class:`~servofunnel.sim.simulator.Simulator` costs more than running it (the bench's
 plant block is a long symbolic expression; its compiled kernel is cached on disk, but
 the expression is rebuilt and hashed every time). A worker therefore keeps one built
 simulator per structure (:func:`~servofunnel.studies.plan.structure_key`) and *rebinds*
 it to each new run: new bench and controller objects, new sensor, actuator and
 controller blocks (cheap), and the cached plant block with the new run's parameter
 vector ``plant.block_p`` and initial state ``plant.x0()`` (the documented contents of
-:meth:`Plant.sample_block <servofunnel.bench.plant.Plant.sample_block>`). Rebinding is
+:meth:`Plant.sample_block <servofunnel.sim.bench.plant.Plant.sample_block>`). Rebinding is
 safe only if the compiled code is identical; it is checked, not assumed: the cheap
 blocks' functions are compared with the cached ones (serialised CasADi functions) on
 every run, and the first time a structure is reused with a different bench the plant
@@ -36,7 +36,8 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
-from ..errors import UserError
+from servofunnel.errors import UserError
+from servofunnel.sim.metrics import PAPER_METRICS as METRICS
 
 __all__ = [
     "Progress",
@@ -47,7 +48,6 @@ __all__ = [
     "simulate_cached",
 ]
 
-METRICS: tuple[str, ...] = ("u_sum_t", "e_sum_t", "sigma2_u_s", "e_sum_s")
 """The four metrics of every run (SPEC section 8)."""
 
 DASK_CONNECT_TIMEOUT = "10s"
@@ -77,7 +77,7 @@ def clear_cache() -> None:
 
 
 def _fresh(cfg: dict, bench: Any, ctrl: Any) -> Any:
-    from ..sim import Simulator
+    from servofunnel.sim.simulator import Simulator
 
     return Simulator(bench, ctrl, cfg["rate"], stop_on_exit=cfg["stop_on_exit"])
 
@@ -86,7 +86,7 @@ def _rebind(entry: _Entry, cfg: dict, bench: Any, ctrl: Any) -> Any | None:
     """The cached simulator bound to a new bench and controller, or None if unsafe.
 
     The plant block (the expensive one) is compared once per new bench configuration of
-    a structure; see :meth:`Simulator.rebind <servofunnel.sim.Simulator.rebind>`.
+    a structure; see :meth:`Simulator.rebind <servofunnel.sim.simulator.Simulator.rebind>`.
     """
     check_plant = cfg["bench"] != entry.bench_cfg and not entry.plant_verified
     differs = entry.sim.rebind(bench, ctrl, check_plant=check_plant)
@@ -113,8 +113,8 @@ def simulate_cached(cfg: dict) -> Any:
         The same result as :func:`~servofunnel.experiments.build.simulate_experiment`
         (bit-identical signals and metrics).
     """
-    from ..experiments.build import build_bench, build_controller
-    from .plan import structure_key
+    from servofunnel.experiments.build import build_bench, build_controller
+    from servofunnel.studies.plan import structure_key
 
     bench = build_bench(cfg)
     ctrl = build_controller(cfg)
@@ -171,7 +171,7 @@ def run_batch(batch: Sequence[tuple[str, dict, str]]) -> list[dict[str, Any]]:
         loaded machine the difference is time spent waiting for a core) and ``worker``
         (host:pid).
     """
-    from ..experiments.build import load_experiment
+    from servofunnel.experiments.build import load_experiment
 
     worker = f"{socket.gethostname()}:{os.getpid()}"
     out = []
@@ -468,10 +468,10 @@ def run_study(
     ConfigError
         If the study file is invalid (one line).
     """
-    from ..experiments.config import ConfigError
-    from .plan import batches, expand
-    from .schema import Study, load_study
-    from .store import StudyStore
+    from servofunnel.config.schema import ConfigError
+    from servofunnel.studies.plan import batches, expand
+    from servofunnel.studies.schema import Study, load_study
+    from servofunnel.studies.store import StudyStore
 
     study = source if isinstance(source, Study) else load_study(source)
     try:

@@ -22,10 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from ..experiments.build import load_experiment
-from ..experiments.config import ConfigError, apply_overrides
-from ..experiments.schema import EXPERIMENT
-from .schema import Study, overrides_for, unset_paths
+from servofunnel.config.schema import ConfigError, apply_overrides
+from servofunnel.experiments.build import load_experiment
+from servofunnel.experiments.schema import EXPERIMENT
+from servofunnel.studies.schema import Study, overrides_for, unset_paths
 
 __all__ = ["Plan", "RunSpec", "config_value", "expand", "structure_key"]
 

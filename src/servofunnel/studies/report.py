@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from ..io import atomic_write_text
-from .execute import METRICS
-from .store import StudyStore
+from servofunnel.sim.files import atomic_write_text
+from servofunnel.sim.metrics import PAPER_METRICS as METRICS
+from servofunnel.studies.store import StudyStore
 
 __all__ = ["axis_columns", "cell_table", "study_report"]
 

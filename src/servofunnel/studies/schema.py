@@ -37,7 +37,7 @@ dotted keys of the experiment file (as ``servofunnel run --set`` uses them); eve
 checked against the experiment schema when the study is loaded.
 
 :func:`load_study` reads and validates a study; errors are one-line
-:class:`~servofunnel.experiments.config.ConfigError` messages naming the offending entry
+:class:`~servofunnel.config.schema.ConfigError` messages naming the offending entry
 (``grid[1].values: must not be empty``).
 """
 
@@ -51,8 +51,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from ..experiments.build import experiment_path
-from ..experiments.config import (
+from servofunnel.config.schema import (
     ConfigError,
     Field,
     ListOf,
@@ -62,7 +61,8 @@ from ..experiments.config import (
     load_toml,
     validate,
 )
-from ..experiments.schema import EXPERIMENT
+from servofunnel.experiments.build import experiment_path
+from servofunnel.experiments.schema import EXPERIMENT
 
 __all__ = [
     "DISTRIBUTIONS",
@@ -251,7 +251,7 @@ def _flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 
 def _literal(value: Any) -> str:
     """A TOML literal for an override value (scalars and lists)."""
-    from ..experiments.config import dump_toml
+    from servofunnel.config.schema import dump_toml
 
     return dump_toml({"v": value})[4:].strip()
 

@@ -23,9 +23,9 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from ..errors import UserError
-from ..io import write_json_atomic, write_parquet_atomic
-from .execute import METRICS
+from servofunnel.errors import UserError
+from servofunnel.sim.files import write_json_atomic, write_parquet_atomic
+from servofunnel.sim.metrics import PAPER_METRICS as METRICS
 
 __all__ = ["MANIFEST", "OUTCOME_COLUMNS", "StudyStore"]
 

@@ -1,0 +1,5 @@
+"""``python -m servofunnel.cli`` runs the command line."""
+
+from servofunnel.cli.main import main
+
+raise SystemExit(main())

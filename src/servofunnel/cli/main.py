@@ -1,0 +1,157 @@
+"""Command-line interface: ``servofunnel COMMAND ...``.
+
+Parses arguments, calls one application function, and maps every user error (bad
+config, bad option, missing file) to one line on stderr and exit status 2. No logic of
+its own lives here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, exit 2, no usage dump
+        print(f"servofunnel: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="servofunnel", description="Funnel control with servo-constraint feedforward.")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    r = sub.add_parser("run", help="run one experiment file on the simulated bench")
+    r.add_argument("file", type=Path)
+    r.add_argument("--out", type=Path, required=True, help="output directory")
+    r.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a field by dotted path, e.g. controller.feedback.funnel.c=0.4",
+    )
+    r.add_argument("--no-figure", action="store_true", help="skip the figure")
+
+    v = sub.add_parser("validate", help="check an experiment file and print the resolved config")
+    v.add_argument("file", type=Path)
+    v.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    v.add_argument("--quiet", action="store_true")
+
+    s = sub.add_parser("show", help="print status, events and metrics of a run directory")
+    s.add_argument("dir", type=Path)
+
+    rep = sub.add_parser("reproduce", help="reproduce the paper on the simulated bench")
+    rep.add_argument("--out", type=Path, default=Path("out/paper"))
+    rep.add_argument("--jobs", type=int, default=0, help="worker processes (0: all cores)")
+    rep.add_argument(
+        "--no-sensitivity", action="store_true", help="skip the bench sensitivity study"
+    )
+
+    d = sub.add_parser("demo", help="the main job: reproduce the paper into out/paper")
+    d.add_argument("--out", type=Path, default=Path("out/paper"))
+
+    ls = sub.add_parser("experiments", help="list the shipped experiment files")
+    ls.add_argument("--copy", metavar="NAME", help="print one file, to copy and edit")
+
+    from servofunnel.cli.rt import add_rt_commands
+    from servofunnel.cli.studies import add_study_commands
+
+    add_rt_commands(sub)
+    add_study_commands(sub)
+    return p
+
+
+def _cmd_run(a) -> int:
+    from servofunnel.experiments.build import load_experiment, run_experiment
+
+    exp = load_experiment(a.file, a.overrides)
+    res = run_experiment(exp, a.out, figure=not a.no_figure)
+    m = res.metrics()
+    print(f"{exp.name}: status {res.status}, " + ", ".join(f"{k} {v:.6g}" for k, v in m.items()))
+    print(f"wrote {a.out}")
+    return 0
+
+
+def _cmd_validate(a) -> int:
+    from servofunnel.experiments.build import dump_experiment, load_experiment
+
+    exp = load_experiment(a.file, a.overrides)
+    if not a.quiet:
+        print(dump_experiment(exp), end="")
+    print(f"{a.file}: valid", file=sys.stderr)
+    return 0
+
+
+def _cmd_show(a) -> int:
+    from servofunnel.experiments.build import show_run
+
+    if (a.dir / "log").is_dir():  # a real-time run's chunked log (possibly killed)
+        from servofunnel.rt.log import load_log
+
+        res = load_log(a.dir)
+        print(f"run: {a.dir.name} (real-time log)\nstatus: {res.status}\nsamples: {len(res.t)}")
+        for ev in res.events:
+            print(f"event: {ev.kind} at t = {ev.t} s: {ev.message}")
+        if len(res.t) > 1:
+            for k, v in res.metrics().items():
+                print(f"{k}: {v:.6g}")
+        return 0
+    print(show_run(a.dir), end="")
+    return 0
+
+
+def _cmd_reproduce(a) -> int:
+    from servofunnel.paper.reproduce import reproduce
+
+    reproduce(a.out, jobs=a.jobs, sensitivity=not a.no_sensitivity)
+    return 0
+
+
+def _cmd_experiments(a) -> int:
+    from servofunnel.experiments.build import experiment_text, list_experiments
+
+    if a.copy:
+        print(experiment_text(a.copy), end="")
+    else:
+        for name, desc in list_experiments():
+            print(f"{name:28s} {desc}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``servofunnel`` command."""
+    args = _parser().parse_args(argv)
+    from servofunnel.errors import UserError
+
+    handlers = {
+        "run": _cmd_run,
+        "validate": _cmd_validate,
+        "show": _cmd_show,
+        "reproduce": _cmd_reproduce,
+        "demo": _cmd_reproduce,
+        "experiments": _cmd_experiments,
+    }
+    from servofunnel.cli.rt import RT_HANDLERS
+
+    handlers.update(RT_HANDLERS)
+    if args.command == "demo":
+        args.jobs, args.no_sensitivity = 0, False
+    try:
+        if getattr(args, "handler", None) is not None:  # sub-commands that carry their own
+            return args.handler(args)
+        return handlers[args.command](args)
+    except UserError as exc:
+        print(f"servofunnel: error: {exc}", file=sys.stderr)
+        return 2
+    except FileNotFoundError as exc:
+        print(f"servofunnel: error: no such file: {exc.filename}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("servofunnel: interrupted", file=sys.stderr)
+        return 130
+

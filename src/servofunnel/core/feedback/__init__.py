@@ -1,0 +1,56 @@
+"""Feedback controllers: funnel functions and the funnel controller.
+
+* :mod:`.funnel`: funnel functions ``psi(t)`` (the paper's exponential funnel and its
+  parameter sets, constant and user-defined funnels);
+* :mod:`.controller`: the funnel controller for relative degree one (SPEC section 4);
+* :mod:`.higher_order`: the funnel controller of any relative degree (SPEC A.1), with
+  measured or observer-estimated output derivatives;
+* :mod:`.sampled`: the sampled-data (zero-order-hold) funnel controller (SPEC A.2) and its
+  design helper.
+"""
+
+from servofunnel.core.feedback.controller import FunnelController, FunnelViolation, funnel_law
+from servofunnel.core.feedback.funnel import (
+    PAPER_FUNNELS,
+    CallableFunnel,
+    ConstantFunnel,
+    ExponentialFunnel,
+    Funnel,
+    FunnelError,
+    paper_funnel,
+)
+from servofunnel.core.feedback.higher_order import (
+    DerivativeObserver,
+    FunnelControllerR,
+    error_variables,
+    funnel_alpha,
+)
+from servofunnel.core.feedback.sampled import (
+    SampledFunnelController,
+    SampledFunnelDesign,
+    SamplingTimeError,
+    SamplingTimeWarning,
+    sampled_funnel_design,
+)
+
+__all__ = [
+    "PAPER_FUNNELS",
+    "CallableFunnel",
+    "ConstantFunnel",
+    "DerivativeObserver",
+    "ExponentialFunnel",
+    "Funnel",
+    "FunnelController",
+    "FunnelControllerR",
+    "FunnelError",
+    "FunnelViolation",
+    "SampledFunnelController",
+    "SampledFunnelDesign",
+    "SamplingTimeError",
+    "SamplingTimeWarning",
+    "error_variables",
+    "funnel_alpha",
+    "funnel_law",
+    "paper_funnel",
+    "sampled_funnel_design",
+]

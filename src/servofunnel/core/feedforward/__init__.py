@@ -1,0 +1,33 @@
+"""Feedforward control from servo-constraints (inverse-model DAE, Newton per step).
+
+:class:`ServoConstraintFeedforward` solves the servo-constraint DAE by implicit Euler or
+BDF2 with a compiled Newton driver, online (one step per control period) or offline
+(:meth:`~ServoConstraintFeedforward.solve` into a :class:`FeedforwardTrajectory`);
+:class:`FeedforwardTable` reads an offline solution as a lookup table;
+:class:`LearningFeedforward` learns the tuning factors ``f_act``, ``f_fric`` online (RLS),
+safeguarded by a funnel feedback.
+"""
+
+from servofunnel.core.feedforward.learning import (
+    LEARNING_LOG_NAMES,
+    LearningError,
+    LearningFeedforward,
+)
+from servofunnel.core.feedforward.servo import (
+    FeedforwardTrajectory,
+    InconsistentInitialValues,
+    NewtonFailure,
+    ServoConstraintFeedforward,
+)
+from servofunnel.core.feedforward.table import FeedforwardTable
+
+__all__ = [
+    "LEARNING_LOG_NAMES",
+    "FeedforwardTable",
+    "FeedforwardTrajectory",
+    "InconsistentInitialValues",
+    "LearningError",
+    "LearningFeedforward",
+    "NewtonFailure",
+    "ServoConstraintFeedforward",
+]

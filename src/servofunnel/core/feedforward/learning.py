@@ -1,0 +1,447 @@
+"""Learning feedforward, safeguarded by the funnel (SPEC section 10).
+
+The paper tunes the feedforward's two factors by hand (SPEC section 3):
+``u = f_act u_ffw + f_fric + u_fb``. :class:`LearningFeedforward` estimates them online
+instead, from the data the loop already has, while a funnel feedback keeps the error in
+its funnel whatever the current estimate is:
+
+.. code-block:: text
+
+    u_k   = theta_k^T phi_k + u_fb,k,      phi_k = [u_ffw,k ; s_k]
+    s_k   = v / max(|v|, v_eps),  v = y_ref^(d)(t_k)     (direction of motion)
+    eps_k = u_fb,k                                        (what the feedforward missed)
+    update only while |v| >= v_eps  (otherwise theta and P are kept)
+    K     = P phi / (rho + phi^T P phi)
+    theta_{k+1} = clip(theta_k + K eps_k, lower, upper)
+    P_{k+1}     = (P - K phi^T P) / rho',   rho' = rho if trace(P) <= p_max else 1
+
+``theta = (f_act, f_fric)``. This is recursive least squares with exponential forgetting
+``rho`` on the input balance "the input the plant needed = the input applied", with the
+feedback's share as the prediction error (feedback-error learning): when the model is
+right the funnel feedback has nothing systematic left to do. The motion direction is
+taken from the reference, ``d = 0`` when the output is a velocity (the paper's
+``y = phi1'``: Coulomb friction acts against ``sign(phi1')``), ``d = 1`` for an angle
+output; using the reference rather than the measured signal keeps measurement noise out of
+the regressor (no errors-in-variables bias). Learning pauses while ``|v| < v_eps``: near
+standstill the friction coordinate sticks and the friction force is whatever holds it (up
+to the breakaway level), not ``f_fric s``; updating there (tried: the paper's reference
+creeps out of rest, ``|y_ref| < 0.05`` rad/s for the first 2 s) attributes the breakaway
+effort to tiny regressors and throws the estimate far off before the motion starts.
+Forgetting is suspended while ``trace(P) > p_max``, so the covariance stays bounded when
+the regressor is not exciting (at constant speed ``u_ffw = 0`` and only ``f_fric`` is
+informed). The projection onto
+``[lower, upper]`` keeps the feedforward bounded, and the funnel feedback does the rest:
+the scheme is safe as long as the feedback keeps ``||e|| < psi`` for a bounded
+feedforward, which is the funnel controller's property.
+
+The whole update (RLS with the 2x2 covariance, the projection, the combined input) is one
+CasADi expression: the sample block runs in the simulator's compiled loop, and
+:meth:`LearningFeedforward.step` calls the same expression compiled as a kernel.
+
+Run by run: :attr:`theta` after a run (or ``result.signals["f_act_hat"][-1]``) is the
+starting point of the next (``theta0=``), giving an iteration across repeated runs of the
+same reference.
+
+Example
+-------
+.. code-block:: python
+
+    from servofunnel.sim.bench import torsional_bench
+    from servofunnel.core.feedback import FunnelController, paper_funnel
+    from servofunnel.core.feedforward import LearningFeedforward, ServoConstraintFeedforward
+    from servofunnel.core.reference import paper_reference
+    from servofunnel.sim.simulator import simulate
+    from servofunnel.core.systems import torsional_oscillator
+
+    ref = paper_reference()
+    ffw = ServoConstraintFeedforward(torsional_oscillator(), ref, 1e-3)
+    fb = FunnelController(ref, paper_funnel("P_fb6"), on_boundary="saturate")
+    ctrl = LearningFeedforward(ffw, fb, theta0=(0.3, 0.0))       # start from P_ffw1
+    res = simulate(torsional_bench(), ctrl, 1000.0, 15.0)
+    print(res.signals["f_act_hat"][-1], res.signals["f_fric_hat"][-1])   # ~0.08, ~0.16
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from servofunnel.core.blocks import SampleBlock, make_block
+from servofunnel.core.feedforward.table import feedforward_on_grid
+from servofunnel.core.kernels import compile_functions
+from servofunnel.core.protocols import Controller
+
+__all__ = ["LEARNING_LOG_NAMES", "LearningError", "LearningFeedforward"]
+
+#: Log signals, in order: the two-degree-of-freedom controller's, then the estimates.
+LEARNING_LOG_NAMES: tuple[str, ...] = (
+    "y_ref",
+    "e",
+    "psi",
+    "gain",
+    "outside",
+    "u_ffw",
+    "u_fb",
+    "u",
+    "newton_iters",
+    "f_act_hat",
+    "f_fric_hat",
+    "direction",
+    "rls_trace",
+)
+
+
+class LearningError(ValueError):
+    """An argument of :class:`LearningFeedforward` is out of range."""
+
+
+def _finite(value, name: str) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise LearningError(
+            f"LearningFeedforward.{name} must be a finite number, got {value!r}"
+        ) from None
+    if not math.isfinite(v):
+        raise LearningError(f"LearningFeedforward.{name} must be finite, got {value!r}")
+    return v
+
+
+def _pair(value, name: str) -> tuple[float, float]:
+    try:
+        a, b = value
+    except (TypeError, ValueError):
+        raise LearningError(
+            f"LearningFeedforward.{name} must be a pair of numbers, got {value!r}"
+        ) from None
+    return _finite(a, f"{name}[0]"), _finite(b, f"{name}[1]")
+
+
+def _rls_update(th: ca.SX, P: ca.SX, phi: ca.SX, eps: ca.SX, p: ca.SX) -> tuple[ca.SX, ca.SX]:
+    """One projected RLS step; ``p = [rho, p_max, lo0, hi0, lo1, hi1]``."""
+    rho, p_max = p[0], p[1]
+    Pphi = ca.mtimes(P, phi)
+    K = Pphi / (rho + ca.dot(phi, Pphi))
+    th_new = th + K * eps
+    lo = ca.vertcat(p[2], p[4])
+    hi = ca.vertcat(p[3], p[5])
+    th_new = ca.fmin(hi, ca.fmax(lo, th_new))
+    rho_eff = ca.if_else(ca.trace(P) > p_max, 1.0, rho)
+    P_new = (P - ca.mtimes(K, Pphi.T)) / rho_eff
+    P_new = 0.5 * (P_new + P_new.T)  # keep it symmetric in floating point
+    return th_new, P_new
+
+
+class LearningFeedforward(Controller):
+    """``u = f_act_hat u_ffw + f_fric_hat s + u_fb`` with the factors learnt online by RLS.
+
+    Parameters
+    ----------
+    feedforward : ServoConstraintFeedforward or FeedforwardTable
+        The nominal inverse model (online solver or lookup table with ``reference``/``m``).
+    feedback : Controller
+        The funnel feedback (``FunnelController``, ``SampledFunnelController``, ...), with
+        a ``reference`` and a symbolic block; its ``u_fb`` is the learning signal.
+    theta0 : pair of float
+        Initial ``(f_act, f_fric)``, e.g. the paper's ``P_ffw1 = (0.3, 0.0)``.
+    forgetting : float
+        Forgetting factor ``rho`` in ``(0, 1]`` per sample. Default 0.9995 (memory about
+        ``1 / (1 - rho) = 2000`` samples, 2 s at 1 kHz).
+    p0 : pair of float
+        Initial covariance diagonal (> 0) for ``f_act`` and ``f_fric`` (``f_act`` multiplies
+        ``u_ffw`` in N m, about 1 on the paper's reference; ``f_fric`` a unit direction).
+        Default (0.1, 0.1). It sets the initial adaptation gain, and the adaptation runs in
+        closed loop with the feedback whose output is its error signal: with ``(1, 1)``
+        the estimate started at ``(0.08, 0)`` swung to the projection bounds (``f_fric =
+        1``) before settling at a wrong ``f_act = 0.56`` (measured, paper's bench at 1
+        kHz, funnel P_fb6); with ``(0.1, 0.1)`` every start tried converged (tests).
+    p_max : float
+        Trace bound of the covariance above which forgetting is suspended (> 0). Default
+        0.2 (the trace of the default ``p0``).
+    lower, upper : pair of float
+        Projection bounds of ``(f_act, f_fric)``; default ``(0, -1)`` and ``(1, 1)``.
+        ``lower < upper`` componentwise, and ``theta0`` must lie inside.
+    direction_order : int
+        Order ``d >= 0`` of the reference derivative whose sign is the direction of motion
+        of the friction coordinate: 0 for a velocity output (the paper's), 1 for an angle.
+    v_eps : float
+        Width (> 0, units of ``y_ref^(d)``) of the linear zone of the smooth sign, and the
+        speed below which learning pauses. Default 0.5 (4 % of the paper's final speed).
+    reference : Reference, optional
+        Taken from the feedback when omitted.
+
+    Attributes
+    ----------
+    log_names : tuple of str
+        :data:`LEARNING_LOG_NAMES`: the two-degree-of-freedom controller's signals plus
+        ``f_act_hat``, ``f_fric_hat`` (the estimates used at ``t_k``), ``direction``
+        (``s_k``) and ``rls_trace`` (``trace P``).
+    theta : numpy.ndarray
+        The current estimate (after the latest :meth:`step`).
+
+    Raises
+    ------
+    LearningError
+        On an argument out of range (the message names it and the accepted range).
+    """
+
+    def __init__(
+        self,
+        feedforward: Any,
+        feedback: Controller,
+        *,
+        theta0: Sequence[float] = (0.3, 0.0),
+        forgetting: float = 0.9995,
+        p0: Sequence[float] = (0.1, 0.1),
+        p_max: float = 0.2,
+        lower: Sequence[float] = (0.0, -1.0),
+        upper: Sequence[float] = (1.0, 1.0),
+        direction_order: int = 0,
+        v_eps: float = 0.5,
+        reference: Any | None = None,
+    ):
+        if feedforward is None:
+            raise LearningError("LearningFeedforward.feedforward is required (the nominal model)")
+        if feedback is None or not isinstance(feedback, Controller):
+            raise LearningError(
+                "LearningFeedforward.feedback must be a Controller (the funnel feedback is the "
+                f"safeguard and the learning signal), got {feedback!r}"
+            )
+        ref = (
+            reference
+            or getattr(feedback, "reference", None)
+            or getattr(feedforward, "reference", None)
+        )
+        if ref is None:
+            raise LearningError("LearningFeedforward: no reference (pass reference=)")
+        if int(ref.m) != 1:
+            raise LearningError(f"LearningFeedforward supports m = 1 output, got m = {ref.m}")
+        self.theta0 = np.array(_pair(theta0, "theta0"))
+        rho = _finite(forgetting, "forgetting")
+        if not 0.0 < rho <= 1.0:
+            raise LearningError(f"LearningFeedforward.forgetting must be in (0, 1], got {rho}")
+        self.p0 = np.array(_pair(p0, "p0"))
+        if np.any(self.p0 <= 0):
+            raise LearningError(f"LearningFeedforward.p0 must be > 0, got {tuple(self.p0)}")
+        pm = _finite(p_max, "p_max")
+        if not pm > 0:
+            raise LearningError(f"LearningFeedforward.p_max must be > 0, got {pm}")
+        self.lower = np.array(_pair(lower, "lower"))
+        self.upper = np.array(_pair(upper, "upper"))
+        if np.any(self.lower >= self.upper):
+            raise LearningError(
+                f"LearningFeedforward.lower must be < upper componentwise, got lower = "
+                f"{tuple(self.lower)}, upper = {tuple(self.upper)}"
+            )
+        if np.any(self.theta0 < self.lower) or np.any(self.theta0 > self.upper):
+            raise LearningError(
+                f"LearningFeedforward.theta0 = {tuple(self.theta0)} must lie in [lower, upper] = "
+                f"[{tuple(self.lower)}, {tuple(self.upper)}]"
+            )
+        if (
+            isinstance(direction_order, bool)
+            or int(direction_order) != direction_order
+            or not (0 <= direction_order <= ref.max_order)
+        ):
+            raise LearningError(
+                f"LearningFeedforward.direction_order must be an integer in [0, "
+                f"{min(ref.max_order, 99)}], got {direction_order!r}"
+            )
+        ve = _finite(v_eps, "v_eps")
+        if not ve > 0:
+            raise LearningError(f"LearningFeedforward.v_eps must be > 0, got {ve}")
+        if getattr(feedforward, "m", 1) != 1:
+            raise LearningError(f"feedforward has m = {feedforward.m}, expected 1")
+        self.feedforward = feedforward
+        self.feedback = feedback
+        self.reference = ref
+        self.forgetting = rho
+        self.p_max = pm
+        self.direction_order = int(direction_order)
+        self.v_eps = ve
+        self.m = 1
+        self.log_names = LEARNING_LOG_NAMES
+        self._p_rls = np.array(
+            [rho, pm, self.lower[0], self.upper[0], self.lower[1], self.upper[1]]
+        )
+        self._log = np.zeros(len(self.log_names))
+        self._views = {n: self._log[i : i + 1] for i, n in enumerate(self.log_names)}
+        self._kernel = None
+        self.theta = self.theta0.copy()
+
+    def __repr__(self) -> str:
+        return (
+            f"LearningFeedforward(theta0={tuple(self.theta0)}, forgetting={self.forgetting}, "
+            f"p0={tuple(self.p0)}, direction_order={self.direction_order})"
+        )
+
+    # ------------------------------------------------------------------ symbolic core
+    def _x0(self) -> np.ndarray:
+        """Initial learning state ``[theta (2); P (4, column-major)]``."""
+        return np.concatenate([self.theta0, np.diag(self.p0).reshape(-1, order="F")])
+
+    @staticmethod
+    def _core(x: ca.SX, u_ffw: ca.SX, v: ca.SX, u_fb: ca.SX, p: ca.SX):
+        """``(x_next, u, s, trace P)`` of one sample; ``p = [v_eps, rls params (6)]``."""
+        th = x[0:2]
+        P = ca.reshape(x[2:6], 2, 2)
+        s = v / ca.fmax(ca.fabs(v), p[0])
+        phi = ca.vertcat(u_ffw, s)
+        u = ca.dot(th, phi) + u_fb
+        th_new, P_new = _rls_update(th, P, phi, u_fb, p[1:7])
+        learn = ca.fabs(v) >= p[0]  # only while the motion is established (module docstring)
+        th_new = ca.if_else(learn, th_new, th)
+        P_new = ca.if_else(learn, P_new, P)
+        return ca.vertcat(th_new, ca.reshape(P_new, 4, 1)), u, s, ca.trace(P)
+
+    def _params(self) -> np.ndarray:
+        return np.concatenate([[self.v_eps], self._p_rls])
+
+    # ------------------------------------------------------------------ python path
+    def _build(self) -> None:
+        x = ca.SX.sym("x", 6)
+        uf = ca.SX.sym("u_ffw")
+        vin = ca.SX.sym("v")  # y_ref^(d)(t), used only without a symbolic reference
+        ub = ca.SX.sym("u_fb")
+        p = ca.SX.sym("p", 7)
+        t = ca.SX.sym("t")
+        sym = self.reference.symbolic(t, self.direction_order)
+        self._v_in = sym is None
+        v = vin if sym is None else sym[0]
+        x_next, u, s, tr = self._core(x, uf, v, ub, p)
+        fn = ca.Function("learn_step", [x, uf, vin, ub, p, t], [x_next, ca.vertcat(u, s, tr)])
+        k = compile_functions([fn]).kernel("learn_step")
+        k.inputs[4][0, :] = self._params()
+        self._kernel = k
+
+    def reset(self, t0: float = 0.0, dt: float | None = None) -> None:
+        """Reset feedforward, feedback and the estimate (to ``theta0``, covariance ``p0``).
+
+        Parameters
+        ----------
+        t0 : float
+            Start time in s.
+        dt : float, optional
+            Sampling period in s (passed to the feedback).
+        """
+        if self._kernel is None:
+            self._build()
+        ffw = self.feedforward
+        if hasattr(ffw, "reset"):
+            try:
+                ffw.reset(t0)
+            except TypeError:
+                ffw.reset()
+        self.feedback.reset(t0, dt)
+        self._kernel.inputs[0][0, :] = self._x0()
+        self._log[:] = 0.0
+        self.theta = self._kernel.inputs[0][0, 0:2]
+
+    def step(self, t: float, y: np.ndarray) -> np.ndarray:
+        """Return ``u`` for ``[t, t + dt)`` and update the estimate.
+
+        Parameters
+        ----------
+        t : float
+            Sample instant in s.
+        y : array_like of shape (1,)
+            The measurement.
+
+        Returns
+        -------
+        numpy.ndarray
+            ``u`` (1,), a view overwritten by the next step.
+
+        Raises
+        ------
+        RuntimeError
+            If :meth:`reset` was never called.
+        """
+        if self._kernel is None:
+            raise RuntimeError("LearningFeedforward.step called before reset()")
+        ffw, v = self.feedforward, self._views
+        if hasattr(ffw, "solve"):
+            u_ffw = float(ffw.step()[0])
+            v["newton_iters"][0] = ffw.last_iterations
+        else:
+            u_ffw = float(np.asarray(ffw(t)).reshape(-1)[0])
+        self.feedback.step(t, y)
+        last = self.feedback.last
+        for key in ("y_ref", "e", "psi", "gain", "outside", "u_fb"):
+            v[key][0] = last[key][0]
+        k = self._kernel
+        v["f_act_hat"][0], v["f_fric_hat"][0] = k.inputs[0][0, 0], k.inputs[0][0, 1]
+        k.inputs[1][0, 0] = u_ffw
+        if self._v_in:
+            k.inputs[2][0, 0] = float(self.reference(t, self.direction_order)[0])
+        k.inputs[5][0, 0] = t
+        k.inputs[3][0, 0] = v["u_fb"][0]
+        k.run()
+        k.inputs[0][0, :] = k.outputs[0][0]
+        u, s, tr = k.outputs[1][0]
+        v["u_ffw"][0] = u_ffw
+        v["u"][0] = u
+        v["direction"][0] = s
+        v["rls_trace"][0] = tr
+        return v["u"]
+
+    @property
+    def last(self) -> dict[str, np.ndarray]:
+        """Signals of the latest step (views, keys :attr:`log_names`)."""
+        return self._views
+
+    # ---------------------------------------------------------------- compiled path
+    def _feedforward_values(self, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        u, iters = feedforward_on_grid(self.feedforward, t_grid, 1)
+        return u.reshape(-1), iters
+
+    def sample_block(self, dt: float) -> SampleBlock | None:
+        """Return the whole update (feedforward, feedback, RLS) as one block.
+
+        ``x = [theta (2); P (4); feedback x]``, ``w = [u_ffw, newton_iters,
+        y_ref^(d); feedback w]``, ``p = [v_eps, rho, p_max, lower/upper; feedback p]``.
+        ``None`` if the feedback has no block (then :meth:`step` runs from Python).
+
+        Parameters
+        ----------
+        dt : float
+            Sampling period in s (> 0).
+        """
+        fb = self.feedback.sample_block(dt)
+        if fb is None:
+            return None
+        idx = {name: i for i, name in enumerate(fb.log_names)}
+        missing = [k for k in ("y_ref", "e", "psi", "gain", "outside", "u_fb") if k not in idx]
+        if missing:
+            raise LearningError(f"feedback block does not log {missing}")
+        n_xfb, n_wfb, n_pfb = fb.n_x, fb.n_w, fb.p.size
+        order = self.direction_order
+
+        def body(t, x, y, w, p):
+            x_fb_next, u_fb, lfb = fb.fn(t, x[6:], y, w[3:], p[7:])
+            x_next, u, s, tr = self._core(x[:6], w[0], w[2], u_fb[0], p[:7])
+            pick = [lfb[idx[k]] for k in ("y_ref", "e", "psi", "gain", "outside")]
+            log = ca.vertcat(*pick, w[0], u_fb, u, w[1], x[0], x[1], s, tr)
+            return ca.vertcat(x_next, x_fb_next), u, log
+
+        def exogenous(t_grid: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+            u_ffw, iters = self._feedforward_values(t_grid)
+            v = np.asarray(self.reference(t_grid, order)).reshape(len(t_grid))
+            return np.column_stack([u_ffw, iters, v, fb.exo(t_grid, rng)])
+
+        return make_block(
+            "learning",
+            n_x=6 + n_xfb,
+            n_in=1,
+            n_w=3 + n_wfb,
+            n_p=7 + n_pfb,
+            body=body,
+            x0=np.concatenate([self._x0(), fb.x0]),
+            p=np.concatenate([self._params(), fb.p]),
+            log_names=self.log_names,
+            exogenous=exogenous,
+        )

@@ -1,0 +1,216 @@
+"""The actuator of the simulated bench: delay, saturation, gain, first-order lag.
+
+:class:`Actuator` turns the controller's input ``u_k`` (the bench's input unit: a current
+or voltage command, not a torque) into the torque the plant feels on each integration
+substep of ``[t_k, t_k + dt)``, in this order (see ``docs/architecture.md``, *apply*):
+
+1. **delay** of ``d`` whole samples: the command acting over ``[t_k, t_k + dt)`` is
+   ``u_{k-d}``; before the first command arrives it is 0;
+2. **saturation** of the command to ``[-saturation, +saturation]`` (input units: the
+   command range of the amplifier interface);
+3. **gain**: torque command ``tau_c = gain * u`` (N m per input unit; the motor constant
+   times the amplifier's transconductance);
+4. optional first-order **lag** ``T tau' = tau_c - tau`` (the current loop's closed-loop
+   bandwidth), integrated exactly over each substep for the held command
+   ``tau_c``: ``tau(t0 + s) = tau_c + (tau(t0) - tau_c) exp(-s/T)``. The torque the
+   plant receives for a substep of length ``h`` is the exact mean over that substep,
+   ``tau_c + (tau(t0) - tau_c) (T/h) (1 - exp(-h/T))``, so the impulse delivered to the
+   plant is exact (the plant holds it constant over the substep).
+
+Block layout (:meth:`Actuator.sample_block`): ``inp = u_k`` (``m`` entries); state
+``x = [u_{k-1}, ..., u_{k-d}  (d*m, newest first); tau (m, lag state, only with a lag)]``;
+``out`` = torque for each substep, ``n_sub * m`` entries substep-major; ``log`` = the mean
+torque applied over the period (``tau`` or ``tau[i]``); ``p = [gain (m), saturation (m),
+T]`` (``T`` only with a lag), so gain, limits and time constant vary without recompiling.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import casadi as ca
+import numpy as np
+
+from servofunnel.core.blocks import SampleBlock, make_block
+from servofunnel.core.protocols import expand_names
+from servofunnel.sim.bench.integrators import BenchError
+from servofunnel.sim.bench.plant import _positive_dt, _substeps
+
+__all__ = ["Actuator"]
+
+
+def _vector(name: str, value, m: int) -> np.ndarray:
+    arr = np.atleast_1d(np.asarray(value, dtype=float)).reshape(-1)
+    if arr.size == 1:
+        arr = np.full(m, arr[0])
+    if arr.size != m:
+        raise BenchError(
+            f"Actuator.{name} must be a scalar or have m = {m} entries, got {arr.size}"
+        )
+    return arr
+
+
+class Actuator:
+    """Delay, saturation, gain and optional first-order lag between controller and plant.
+
+    Parameters
+    ----------
+    gain : float or sequence of float
+        Torque per input unit (N m per unit), finite and non-zero; one value or one per
+        input. Default 12.5 N m per unit: the hypothesis ``1 / f_act`` of the paper's best
+        feedforward tuning ``P_ffw5`` (``f_act = 0.08``, SPEC section 9), i.e. the value
+        for which that tuning is an exact motor-constant compensation. It is an inference,
+        not a measured constant.
+    saturation : float or sequence of float or None
+        Limit of the command in input units (> 0), applied before the gain; ``None`` for
+        no limit. Default 10 units: the +-10 V analog command interface of standard servo
+        amplifiers (with the default gain +-125 N m, the peak torque class of a mid-size
+        direct-drive torque motor).
+    lag : float or None
+        Time constant of the first-order torque lag in s (> 0), or ``None`` for an ideal
+        torque source. Default ``None``: the torque follows the command within the
+        substep (a current loop much faster than the sampling period).
+    delay : int
+        Transport delay in whole samples (>= 0). Default 0; a sampled controller that
+        writes its output at the start of the next period has delay 1 (see the preset).
+
+    Raises
+    ------
+    BenchError
+        On a zero or non-finite gain, a non-positive saturation or lag, or a negative or
+        non-integer delay.
+    """
+
+    def __init__(
+        self,
+        gain: float | Sequence[float] = 12.5,
+        saturation: float | Sequence[float] | None = 10.0,
+        lag: float | None = None,
+        delay: int = 0,
+    ):
+        g = np.atleast_1d(np.asarray(gain, dtype=float)).reshape(-1)
+        if g.size == 0 or not np.all(np.isfinite(g)) or np.any(g == 0):
+            raise BenchError(
+                f"Actuator.gain must be finite and non-zero (N m per unit), got {gain!r}"
+            )
+        self.gain = g if g.size > 1 else float(g[0])
+        if saturation is None:
+            self.saturation = None
+        else:
+            sat = np.atleast_1d(np.asarray(saturation, dtype=float)).reshape(-1)
+            if sat.size == 0 or np.any(np.isnan(sat)) or np.any(sat <= 0):
+                raise BenchError(
+                    f"Actuator.saturation must be > 0 (input units) or None, got {saturation!r}"
+                )
+            self.saturation = sat if sat.size > 1 else float(sat[0])
+        if lag is not None:
+            lag = float(lag)
+            if not np.isfinite(lag) or lag <= 0:
+                raise BenchError(f"Actuator.lag must be a time constant > 0 s or None, got {lag}")
+        self.lag = lag
+        if isinstance(delay, bool) or int(delay) != delay or delay < 0:
+            raise BenchError(f"Actuator.delay must be an integer >= 0 (samples), got {delay!r}")
+        self.delay = int(delay)
+
+    def params(self, m: int) -> np.ndarray:
+        """Return the block parameters ``[gain (m), saturation (m), T]`` for ``m`` inputs.
+
+        ``T`` (the lag time constant in s) is present only when :attr:`lag` is set; a
+        missing saturation is encoded as ``inf``.
+
+        Parameters
+        ----------
+        m : int
+            Number of inputs, ``>= 1``; scalar gain and saturation are broadcast to it.
+
+        Raises
+        ------
+        BenchError
+            If a vector gain or saturation does not have ``m`` entries.
+        """
+        g = _vector("gain", self.gain, m)
+        sat = (
+            np.full(m, np.inf)
+            if self.saturation is None
+            else _vector("saturation", self.saturation, m)
+        )
+        parts = [g, sat] + ([np.array([self.lag])] if self.lag is not None else [])
+        return np.concatenate(parts)
+
+    def x0(self, m: int) -> np.ndarray:
+        """Return the initial state: empty delay line (zeros) and zero torque.
+
+        Parameters
+        ----------
+        m : int
+            Number of inputs, ``>= 1``; the state has ``delay * m`` delay-line entries
+            plus ``m`` lagged torques when :attr:`lag` is set.
+        """
+        return np.zeros(self.delay * m + (m if self.lag is not None else 0))
+
+    def sample_block(self, dt: float, n_sub: int, m: int) -> SampleBlock:
+        """Return the actuator's update over one sampling period.
+
+        Parameters
+        ----------
+        dt : float
+            Sampling period in s (> 0).
+        n_sub : int
+            Plant substeps per period (>= 1): the number of torque values produced.
+        m : int
+            Number of inputs (>= 1).
+
+        Returns
+        -------
+        SampleBlock
+            ``fn(t, x, u_k, w, p) -> (x_next, torques (n_sub*m), mean torque (m))``.
+        """
+        dt = _positive_dt(dt)
+        n_sub = _substeps(n_sub, "n_sub")
+        m = _substeps(m, "m")
+        d = self.delay
+        has_lag = self.lag is not None
+        h = dt / n_sub
+        pv = self.params(m)
+
+        def body(t, x, inp, w, p):
+            gain, sat = p[:m], p[m : 2 * m]
+            buf = x[: d * m]
+            u = buf[(d - 1) * m : d * m] if d else inp
+            u = ca.fmin(ca.fmax(u, -sat), sat)
+            tau_c = gain * u
+            # (explicit d > 1 test: slicing a 1x1 SX with [:0] gives a 1x0, not a 0x1)
+            buf_next = (ca.vertcat(inp, buf[: (d - 1) * m]) if d > 1 else inp) if d else ca.SX(0, 1)
+            if not has_lag:
+                out = ca.repmat(tau_c, n_sub, 1)
+                return ca.vertcat(buf_next), out, tau_c
+            T = p[2 * m]
+            a = ca.exp(-h / T)
+            mean_factor = T / h * (1.0 - a)
+            tau = x[d * m : d * m + m]
+            outs = []
+            for _ in range(n_sub):
+                outs.append(tau_c + (tau - tau_c) * mean_factor)
+                tau = tau_c + (tau - tau_c) * a
+            total = outs[0]
+            for o in outs[1:]:
+                total = total + o
+            return ca.vertcat(buf_next, tau), ca.vertcat(*outs), total / n_sub
+
+        return make_block(
+            "actuator",
+            n_x=self.x0(m).size,
+            n_in=m,
+            n_w=0,
+            n_p=pv.size,
+            body=body,
+            x0=self.x0(m),
+            p=pv,
+            log_names=tuple(expand_names("tau", m)),
+        )
+
+    def __repr__(self) -> str:
+        return (
+            f"Actuator(gain={self.gain!r}, saturation={self.saturation!r}, lag={self.lag!r}, "
+            f"delay={self.delay})"
+        )

@@ -1,0 +1,500 @@
+"""The true plant of the simulated bench: fixed-substep explicit Runge-Kutta with friction.
+
+:class:`Plant` turns a :class:`~servofunnel.core.model.MultibodyModel` (with its *true*
+parameters) and optional dry-friction elements into a
+:class:`~servofunnel.core.blocks.SampleBlock` that advances the continuous state over one
+sampling period ``[t_k, t_k + dt)``:
+
+* state ``x = [q; v; stuck]``: coordinates, velocities, then one stick indicator per
+  friction element (1.0 while that coordinate sticks, else 0.0);
+* input ``inp``: the torque (generalised input ``u`` of the model) for each of the
+  ``substeps`` substeps, ``substeps * m`` entries, substep-major (the actuator block's
+  output);
+* output: empty; log: the mean friction force of each friction element over the period
+  (the friction impulse divided by ``dt``, names ``friction`` or ``friction[i]``);
+* parameters ``p = [true model parameters; Fc, Fs, vs, viscous of each friction
+  element]``, so one compiled kernel serves every parameter value.
+
+Integration
+-----------
+``substeps`` equal substeps of one explicit Runge-Kutta method (a
+:class:`~servofunnel.sim.bench.integrators.ButcherTable`), the torque held constant on each
+substep. Never adaptive: the cost per sample and the size of the symbolic sample map are
+fixed, and results are bit-reproducible.
+
+Accuracy without friction, measured against the exact zero-order-hold solution
+(``expm`` of the augmented matrix) for the torsional oscillator with its nominal
+parameters, random torques ``|u| <= 1`` N m held over each sample, 2 s from
+``x0 = (0.05, -0.05, 0.1, 0)`` (velocities reach 1.27 rad/s); max-norm error over all
+samples and the whole state (see ``tests/bench/test_plant.py``):
+
+===========  =========  ==========  ==========
+method       substeps   1 kHz       2 kHz
+===========  =========  ==========  ==========
+rk4          4          3.8e-10     2.3e-11
+rk4          2          6.1e-09     3.8e-10
+rk4          1          9.8e-08     6.0e-09
+rk3          4          3.4e-07     4.2e-08
+heun         4          2.3e-04     5.7e-05
+euler        4          1.3e-01     6.3e-02
+===========  =========  ==========  ==========
+
+rk4 with 4 substeps (the default) is accurate to a relative 3e-10 (1 kHz) and 2e-11
+(2 kHz), six orders of magnitude below one encoder count. The convergence orders
+measured by halving the substep (500 Hz, 4 -> 8 -> 16 substeps) are 1.04, 2.00, 3.00,
+4.00 for euler, heun, rk3, rk4.
+
+Stick-slip friction (one symbolic function, no chattering)
+----------------------------------------------------------
+For the friction coordinates ``i`` (selection matrix ``E``, ``G = E^T M^{-1} E``), every
+substep does:
+
+1. **Mode.** A coordinate sticks iff its velocity is exactly zero (the indicator in the
+   state mirrors this). For the sticking set ``D = diag(stuck)`` the constraint forces
+   ``lambda`` that keep their accelerations zero solve the masked system
+   ``(D G D + (I - D)) lambda = -D E^T M^{-1} F``, where ``F = f + B u + E F_slip``
+   includes the slip friction of the other friction coordinates. A sticking coordinate
+   with ``|lambda_i| > Fs_i`` breaks away in direction ``s_i = sign(-lambda_i)`` (the
+   direction of the net applied force). This is repeated ``n_f`` times (once per friction
+   element), so a breakaway that changes the load on another stuck coordinate is seen in
+   the same substep; for a single friction element the decision is exact, for several it
+   is a fixed-point approximation of the complementarity problem (each pass only
+   releases).
+2. **Stages.** The Runge-Kutta stages use the mode fixed at the start of the substep:
+   slipping coordinates feel ``F_slip = -s_i (Fc + (Fs - Fc) exp(-(v/vs)^2)) - c_v v``
+   with ``s_i`` held (smooth inside the stages); sticking coordinates get the constraint
+   force recomputed at each stage and their acceleration set to exactly zero, so their
+   velocity stays exactly 0 and their coordinate keeps its value to the bit.
+3. **Stop.** A slipping coordinate whose velocity reaches zero or changes sign over the
+   substep (``s_i v_i <= 0``) stops inside it. The crossing instant ``theta h`` is the
+   root of the quadratic through ``v_i(0)``, ``v_i'(0)`` and ``v_i(h)`` (linear
+   interpolation if the coordinate does not decelerate at the start; both exact for a
+   constant deceleration), and the substep is split there: slip over ``[0, theta h]``,
+   stuck at ``theta h``, then the remainder ``(1 - theta) h`` with a fresh mode decision
+   (stay stuck, or break away in the reverse direction). Whenever a coordinate becomes
+   stuck, an impulse through the mass matrix, ``Delta v = M^{-1} E P`` with
+   ``(D' G D' + (I - D')) P = -D' v_f`` (``D'`` = sticking or stopping), sets its velocity
+   to zero while keeping the already stuck ones at zero; the velocity is then set to
+   exactly 0. The impulse only removes the interpolation error of the crossing (measured
+   on the torsional bench: below 1e-7 rad/s, i.e. a few 1e-5 N m averaged over a
+   sample).
+
+A stuck coordinate is re-examined at the start of every substep, so it breaks away within
+one substep of the moment the load exceeds ``Fs`` (inside that substep the holding force
+may exceed ``Fs`` by the load change over one substep) and, while the load stays below,
+never moves: there is no chattering around zero velocity. The cost is three stage
+sequences per substep (the full substep and the two parts of a split one, selected by
+``casadi.if_else``); everything is one SX expression, generated and compiled like any
+other block.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import casadi as ca
+import numpy as np
+
+from servofunnel.core.blocks import SampleBlock, make_block
+from servofunnel.core.model import MultibodyModel
+from servofunnel.core.protocols import expand_names
+from servofunnel.sim.bench.friction import CoulombFriction
+from servofunnel.sim.bench.integrators import BenchError, ButcherTable, butcher_table
+
+__all__ = ["Plant"]
+
+
+def _positive_dt(dt: float) -> float:
+    try:
+        dt = float(dt)
+    except (TypeError, ValueError):
+        raise BenchError(f"dt must be a number of seconds, got {dt!r}") from None
+    if not np.isfinite(dt) or dt <= 0:
+        raise BenchError(f"dt must be finite and > 0 s, got {dt}")
+    return dt
+
+
+def _substeps(n, label: str = "substeps") -> int:
+    if isinstance(n, bool) or int(n) != n or n < 1:
+        raise BenchError(f"{label} must be an integer >= 1, got {n!r}")
+    return int(n)
+
+
+class Plant:
+    """The true plant: model, true parameters, friction, fixed-step integrator.
+
+    Parameters
+    ----------
+    model : MultibodyModel
+        The plant's model (symbolic); the bench's *true* dynamics.
+    p : array_like, optional
+        True parameter values, ``model.param_names`` order. Default
+        ``model.p_default`` (the nominal values: the plant equals the nominal model
+        unless told otherwise).
+    friction : sequence of CoulombFriction
+        Dry-friction elements, at most one per coordinate. Default none.
+    method : str or ButcherTable
+        Explicit Runge-Kutta method (``euler``, ``heun``, ``rk3``, ``rk4``). Default
+        ``rk4``: for the smooth, lightly damped dynamics of a multibody system the
+        classical fourth-order method is the cheapest one that is exact to rounding at
+        the control rates used here (see the accuracy table in the module docstring).
+    substeps : int
+        Fixed substeps per sampling period (>= 1). Default 4: with rk4 the error at
+        1-2 kHz is at rounding level, and the friction stop/breakaway instants are
+        resolved to a quarter of a sampling period.
+
+    Raises
+    ------
+    BenchError
+        For a wrong parameter vector, an unknown method, ``substeps < 1``, a friction
+        element that is not a :class:`CoulombFriction`, names an unknown coordinate, or
+        two elements on the same coordinate.
+    """
+
+    def __init__(
+        self,
+        model: MultibodyModel,
+        p: Sequence[float] | np.ndarray | None = None,
+        friction: Sequence[CoulombFriction] = (),
+        method: str | ButcherTable = "rk4",
+        substeps: int = 4,
+    ):
+        if not isinstance(model, MultibodyModel):
+            raise BenchError(f"Plant.model must be a MultibodyModel, got {type(model).__name__}")
+        self.model = model
+        if p is None:
+            pv = model.p_default.copy()
+        else:
+            pv = np.asarray(p, dtype=float).reshape(-1)
+            if pv.shape != model.p_default.shape:
+                raise BenchError(
+                    f"Plant.p must have {model.p_default.size} entries "
+                    f"({list(model.param_names)}), got {pv.size}"
+                )
+            if not np.all(np.isfinite(pv)):
+                raise BenchError("Plant.p must be finite")
+        self.p = pv
+        model.check_mass_matrix(model.q0, pv)
+        friction = tuple(friction)
+        for i, fr in enumerate(friction):
+            if not isinstance(fr, CoulombFriction):
+                raise BenchError(
+                    f"Plant.friction[{i}] must be a CoulombFriction, got {type(fr).__name__}"
+                )
+        idx = tuple(fr.resolve(model.coordinate_names) for fr in friction)
+        if len(set(idx)) != len(idx):
+            raise BenchError(
+                f"Plant.friction: at most one element per coordinate, got coordinates {idx}"
+            )
+        self.friction = friction
+        self.friction_index = idx
+        self.table = butcher_table(method)
+        self.substeps = _substeps(substeps)
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def n_x(self) -> int:
+        """Length of the plant state ``[q; v; stuck]``."""
+        return 2 * self.model.n + len(self.friction)
+
+    @property
+    def block_p(self) -> np.ndarray:
+        """The block's parameter vector: true model parameters, then friction parameters."""
+        parts = [self.p] + [fr.params() for fr in self.friction]
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    @property
+    def param_names(self) -> tuple[str, ...]:
+        """Names of the entries of :attr:`block_p`."""
+        names = list(self.model.param_names)
+        for i in self.friction_index:
+            cname = self.model.coordinate_names[i]
+            names += [f"friction[{cname}].{k}" for k in CoulombFriction.param_names]
+        return tuple(names)
+
+    def x0(self, q0=None, v0=None) -> np.ndarray:
+        """Return the full plant state for coordinates ``q0`` and velocities ``v0``.
+
+        Parameters
+        ----------
+        q0, v0 : array_like, optional
+            ``n`` entries each; default ``model.q0`` and ``model.v0``.
+
+        Returns
+        -------
+        numpy.ndarray
+            ``[q0; v0; stuck]`` with ``stuck_i = 1`` where the friction coordinate's
+            velocity is exactly zero.
+
+        Raises
+        ------
+        BenchError
+            If a vector has the wrong length or non-finite entries.
+        """
+        n = self.model.n
+        out = []
+        for label, val, default in (("q0", q0, self.model.q0), ("v0", v0, self.model.v0)):
+            arr = default.copy() if val is None else np.asarray(val, dtype=float).reshape(-1)
+            if arr.shape != (n,):
+                raise BenchError(f"Plant.x0: {label} must have {n} entries, got {arr.size}")
+            if not np.all(np.isfinite(arr)):
+                raise BenchError(f"Plant.x0: {label} must be finite")
+            out.append(arr)
+        stuck = np.array([1.0 if out[1][i] == 0.0 else 0.0 for i in self.friction_index])
+        return np.concatenate([out[0], out[1], stuck])
+
+    # ---------------------------------------------------------------- symbolics
+    def _dynamics(self, q, v, tau, pm):
+        fns = self.model.functions
+        M = fns["M"](q, pm)
+        F0 = fns["f"](q, v, pm) + ca.mtimes(fns["B"](q, pm), tau)
+        return M, F0
+
+    def _masked_solve(self, G, d, rhs):
+        """Solve ``(D G D + I - D) z = D rhs``; entries outside the mask are exactly 0."""
+        nf = len(d)
+        if nf == 1:
+            z = [ca.if_else(d[0], rhs[0] / G[0, 0], 0.0)]
+            return ca.vertcat(*z)
+        D = ca.diag(ca.vertcat(*d))
+        K = ca.mtimes([D, G, D]) + ca.SX.eye(nf) - D
+        z = ca.solve(K, ca.mtimes(D, rhs))
+        return ca.vertcat(*[ca.if_else(d[i], z[i], 0.0) for i in range(nf)])
+
+    def _phase(self, q, v, tau, pm, pf, h, force_stop=None):
+        """Integrate over ``h`` with the mode decided at the start (steps 1-3 of the scheme).
+
+        Returns ``(q, v, stuck, friction impulse, stopped, theta)``: ``stopped[j]`` marks
+        coordinates that stopped during the phase, ``theta[j]`` their crossing instant as a
+        fraction of ``h`` (linear interpolation of the velocity; 1 where none stopped).
+        ``force_stop[j]`` ends the phase with coordinate ``j`` stuck even without a sign
+        change (used to end the first part of a split substep exactly at the crossing).
+        """
+        model = self.model
+        n = model.n
+        idx = self.friction_index
+        nf = len(idx)
+        E = np.zeros((n, nf))
+        for j, i in enumerate(idx):
+            E[i, j] = 1.0
+        E = ca.DM(E)
+
+        def slip_forces(vv, d, s):
+            return ca.vertcat(
+                *[
+                    ca.if_else(
+                        d[j],
+                        0.0,
+                        CoulombFriction.slip_force(
+                            vv[i], s[j], pf[j], self.friction[j].Fs != self.friction[j].Fc
+                        ),
+                    )
+                    for j, i in enumerate(idx)
+                ]
+            )
+
+        def constraint(qq, vv, d, s):
+            M, F0 = self._dynamics(qq, vv, tau, pm)
+            X = ca.solve(M, ca.horzcat(F0, E))
+            a0, MinvE = X[:, 0], X[:, 1:]
+            G = ca.mtimes(E.T, MinvE)
+            Fs_ = slip_forces(vv, d, s)
+            bf = ca.mtimes(E.T, a0) + ca.mtimes(G, Fs_)
+            lam = self._masked_solve(G, d, -bf)
+            return a0, MinvE, Fs_, lam
+
+        # 1. mode at the start of the phase
+        d = [v[i] == 0 for i in idx]
+        s = [ca.sign(v[i]) for i in idx]
+        for _ in range(nf):
+            _, _, _, lam = constraint(q, v, d, s)
+            exceed = [ca.logic_and(d[j], ca.fabs(lam[j]) > pf[j][1]) for j in range(nf)]
+            s = [ca.if_else(exceed[j], ca.sign(-lam[j]), s[j]) for j in range(nf)]
+            d = [ca.if_else(exceed[j], 0.0, d[j]) for j in range(nf)]
+
+        # 2. Runge-Kutta stages with the mode held; y = [q; v; friction impulse]
+        def rhs(_t, y):
+            qq, vv = y[:n], y[n : 2 * n]
+            a0, MinvE, Fs_, lam = constraint(qq, vv, d, s)
+            a = a0 + ca.mtimes(MinvE, Fs_ + lam)
+            a = ca.vertcat(*[a[k] for k in range(n)])
+            for j, i in enumerate(idx):
+                a[i] = ca.if_else(d[j], 0.0, a[i])
+            return ca.vertcat(vv, a, Fs_ + lam)
+
+        y = self.table.step(rhs, 0.0, ca.vertcat(q, v, ca.SX.zeros(nf)), h)
+        q1 = ca.vertcat(*[y[k] for k in range(n)])
+        v1 = ca.vertcat(*[y[n + k] for k in range(n)])
+        J = y[2 * n :]
+        for j, i in enumerate(idx):
+            q1[i] = ca.if_else(d[j], q[i], q1[i])
+            v1[i] = ca.if_else(d[j], 0.0, v1[i])
+
+        # 3. stop: a slipping coordinate that reached zero velocity or reversed
+        stop = [ca.logic_and(ca.logic_not(d[j]), s[j] * v1[i] <= 0) for j, i in enumerate(idx)]
+        # crossing instant: root of the quadratic through v(0), v'(0) and v(h); linear
+        # interpolation where the quadratic does not apply (no deceleration at the start)
+        a_start = rhs(0.0, ca.vertcat(q, v, ca.SX.zeros(nf)))[n : 2 * n]
+        theta = []
+        for j, i in enumerate(idx):
+            sv0, sv1, sa0 = s[j] * v[i], s[j] * v1[i], s[j] * a_start[i] * h
+            lin = sv0 / (sv0 - sv1)
+            c2 = sv1 - sv0 - sa0
+            disc = sa0 * sa0 - 4.0 * c2 * sv0
+            quad = 2.0 * sv0 / (-sa0 + ca.sqrt(ca.fmax(disc, 0.0)))
+            th = ca.if_else(ca.logic_and(sa0 < 0, disc >= 0), quad, lin)
+            theta.append(ca.if_else(stop[j], ca.fmin(1.0, ca.fmax(0.0, th)), 1.0))
+        if force_stop is not None:
+            stop = [
+                ca.logic_or(stop[j], ca.logic_and(ca.logic_not(d[j]), force_stop[j]))
+                for j in range(nf)
+            ]
+        d2 = [ca.logic_or(d[j], stop[j]) for j in range(nf)]
+        any_stop = stop[0]
+        for j in range(1, nf):
+            any_stop = ca.logic_or(any_stop, stop[j])
+        M1 = self.model.functions["M"](q1, pm)
+        MinvE1 = ca.solve(M1, E)
+        G1 = ca.mtimes(E.T, MinvE1)
+        vf = ca.vertcat(*[v1[i] for i in idx])
+        P = self._masked_solve(G1, d2, -vf)
+        v1 = ca.if_else(any_stop, v1 + ca.mtimes(MinvE1, P), v1)
+        v1 = ca.vertcat(*[v1[k] for k in range(n)])
+        for j, i in enumerate(idx):
+            v1[i] = ca.if_else(d2[j], 0.0, v1[i])
+        J = J + ca.if_else(any_stop, P, ca.SX.zeros(nf))
+        stuck = ca.vertcat(*[ca.if_else(d2[j], 1.0, 0.0) for j in range(nf)])
+        return q1, v1, stuck, J, stop, theta, any_stop
+
+    def _substep_function(self, h: float) -> ca.Function:
+        """One substep with stick-slip friction as a function with a real branch.
+
+        ``substep(q, v, tau, pm, pf) -> (q, v, stuck, friction impulse)``. If a
+        coordinate stops inside the substep, the substep is split at the (first)
+        crossing instant: slip up to the crossing, stuck there, then the remainder with
+        a fresh mode decision (stay stuck, or break away in the other direction).
+
+        The split costs two more stage sequences but is rare (a stop or reversal), so it
+        is generated as a short-circuit conditional: the compiled code evaluates it only
+        in the substeps that need it, not in every substep as a symbolic ``if_else``
+        would.
+        """
+        model = self.model
+        n, m = model.n, model.m
+        nf = len(self.friction_index)
+        q, v = ca.SX.sym("q", n), ca.SX.sym("v", n)
+        tau, pm = ca.SX.sym("tau", m), ca.SX.sym("pm", model.p_default.size)
+        pfs = ca.SX.sym("pf", 4 * nf)
+        pf = [pfs[4 * j : 4 * j + 4] for j in range(nf)]
+        qA, vA, stA, JA, stopA, thA, anyA = self._phase(q, v, tau, pm, pf, h)
+        th = thA[0]
+        for j in range(1, nf):
+            th = ca.fmin(th, thA[j])
+        first = ca.vertcat(*[ca.logic_and(stopA[j], thA[j] <= th) for j in range(nf)])
+        # common subexpressions (e.g. the first stage and the crossing's start slope) once
+        outA = ca.cse([ca.vertcat(qA, vA, stA, JA), th, first, anyA])
+        fA = ca.Function("plant_slip", [q, v, tau, pm, pfs], outA)
+        ths, firsts = ca.SX.sym("th"), ca.SX.sym("first", nf)
+        fstop = [firsts[j] for j in range(nf)]
+        qB, vB, _, JB, _, _, _ = self._phase(q, v, tau, pm, pf, ths * h, force_stop=fstop)
+        qC, vC, stC, JC, _, _, _ = self._phase(qB, vB, tau, pm, pf, (1.0 - ths) * h)
+        fBC = ca.Function(
+            "plant_split",
+            [q, v, tau, pm, pfs, ths, firsts],
+            [ca.cse(ca.vertcat(qC, vC, stC, JB + JC))],
+        )
+        Q, V = ca.MX.sym("q", n), ca.MX.sym("v", n)
+        T, PM, PF = ca.MX.sym("tau", m), ca.MX.sym("pm", pm.numel()), ca.MX.sym("pf", 4 * nf)
+        outA, thM, firstM, anyM = fA(Q, V, T, PM, PF)
+        out = ca.if_else(anyM, fBC(Q, V, T, PM, PF, thM, firstM), outA, True)
+        return ca.Function("plant_substep", [Q, V, T, PM, PF], [out])
+
+    def _substep_smooth(self, q, v, tau, pm, h):
+        n = self.model.n
+
+        def rhs(_t, y):
+            qq, vv = y[:n], y[n:]
+            M, F0 = self._dynamics(qq, vv, tau, pm)
+            return ca.vertcat(vv, ca.solve(M, F0))
+
+        y = self.table.step(rhs, 0.0, ca.vertcat(q, v), h)
+        return y[:n], y[n:]
+
+    def sample_block(self, dt: float, substeps: int | None = None) -> SampleBlock:
+        """Return the plant's update over one sampling period as a :class:`SampleBlock`.
+
+        Parameters
+        ----------
+        dt : float
+            Sampling period in s (> 0).
+        substeps : int, optional
+            Substeps per period; default :attr:`substeps`. The actuator block must
+            deliver the same number of torque values.
+
+        Returns
+        -------
+        SampleBlock
+            ``fn(t, x, inp, w, p) -> (x_next, [], friction mean)``, with
+            ``x0 = self.x0()`` and ``p = self.block_p``.
+        """
+        dt = _positive_dt(dt)
+        ns = self.substeps if substeps is None else _substeps(substeps)
+        model = self.model
+        n, m = model.n, model.m
+        npm = model.p_default.size
+        nf = len(self.friction)
+        h = dt / ns
+
+        log_names = tuple(expand_names("friction", nf)) if nf else ()
+        if not nf:
+
+            def body(t, x, inp, w, p):
+                pm = p[:npm]
+                q, v = x[:n], x[n : 2 * n]
+                for k in range(ns):
+                    q, v = self._substep_smooth(q, v, inp[k * m : (k + 1) * m], pm, h)
+                return ca.vertcat(q, v), ca.SX(0, 1), ca.SX(0, 1)
+
+            return make_block(
+                "plant",
+                n_x=self.n_x,
+                n_in=ns * m,
+                n_w=0,
+                n_p=self.block_p.size,
+                body=body,
+                x0=self.x0(),
+                p=self.block_p,
+                log_names=log_names,
+            )
+
+        sub = self._substep_function(h)
+        t = ca.MX.sym("t")
+        x = ca.MX.sym("x", self.n_x)
+        inp = ca.MX.sym("inp", ns * m)
+        w = ca.MX.sym("w", 0)
+        p = ca.MX.sym("p", self.block_p.size)
+        pm, pf = p[:npm], p[npm:]
+        q, v, stuck = x[:n], x[n : 2 * n], x[2 * n :]
+        J = ca.MX.zeros(nf)
+        for k in range(ns):
+            out = sub(q, v, inp[k * m : (k + 1) * m], pm, pf)
+            q, v = out[:n], out[n : 2 * n]
+            stuck, J = out[2 * n : 2 * n + nf], J + out[2 * n + nf :]
+        fn = ca.Function(
+            "plant",
+            [t, x, inp, w, p],
+            [ca.vertcat(q, v, stuck), ca.MX(0, 1), J / dt],
+            ["t", "x", "inp", "w", "p"],
+            ["x_next", "out", "log"],
+        )
+        return SampleBlock(name="plant", fn=fn, x0=self.x0(), p=self.block_p, log_names=log_names)
+
+    def __repr__(self) -> str:
+        fr = ", ".join(
+            f"{self.model.coordinate_names[i]}: Fc={f.Fc:g}, Fs={f.Fs:g}"
+            for f, i in zip(self.friction, self.friction_index)
+        )
+        return (
+            f"Plant({self.model.name!r}, method={self.table.name}, substeps={self.substeps}, "
+            f"friction=[{fr}])"
+        )

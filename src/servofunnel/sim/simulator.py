@@ -1,0 +1,792 @@
+"""The sampled-data simulator: one bench, one controller, one compiled sample map.
+
+Sampling semantics
+------------------
+This module owns the one definition (also in ``docs/architecture.md``; the real-time
+loop in :mod:`servofunnel.rt` follows it). Samples are taken at ``t_k = k * dt``,
+``k = 0 .. N-1`` with ``N = round(duration / dt) + 1``. At every ``t_k``, in this order:
+
+1. **measure** - the sensor chain reads the plant's continuous state at ``t_k`` and
+   produces ``y_k`` (quantisation, finite-difference velocity, filter, noise);
+2. **compute** - the controller computes ``u_k = step(t_k, y_k)``;
+3. **apply** - the actuator takes ``u_k``; with a delay of ``d`` samples the input acting
+   over ``[t_k, t_{k+1})`` is ``u_{k-d}`` (zero before the first arrives), converted to
+   torque, saturated and possibly lagged;
+4. **hold** - the plant integrates over ``[t_k, t_{k+1})`` in fixed substeps with that
+   input held (zero-order hold).
+
+Everything logged at index ``k`` refers to ``t_k``: the measurement, the true output, the
+controller's signals, the torque applied over the following period, the plant state.
+
+Implementation
+--------------
+The bench's sensor, actuator and plant blocks and the controller's block
+(:class:`~servofunnel.core.blocks.SampleBlock`) are composed symbolically into one function
+``sample(t_k, X_k, w_k, p) -> (X_{k+1}, log_k)``, generated as C and run for all samples
+by a small C loop that stops at the first event (error outside the funnel, divergence,
+non-finite state). A controller without a symbolic form (``sample_block`` returns
+``None``) is called from Python between two compiled halves of the same map: slower,
+same semantics.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import time
+from dataclasses import dataclass, replace
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from servofunnel.core.blocks import SampleBlock
+from servofunnel.core.feedforward import NewtonFailure
+from servofunnel.core.kernels import backend, compile_functions
+from servofunnel.core.protocols import Controller, expand_names
+from servofunnel.sim.results import Event, Result, collect_versions
+
+__all__ = ["BenchTwin", "Simulator", "simulate"]
+
+_DRIVER_C = r"""
+#include <math.h>
+#include <stdlib.h>
+#include <string.h>
+/* Run the generated sf_sample for up to N samples; stop early on an event.
+   Returns 0 (all samples), 1 (non-finite state), 2 + j (stop flag j set), -1 (kernel error).
+   *k_done is the number of samples logged. LOG is signal-major (nlog rows of N samples),
+   so every signal comes out as one contiguous array. */
+int sf_run(long long N, const double* t, double* x, long long nx, const double* W,
+           long long nw, const double* P, double* LOG, long long nlog,
+           const long long* stop_idx, long long n_stop, long long* k_done) {
+    long long sz_arg, sz_res, sz_iw, sz_w, k, j;
+    int status = 0;
+    sf_sample_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
+    const double** arg = (const double**)malloc(sizeof(double*) * (sz_arg > 4 ? sz_arg : 4));
+    double** res = (double**)malloc(sizeof(double*) * (sz_res > 2 ? sz_res : 2));
+    long long* iw = (long long*)malloc(sizeof(long long) * (sz_iw > 1 ? sz_iw : 1));
+    double* w = (double*)malloc(sizeof(double) * (sz_w > 1 ? sz_w : 1));
+    double* xn = (double*)malloc(sizeof(double) * (nx > 1 ? nx : 1));
+    double* lk = (double*)malloc(sizeof(double) * (nlog > 1 ? nlog : 1));
+    *k_done = 0;
+    for (k = 0; k < N; ++k) {
+        arg[0] = t + k; arg[1] = x; arg[2] = W + k * nw; arg[3] = P;
+        res[0] = xn; res[1] = lk;
+        if (sf_sample(arg, res, iw, w, 0)) { status = -1; break; }
+        for (j = 0; j < nlog; ++j) LOG[j * N + k] = lk[j];
+        *k_done = k + 1;
+        for (j = 0; j < n_stop; ++j) {
+            if (lk[stop_idx[j]] != 0.0) { status = 2 + (int)j; break; }
+        }
+        if (status) break;
+        for (j = 0; j < nx; ++j) {
+            if (!isfinite(xn[j])) { status = 1; break; }
+        }
+        if (status) break;
+        memcpy(x, xn, sizeof(double) * nx);
+    }
+    free(arg); free(res); free(iw); free(w); free(xn); free(lk);
+    return status;
+}
+"""
+
+_STOP_FLAGS = ("outside", "diverged")
+
+
+def _group(names: tuple[str, ...], log: np.ndarray) -> dict[str, np.ndarray]:
+    """``log`` is signal-major: ``log[i]`` holds signal ``names[i]`` for every sample."""
+    """Regroup flat log columns ``a``, ``b[0]``, ``b[1]`` into named signals."""
+    out: dict[str, list[tuple[int, np.ndarray]]] = {}
+    for i, name in enumerate(names):
+        if name.endswith("]") and "[" in name:
+            base, idx = name[:-1].split("[", 1)
+            out.setdefault(base, []).append((int(idx), log[i]))
+        else:
+            out.setdefault(name, []).append((-1, log[i]))
+    signals: dict[str, np.ndarray] = {}
+    for base, cols in out.items():
+        if len(cols) == 1 and cols[0][0] == -1:
+            signals[base] = cols[0][1]
+        else:
+            cols.sort(key=lambda c: c[0])
+            signals[base] = np.column_stack([c[1] for c in cols])
+    return signals
+
+
+@dataclass(frozen=True)
+class _Layout:
+    names: tuple[str, ...]
+    n_x: int
+    n_w: int
+    n_p: int
+    x_slices: dict[str, slice]
+    w_slices: dict[str, slice]
+    p_slices: dict[str, slice]
+
+
+class Simulator:
+    """A bench and a controller composed into one compiled sample map.
+
+    Build once, run many times (different durations, seeds, initial states, and
+    parameter values through ``bench``-independent ``p`` overrides).
+
+    Parameters
+    ----------
+    bench : Bench
+        The simulated bench (:func:`servofunnel.sim.bench.torsional_bench` or your own):
+        provides ``model`` (true plant model), ``plant`` (with ``p`` and ``x0``) and
+        ``blocks(dt, substeps)`` returning the sensor, actuator and plant blocks.
+    controller : Controller or None
+        Any controller of the common protocol (``None``: bench only, see
+        :class:`BenchTwin`).
+    rate : float
+        Sampling rate in Hz (> 0).
+    substeps : int, optional
+        Plant integration substeps per sample (default: the bench's).
+    divergence_limit : float, optional
+        A run whose true output exceeds this magnitude ends with status
+        ``"diverged"``. Default ``1e3 * (1 + max |y_ref|)`` per run.
+    stop_on_exit : bool
+        End the run when the error leaves the funnel (default). If false, the event is
+        recorded and the run continues under the controller's boundary policy.
+
+    Raises
+    ------
+    ValueError
+        On a non-positive rate or substep count.
+    """
+
+    def __init__(
+        self,
+        bench: Any,
+        controller: Controller | None,
+        rate: float,
+        *,
+        substeps: int | None = None,
+        divergence_limit: float | None = None,
+        stop_on_exit: bool = True,
+    ):
+        if not np.isfinite(rate) or rate <= 0:
+            raise ValueError(f"rate must be > 0 Hz, got {rate}")
+        if substeps is not None and (int(substeps) != substeps or substeps < 1):
+            raise ValueError(f"substeps must be an integer >= 1, got {substeps}")
+        self.bench = bench
+        self.controller = controller
+        self.rate = float(rate)
+        self.dt = 1.0 / self.rate
+        self.divergence_limit = divergence_limit
+        self.stop_on_exit = bool(stop_on_exit)
+        self._signatures: dict[str, str] | None = None
+        self.model = bench.model
+        sensor, actuator, plant = bench.blocks(self.dt, substeps)
+        self.blocks = {"sensor": sensor, "actuator": actuator, "plant": plant}
+        cblock = controller.sample_block(self.dt) if controller is not None else None
+        self.compiled_controller = cblock is not None
+        if cblock is not None:
+            self.blocks["controller"] = cblock
+        self._build()
+
+    # ----------------------------------------------------------------- building
+    def _build(self) -> None:
+        b = self.blocks
+        sensor, actuator, plant = b["sensor"], b["actuator"], b["plant"]
+        ctrl: SampleBlock | None = b.get("controller")
+        model = self.model
+        n, m = model.n, model.m
+        order = ["plant", "sensor", "controller", "actuator"]
+        x_sl: dict[str, slice] = {}
+        w_sl: dict[str, slice] = {}
+        p_sl: dict[str, slice] = {}
+        ix = iw = ip = 0
+        for name in order:
+            blk = b.get(name)
+            if blk is None:
+                continue
+            x_sl[name] = slice(ix, ix + blk.n_x)
+            ix += blk.n_x
+            w_sl[name] = slice(iw, iw + blk.n_w)
+            iw += blk.n_w
+            p_sl[name] = slice(ip, ip + blk.fn.numel_in(4))
+            ip += blk.fn.numel_in(4)
+        # extra parameters: model params (true output) and divergence limit
+        p_sl["model"] = slice(ip, ip + model.p_default.size)
+        ip += model.p_default.size
+        p_sl["limit"] = slice(ip, ip + 1)
+        ip += 1
+        # extra exogenous: the reference (for y_ref/e when the controller has no block)
+        if ctrl is None:
+            w_sl["reference"] = slice(iw, iw + m)
+            iw += m
+
+        # composed in MX: each block stays its own (SX or MX) function in the generated
+        # code, and short-circuit branches inside blocks survive composition
+        t = ca.MX.sym("t")
+        X = ca.MX.sym("X", ix)
+        W = ca.MX.sym("W", iw)
+        P = ca.MX.sym("P", ip)
+        U = ca.MX.sym("U", m)  # controller output (Python path only)
+
+        def part(v, name, sl):
+            s = sl.get(name)
+            return v[s] if s is not None and s.stop > s.start else ca.MX(0, 1)
+
+        xp = part(X, "plant", x_sl)
+        qv = xp[: 2 * n]
+        xs_next, y, ls = sensor.fn(
+            t, part(X, "sensor", x_sl), qv, part(W, "sensor", w_sl), part(P, "sensor", p_sl)
+        )
+        y_true = model.functions["h"](qv[:n], qv[n:], part(P, "model", p_sl))
+
+        def rest(u, xc_next, lc):
+            xa_next, tau, la = actuator.fn(
+                t,
+                part(X, "actuator", x_sl),
+                u,
+                part(W, "actuator", w_sl),
+                part(P, "actuator", p_sl),
+            )
+            xp_next, _, lp = plant.fn(t, xp, tau, part(W, "plant", w_sl), part(P, "plant", p_sl))
+            parts = [xp_next, xs_next]
+            if ctrl is not None:
+                parts.append(xc_next)
+            parts.append(xa_next)
+            X_next = ca.vertcat(*parts)
+            diverged = ca.if_else(ca.norm_inf(y_true) > P[p_sl["limit"].start], 1.0, 0.0)
+            return X_next, ca.vertcat(y, y_true, lc, la, ls, lp, qv, diverged)
+
+        yn = expand_names("y", model.n_out)
+        ytn = expand_names("y_true", model.n_out)
+        tail_names = (
+            tuple(s if s.split("[")[0] == "tau" else f"actuator.{s}" for s in actuator.log_names)
+            + tuple(f"sensor.{s}" for s in sensor.log_names)
+            + tuple(f"plant.{s}" for s in plant.log_names)
+            + tuple(expand_names("q", n))
+            + tuple(expand_names("v", n))
+            + ("diverged",)
+        )
+        if ctrl is not None:
+            xc_next, u, lc = ctrl.fn(
+                t,
+                part(X, "controller", x_sl),
+                y,
+                part(W, "controller", w_sl),
+                part(P, "controller", p_sl),
+            )
+            X_next, log = rest(u, xc_next, lc)
+            names = (*yn, *ytn, *ctrl.log_names, *tail_names)
+            fns = [ca.Function("sf_sample", [t, X, W, P], [X_next, log])]
+            extra = _DRIVER_C
+        else:
+            X_next, log = rest(U, None, ca.MX(0, 1))
+            names = (*yn, *ytn, *tail_names)
+            fns = [
+                ca.Function("sf_measure", [t, X, W, P], [y]),
+                ca.Function("sf_advance", [t, X, U, W, P], [X_next, log]),
+            ]
+            extra = ""
+        self._layout = _Layout(names, ix, iw, ip, x_sl, w_sl, p_sl)
+        self._lib = compile_functions(fns, extra)
+        if ctrl is not None:
+            self._kernel = self._lib.kernel("sf_sample")
+            if self._lib.lib is not None:
+                run = self._lib.symbol("sf_run")
+                run.restype = ctypes.c_int
+                run.argtypes = [
+                    ctypes.c_longlong,
+                    ctypes.c_void_p,
+                    ctypes.c_void_p,
+                    ctypes.c_longlong,
+                    ctypes.c_void_p,
+                    ctypes.c_longlong,
+                    ctypes.c_void_p,
+                    ctypes.c_void_p,
+                    ctypes.c_longlong,
+                    ctypes.c_void_p,
+                    ctypes.c_longlong,
+                    ctypes.c_void_p,
+                ]
+                self._run_c = run
+            else:
+                self._run_c = None
+        else:
+            self._measure = self._lib.kernel("sf_measure")
+            self._advance = self._lib.kernel("sf_advance")
+
+    def rebind(self, bench: Any, controller: Controller, *, check_plant: bool = True) -> str | None:
+        """Bind this compiled map to another bench and controller of the same structure.
+
+        Building a simulator costs more than a run (the plant's symbolic block is long
+        and its code is generated and hashed). A study that varies only numbers (true
+        parameters, gains, the funnel, noise) can reuse the compiled map: the new pair's
+        blocks must generate exactly the same code (compared as serialised CasADi
+        functions); their parameter vectors, initial states and exogenous data are then
+        taken from the new pair.
+
+        Parameters
+        ----------
+        bench : Bench
+            The new bench.
+        controller : Controller
+            The new controller (must have a symbolic block, as the bound one).
+        check_plant : bool
+            Also build and compare the new plant block (the expensive one). Pass
+            ``False`` only when the plant's structure is known to be unchanged, e.g. after
+            one successful check for the same plant configuration.
+
+        Returns
+        -------
+        str or None
+            ``None`` if rebound; else the name of the first block that differs
+            (``"controller"``, ``"sensor"``, ``"actuator"``, ``"plant"``) and nothing
+            is changed.
+        """
+        if not self.compiled_controller:
+            return "controller"
+        cblock = controller.sample_block(self.dt)
+        if cblock is None:
+            return "controller"
+        substeps = bench.plant.substeps
+        new = {
+            "sensor": bench.sensor.sample_block(self.dt, bench.model, bench.plant.p),
+            "actuator": bench.actuator.sample_block(self.dt, substeps, bench.model.m),
+            "controller": cblock,
+        }
+        if check_plant:
+            new["plant"] = bench.plant.sample_block(self.dt, substeps)
+        if self._signatures is None:
+            self._signatures = {k: blk.fn.serialize() for k, blk in self.blocks.items()}
+        for k, blk in new.items():  # the cheap blocks first, the plant last
+            if blk.fn.serialize() != self._signatures[k]:
+                return k
+        old = self.blocks["plant"]
+        new["plant"] = replace(old, p=bench.plant.block_p, x0=bench.plant.x0())
+        self.bench, self.model, self.controller = bench, bench.model, controller
+        self.blocks = {k: new[k] for k in self.blocks}
+        return None
+
+    # ------------------------------------------------------------------ running
+    def initial_state(self, q0=None, v0=None) -> np.ndarray:
+        """Return the composed initial state ``X_0`` for plant initial values ``(q0, v0)``.
+
+        The sensor, controller and actuator parts start from their blocks' ``x0``.
+
+        Parameters
+        ----------
+        q0, v0 : array_like, shape (n,), optional
+            Plant coordinates and velocities (SI units of the model's coordinates);
+            ``None`` (default) uses the model's ``q0`` / ``v0``
+            (see :meth:`servofunnel.sim.bench.plant.Plant.x0`).
+        """
+        lay = self._layout
+        X0 = np.zeros(lay.n_x)
+        plant = self.bench.plant
+        X0[lay.x_slices["plant"]] = plant.x0(q0, v0)
+        for name in ("sensor", "controller", "actuator"):
+            blk = self.blocks.get(name)
+            if blk is not None:
+                X0[lay.x_slices[name]] = blk.x0
+        return X0
+
+    def parameters(self, y_ref_max: float) -> np.ndarray:
+        """Return the parameter vector ``p`` of the composed map.
+
+        Parameters
+        ----------
+        y_ref_max : float
+            Peak magnitude ``max |y_ref|`` of the run's reference (output units, >= 0);
+            sets the divergence limit ``1e3 * (1 + y_ref_max)`` unless
+            ``divergence_limit`` was given.
+        """
+        lay = self._layout
+        P = np.zeros(lay.n_p)
+        for name, blk in self.blocks.items():
+            P[lay.p_slices[name]] = blk.p
+        P[lay.p_slices["model"]] = self.bench.plant.p
+        limit = self.divergence_limit
+        P[lay.p_slices["limit"]] = limit if limit is not None else 1e3 * (1.0 + y_ref_max)
+        return P
+
+    def run(self, duration: float, seed: int = 0, *, q0=None, v0=None) -> Result:
+        """Simulate ``duration`` seconds; return a :class:`~servofunnel.sim.results.Result`.
+
+        A run that leaves the funnel (when ``stop_on_exit``), diverges or produces a
+        non-finite state ends early with that status and keeps every sample up to the
+        event.
+
+        Parameters
+        ----------
+        duration : float
+            Simulated time in s (finite, > 0); the grid has ``round(duration / dt) + 1``
+            samples starting at ``t = 0``.
+        seed : int
+            Seed of all randomness (measurement noise); equal seeds give bit-equal runs.
+            Default 0.
+        q0, v0 : array_like, shape (n,), optional
+            Plant initial coordinates and velocities (default: the bench's, at rest).
+
+        Raises
+        ------
+        ValueError
+            If ``duration`` is not finite and > 0.
+        """
+        if not np.isfinite(duration) or duration <= 0:
+            raise ValueError(f"duration must be > 0 s, got {duration}")
+        self._t_start = time.perf_counter()
+        lay = self._layout
+        N = round(duration / self.dt) + 1
+        t_grid = np.arange(N) * self.dt
+        W = np.zeros((N, lay.n_w))
+        events: list[Event] = []
+        ref = getattr(self.controller, "reference", None)
+        y_ref_max = float(np.max(np.abs(ref(t_grid)))) if ref is not None else 0.0
+        failure: Event | None = None
+        try:
+            self._fill_exogenous(W, t_grid, np.random.default_rng(seed))
+        except NewtonFailure as exc:
+            # The feedforward, solved before the run, has no input for the step ending at
+            # exc.t: run the samples before it (as the online solver would have), then end
+            # with the failure, its time and residual.
+            failure = Event(
+                t=float(exc.t),
+                kind="newton_failed",
+                message=str(exc),
+                values={"iterations": float(exc.iterations), "residual": float(exc.residual)},
+            )
+            N = max(0, min(N, round((exc.t - t_grid[0]) / self.dt) - 1))
+            t_grid, W = t_grid[:N], W[:N]
+            if N:
+                self._fill_exogenous(W, t_grid, np.random.default_rng(seed))
+            else:
+                return self._result(
+                    t_grid,
+                    np.zeros((len(lay.names), 0)),
+                    "newton_failed",
+                    [failure],
+                    seed,
+                    duration,
+                )
+        if "reference" in lay.w_slices:
+            W[:, lay.w_slices["reference"]] = np.asarray(ref(t_grid)).reshape(N, -1)
+        X = self.initial_state(q0, v0)
+        P = self.parameters(y_ref_max)
+        if self.compiled_controller:
+            names = lay.names
+            log, status_code, k_done = self._run_compiled(t_grid, X, W, P)
+        else:
+            log, status_code, k_done, names = self._run_python(t_grid, X, W, P)
+        _, kinds = self._stop_indices(names)
+        log = log[:, :k_done]
+        status = "ok"
+        if status_code == 1:
+            status = "nonfinite"
+            events.append(
+                Event(
+                    t=float(t_grid[k_done - 1]),
+                    kind="nonfinite",
+                    message=f"plant state became non-finite after t = {t_grid[k_done - 1]:.6g} s",
+                    values={},
+                )
+            )
+        elif status_code >= 2:
+            status = kinds[status_code - 2]
+        if failure is not None and status == "ok":
+            status = "newton_failed"
+            events.append(failure)
+        res = self._result(t_grid[:k_done], log, status, events, seed, duration, names=names)
+        return res
+
+    def _fill_exogenous(self, W: np.ndarray, t_grid: np.ndarray, rng) -> None:
+        """Per-sample data of every block on ``t_grid``, into the columns of ``W``."""
+        lay = self._layout
+        for name in ("plant", "sensor", "controller", "actuator"):
+            blk = self.blocks.get(name)
+            if blk is not None and blk.n_w:
+                W[:, lay.w_slices[name]] = blk.exo(t_grid, rng)
+
+    def _stop_indices(self, names: tuple[str, ...]) -> tuple[np.ndarray, list[str]]:
+        """Log columns whose non-zero value ends a run, and the status each one means."""
+        idx, kinds = [], []
+        for flag in _STOP_FLAGS:
+            if flag == "outside" and not self.stop_on_exit:
+                continue
+            if flag in names:
+                idx.append(names.index(flag))
+                kinds.append("left_funnel" if flag == "outside" else flag)
+        return np.array(idx, dtype=np.int64), kinds
+
+    def _run_compiled(self, t_grid, X, W, P):
+        lay = self._layout
+        N = len(t_grid)
+        log = np.zeros((len(lay.names), N))  # signal-major
+        stop, _ = self._stop_indices(lay.names)
+        if self._run_c is not None:
+            k_done = ctypes.c_longlong(0)
+            W = np.ascontiguousarray(W)
+            code = self._run_c(
+                N,
+                t_grid.ctypes.data,
+                X.ctypes.data,
+                lay.n_x,
+                W.ctypes.data,
+                lay.n_w,
+                P.ctypes.data,
+                log.ctypes.data,
+                len(lay.names),
+                stop.ctypes.data,
+                len(stop),
+                ctypes.byref(k_done),
+            )
+            if code < 0:
+                raise RuntimeError("compiled sample map returned an error")
+            return log, code, k_done.value
+        K = self._kernel  # CasADi VM fallback: same loop in Python
+        for k in range(N):
+            xn, lg = K(t_grid[k], X, W[k], P)
+            log[:, k] = lg.reshape(-1)
+            for j, i in enumerate(stop):
+                if log[i, k] != 0.0:
+                    return log, 2 + j, k + 1
+            xn = xn.reshape(-1)
+            if not np.all(np.isfinite(xn)):
+                return log, 1, k + 1
+            X[:] = xn
+        return log, 0, N
+
+    def _run_python(self, t_grid, X, W, P):
+        lay = self._layout
+        ctrl = self.controller
+        N = len(t_grid)
+        ctrl.reset(float(t_grid[0]), self.dt)
+        cnames = tuple(ctrl.log_names)
+        names = lay.names[: 2 * self.model.n_out] + cnames + lay.names[2 * self.model.n_out :]
+        log = np.zeros((N, len(names)))
+        n_head = 2 * self.model.n_out
+        n_c = len(cnames)
+        stop, _ = self._stop_indices(names)
+        code = 0
+        k = 0
+        for k in range(N):
+            t = float(t_grid[k])
+            (y,) = self._measure(t, X, W[k], P)
+            u = ctrl.step(t, np.array(y).reshape(-1))
+            xn, lg = self._advance(t, X, u, W[k], P)
+            lg = lg.reshape(-1)
+            log[k, :n_head] = lg[:n_head]
+            last = ctrl.last
+            flat = np.concatenate(
+                [np.atleast_1d(last[nm.split("[")[0]]) for nm in _unique_bases(cnames)]
+            )
+            log[k, n_head : n_head + n_c] = flat
+            log[k, n_head + n_c :] = lg[n_head:]
+            hit = [j for j, i in enumerate(stop) if log[k, i] != 0.0]
+            if hit:
+                code = 2 + hit[0]
+                break
+            xn = xn.reshape(-1)
+            if not np.all(np.isfinite(xn)):
+                code = 1
+                break
+            X[:] = xn
+        return log.T, code, k + 1, names
+
+    def _result(self, t, log, status, events, seed, duration, names=None) -> Result:
+        names = names or self._layout.names
+        signals = (
+            _group(tuple(names), log) if len(t) else {n: np.zeros(0) for n in _unique_bases(names)}
+        )
+        if "e" not in signals and "y_ref" in signals:
+            signals["e"] = signals["y"] - signals["y_ref"]
+        if "y_ref" in signals and "y_true" in signals:
+            signals["e_true"] = signals["y_true"] - signals["y_ref"]
+        if status == "left_funnel" and len(t):
+            e = np.atleast_2d(signals["e"].T).T
+            psi = signals.get("psi", np.full(len(t), np.nan))
+            events.append(
+                Event(
+                    t=float(t[-1]),
+                    kind="left_funnel",
+                    message=f"|e| = {np.linalg.norm(e[-1]):.6g} reached psi = {psi[-1]:.6g} "
+                    f"at t = {t[-1]:.6g} s",
+                    values={"e_norm": float(np.linalg.norm(e[-1])), "psi": float(psi[-1])},
+                )
+            )
+        if status == "diverged" and len(t):
+            yt = np.atleast_2d(signals["y_true"].T).T
+            events.append(
+                Event(
+                    t=float(t[-1]),
+                    kind="diverged",
+                    message=f"|y_true| = {np.max(np.abs(yt[-1])):.6g} exceeded the divergence "
+                    f"limit at t = {t[-1]:.6g} s",
+                    values={"y_true": float(np.max(np.abs(yt[-1])))},
+                )
+            )
+        meta = {
+            "rate": self.rate,
+            "dt": self.dt,
+            "duration": float(duration),
+            "seed": int(seed),
+            "compiled": bool(self.compiled_controller),
+            "wall_time": time.perf_counter() - self._t_start,
+            "backend": backend(),
+            "bench": getattr(self.bench, "description", {}),
+            "versions": collect_versions(),
+        }
+        return Result(t=np.asarray(t), signals=signals, status=status, events=events, meta=meta)
+
+
+def _unique_bases(names) -> list[str]:
+    seen: list[str] = []
+    for nm in names:
+        base = nm.split("[")[0]
+        if base not in seen:
+            seen.append(base)
+    return seen
+
+
+class BenchTwin:
+    """The bench alone, stepped one sample at a time (for a real-time digital twin).
+
+    The same compiled sensor/actuator/plant map as :class:`Simulator`'s Python path,
+    driven from outside: :meth:`measure` returns ``y_k`` at the current ``t_k`` (step 1 of
+    the sampling semantics), :meth:`apply` takes ``u_k`` and advances the plant to
+    ``t_{k+1}`` (steps 3-4). Ground truth of the last :meth:`apply` is in :attr:`truth`
+    (a dict of views: ``y_true``, ``tau``, ``q``, ``v``).
+
+    Parameters
+    ----------
+    bench : Bench
+        The simulated bench.
+    rate : float
+        Sampling rate in Hz.
+    substeps : int, optional
+        Plant substeps per sample.
+    """
+
+    def __init__(self, bench: Any, rate: float, *, substeps: int | None = None):
+        self._sim = Simulator(bench, None, rate, substeps=substeps)
+        self.dt = self._sim.dt
+        self.model = bench.model
+        names = self._sim._layout.names
+        self._names = names
+        self.reset()
+        lg = self._sim._advance.outputs[1].reshape(-1)
+        sig = {}
+        for base in ("y_true", "tau", "q", "v"):
+            idx = [i for i, nm in enumerate(names) if nm.split("[")[0] == base]
+            if idx:
+                sig[base] = lg[idx[0] : idx[-1] + 1]
+        self.truth = sig
+
+    def reset(self, seed: int = 0, *, q0=None, v0=None, duration: float = 3600.0) -> None:
+        """Start again at ``t = 0``; noise for up to ``duration`` seconds drawn from ``seed``.
+
+        Parameters
+        ----------
+        seed : int
+            Seed of the measurement noise; equal seeds give bit-equal runs. Default 0.
+        q0, v0 : array_like, shape (n,), optional
+            Plant initial coordinates and velocities (default: the bench's, at rest).
+        duration : float
+            Length in s (> 0) of the precomputed noise; the twin can be stepped for
+            ``round(duration / dt)`` samples. Default 3600 s.
+        """
+        sim = self._sim
+        lay = sim._layout
+        self.k = 0
+        self.X = sim.initial_state(q0, v0)
+        self.P = sim.parameters(0.0)
+        self.P[lay.p_slices["limit"]] = np.inf
+        n = round(duration / self.dt) + 1
+        t_grid = np.arange(n) * self.dt
+        rng = np.random.default_rng(seed)
+        self.W = np.zeros((n, lay.n_w))
+        for name in ("plant", "sensor", "actuator"):
+            blk = sim.blocks.get(name)
+            if blk is not None and blk.n_w:
+                self.W[:, lay.w_slices[name]] = blk.exo(t_grid, rng)
+
+    @property
+    def t(self) -> float:
+        """The current sample instant ``t_k``."""
+        return self.k * self.dt
+
+    def measure(self) -> np.ndarray:
+        """Return the measurement ``y_k`` at ``t_k`` (a view, overwritten next call)."""
+        (y,) = self._sim._measure(self.t, self.X, self.W[self.k], self.P)
+        return y.reshape(-1)
+
+    def apply(self, u: np.ndarray) -> None:
+        """Apply ``u_k`` (held over ``[t_k, t_{k+1})``) and advance the plant to ``t_{k+1}``.
+
+        Parameters
+        ----------
+        u : numpy.ndarray, shape (m,)
+            Controller output ``u_k`` in the actuator's input units (passed through the
+            bench's actuator: delay, saturation, gain).
+
+        Raises
+        ------
+        FloatingPointError
+            If the plant state becomes non-finite.
+        """
+        xn, _ = self._sim._advance(self.t, self.X, u, self.W[self.k], self.P)
+        xn = xn.reshape(-1)
+        if not np.all(np.isfinite(xn)):
+            raise FloatingPointError(f"plant state became non-finite at t = {self.t:.6g} s")
+        self.X[:] = xn
+        self.k += 1
+
+
+def simulate(
+    bench: Any,
+    controller: Controller,
+    rate: float,
+    duration: float,
+    seed: int = 0,
+    *,
+    substeps: int | None = None,
+    q0=None,
+    v0=None,
+    stop_on_exit: bool = True,
+    divergence_limit: float | None = None,
+) -> Result:
+    """Simulate ``controller`` on ``bench`` at ``rate`` Hz for ``duration`` s.
+
+    Convenience for ``Simulator(bench, controller, rate, ...).run(duration, seed)``.
+    Building compiles the composed sample map once (cached on disk by content, so a
+    later process reuses it); keep a :class:`Simulator` to run many times.
+
+    Parameters
+    ----------
+    bench : Bench
+        Simulated bench (true plant, sensor chain, actuator).
+    controller : Controller
+        The controller; its reference defines ``y_ref`` and ``e``.
+    rate : float
+        Sampling rate in Hz.
+    duration : float
+        Simulated time in s.
+    seed : int
+        Seed of all randomness (measurement noise); equal seeds give bit-equal runs.
+    substeps : int, optional
+        Plant substeps per sample (default: the bench's).
+    q0, v0 : array_like, optional
+        Plant initial state (default: the bench's, at rest).
+    stop_on_exit : bool
+        End the run when the error leaves the funnel.
+    divergence_limit : float, optional
+        Magnitude of the true output beyond which the run counts as diverged.
+
+    Returns
+    -------
+    Result
+    """
+    sim = Simulator(
+        bench,
+        controller,
+        rate,
+        substeps=substeps,
+        stop_on_exit=stop_on_exit,
+        divergence_limit=divergence_limit,
+    )
+    return sim.run(duration, seed, q0=q0, v0=v0)
