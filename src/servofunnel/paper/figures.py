@@ -15,18 +15,19 @@ Every function takes results (or values computed from them) and returns a
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Collection, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from servofunnel.paper.findings import controller_type, exit_time
+from servofunnel.paper.findings import PAPER_RUNS, controller_type, exit_time
 from servofunnel.sim.results import Result, decimate
 
 __all__ = [
     "CONTROLLER_COLOURS",
-    "figure_to_png_bytes",
+    "draw_figures",
     "funnel_overview",
     "funnel_radius",
     "group_figure",
@@ -443,23 +444,6 @@ def save_figure(fig: Any, stem: str | Path, dpi: int = 110) -> list[Path]:
     return out
 
 
-def figure_to_png_bytes(fig: Any, dpi: int = 110) -> bytes:
-    """The figure as PNG bytes (the figure stays open).
-
-    Parameters
-    ----------
-    fig : matplotlib.figure.Figure
-        The figure.
-    dpi : int
-        Resolution.
-    """
-    import io
-
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi)
-    return buf.getvalue()
-
-
 def kinds_of(results: Mapping[str, Result]) -> dict[str, str]:
     """Run name -> controller structure (:func:`.findings.controller_type`).
 
@@ -469,3 +453,51 @@ def kinds_of(results: Mapping[str, Result]) -> dict[str, str]:
         Runs by name.
     """
     return {n: controller_type(r) for n, r in results.items()}
+
+
+# -- the reproduction's figure set ------------------------------------------------------
+
+
+def _funnel_label(name: str) -> str:
+    m = re.search(r"_P(\d+)_", name)
+    return f"P_fb{m.group(1)}" if m else name
+
+
+def draw_figures(results: Mapping[str, Result], figdir: Path) -> dict[str, Path]:
+    """Draw and save the paper's figures; returns figure key -> PNG path."""
+    pngs: dict[str, Path] = {}
+    groups: dict[str, dict[str, Result]] = {}
+    for n, r in results.items():
+        groups.setdefault(str(r.meta.get("group", "runs")), {})[n] = r
+    order = ["feedforward", "feedback", "feedback_P6", "combined"]
+    keys = sorted(groups, key=lambda g: (order.index(g) if g in order else len(order), g))
+    for g in keys:
+        members = groups[g]
+        fig = group_figure(members, title=f"group {g}: " + ", ".join(members))
+        pngs[f"group_{g}"] = save_figure(fig, figdir / f"group_{g}")[0]
+    compare = [n for n in ("ffw_P5_1kHz", "fb_P6_1kHz", "combined_P6_1kHz") if n in results]
+    if len(compare) == 3:
+        fig = group_figure(
+            {n: results[n] for n in compare},
+            title="1 kHz: feedforward only, feedback only, combined",
+        )
+        pngs["compare_1kHz"] = save_figure(fig, figdir / "compare_1kHz")[0]
+    funnels: dict[str, Result] = {}
+    seen = set()
+    paper = [n for n in results if n in PAPER_RUNS]
+    for n in sorted(paper, key=lambda n: (controller_type(results[n]) != "feedback", n)):
+        f = funnel_radius(results[n])
+        if f is None or f[0] in seen:
+            continue
+        seen.add(f[0])
+        funnels[_funnel_label(n)] = results[n]
+    if funnels:
+        fig = funnel_overview(dict(sorted(funnels.items())))
+        pngs["funnel_overview"] = save_figure(fig, figdir / "funnel_overview")[0]
+    metrics = {n: r.metrics() for n, r in results.items()}
+    kinds = kinds_of(results)
+    for regime in ("transient", "stationary"):
+        beyond = [n for n in results if n not in PAPER_RUNS]
+        fig = performance_scatter(metrics, kinds, regime, beyond=beyond)
+        pngs[f"performance_{regime}"] = save_figure(fig, figdir / f"performance_{regime}")[0]
+    return pngs

@@ -22,7 +22,7 @@ from servofunnel.paper.findings import TABLE_COLUMNS, TABLE_RATES, Cell, Finding
 from servofunnel.sim.metrics import PAPER_METRICS
 
 if TYPE_CHECKING:  # pragma: no cover
-    from servofunnel.paper.reproduce import ReproduceSummary, RunRow
+    from servofunnel.paper.summary import ReproduceSummary, RunRow
 
 __all__ = ["comparison_markdown", "render_report", "summary_text"]
 
@@ -190,7 +190,7 @@ def render_report(
     str
         A complete HTML document with no external resources.
     """
-    from servofunnel.paper.reproduce import SENSITIVITY_RATIONALE
+    from servofunnel.paper.sensitivity import SENSITIVITY_RATIONALE
 
     h: list[str] = [
         "<!DOCTYPE html>",

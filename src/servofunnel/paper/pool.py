@@ -1,0 +1,101 @@
+"""Running experiments for the reproduction: a process pool (or in-process), with progress."""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+from collections.abc import Iterable, Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
+
+from servofunnel.errors import UserError
+from servofunnel.paper.progress import Progress
+from servofunnel.sim.results import Result
+
+__all__ = ["RunPool", "gather", "resolve_jobs", "with_progress"]
+
+_KEEP_SIGNALS: tuple[str, ...] = ("y", "y_ref", "e", "psi", "u")
+"""Signals returned from the workers: what the figures and findings read."""
+
+
+def _strip(res: Result) -> Result:
+    return Result(
+        res.t,
+        {n: res[n] for n in _KEEP_SIGNALS if n in res.names},
+        status=res.status,
+        events=res.events,
+        meta=res.meta,
+    )
+
+
+def _work(task: tuple[str, tuple[str, ...], str | None]) -> tuple[Result, float]:
+    """Run one experiment (module level, so a worker process can import it)."""
+    from servofunnel.experiments.build import (
+        experiment_path,
+        load_experiment,
+        run_experiment,
+        simulate_experiment,
+    )
+
+    name, overrides, out_dir = task
+    t0 = time.perf_counter()
+    exp = load_experiment(experiment_path(name), list(overrides))
+    res = run_experiment(exp, out_dir) if out_dir else simulate_experiment(exp)
+    return _strip(res), time.perf_counter() - t0
+
+
+class RunPool:
+    """A process pool over ``jobs`` workers, or in-process execution for ``jobs == 1``."""
+
+    def __init__(self, jobs: int):
+        self.jobs = jobs
+        self._ex: ProcessPoolExecutor | None = None
+        if jobs > 1:
+            methods = mp.get_all_start_methods()
+            ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
+            if ctx.get_start_method() == "forkserver":
+                ctx.set_forkserver_preload(["servofunnel.experiments.build"])
+            self._ex = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx)
+
+    def submit(self, task: tuple[str, tuple[str, ...], str | None]) -> Future:
+        if self._ex is not None:
+            return self._ex.submit(_work, task)
+        fut: Future = Future()
+        try:
+            fut.set_result(_work(task))
+        except BaseException as exc:  # handed to the caller through the future
+            fut.set_exception(exc)
+        return fut
+
+    def shutdown(self) -> None:
+        if self._ex is not None:
+            self._ex.shutdown(wait=True, cancel_futures=True)
+
+
+def resolve_jobs(jobs: int) -> int:
+    if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 0:
+        raise UserError(f"jobs: must be an integer >= 0 (0: all cores), got {jobs!r}")
+    if jobs == 0:
+        try:
+            return max(1, len(os.sched_getaffinity(0)))
+        except AttributeError:  # pragma: no cover - not Linux
+            return max(1, os.cpu_count() or 1)
+    return jobs
+
+
+def gather(
+    futures: Sequence[Future], what: Sequence[str], progress: Progress
+) -> list[tuple[Result, float]]:
+    out = []
+    for fut, label in zip(futures, what):
+        try:
+            out.append(fut.result())
+        except Exception as exc:
+            raise RuntimeError(f"run {label} failed: {type(exc).__name__}: {exc}") from exc
+    progress.close()
+    return out
+
+
+def with_progress(futures: Iterable[Future], progress: Progress) -> None:
+    for fut in futures:
+        fut.add_done_callback(lambda _f: progress.update())
