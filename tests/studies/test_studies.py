@@ -374,3 +374,30 @@ def test_killed_study_resumes_without_loss_or_duplicates(tmp_path):
     ]
     assert len(rows) == len(plan)  # nothing computed twice
     assert set(rows) == set(plan.ids)  # nothing lost
+
+
+def test_study_row_equals_servofunnel_run_with_non_default_metric_windows(tmp_path):
+    """Windows 0-2 / 2-3 s: the study row's metrics are those of ``servofunnel run``."""
+    import json
+
+    from servofunnel import cli
+
+    doc = small_study(set={"duration": 3.0, "transient": [0.0, 2.0], "stationary": [2.0, 3.0]})
+    doc["grid"] = doc["grid"][:1]  # two rates
+    out = tmp_path / "o"
+    run_study(doc, out, workers=1, progress=None)
+    df = StudyStore(out).read()
+    assert len(df) == 2
+    for _, row in df.iterrows():
+        run_dir = tmp_path / f"run_{row['rate']:g}"
+        code = cli.main(["run", "fb_P1_2kHz", "--out", str(run_dir), "--no-figure",
+                         "--set", "duration=3.0", "--set", "transient=[0.0, 2.0]",
+                         "--set", "stationary=[2.0, 3.0]", "--set", f"rate={row['rate']!r}"])
+        assert code in (0, 1)
+        ref = json.loads((run_dir / "run.json").read_text())
+        assert row["status"] == ref["status"]
+        for m in METRICS:
+            want = ref["metrics"][m]
+            want = math.nan if want is None else want
+            assert math.isfinite(want), (m, want)  # every window holds samples
+            assert row[m] == pytest.approx(want, rel=1e-12, abs=0.0), m

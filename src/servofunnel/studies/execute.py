@@ -110,8 +110,10 @@ def simulate_cached(cfg: dict) -> Any:
     Returns
     -------
     Result
-        The same result as :func:`~servofunnel.experiments.build.simulate_experiment`
-        (bit-identical signals and metrics).
+        The same status, events and (bit-identical) signals as
+        :func:`~servofunnel.experiments.build.simulate_experiment`, without its ``meta``:
+        compute the metrics over the config's ``transient`` and ``stationary`` windows
+        (as :func:`run_batch` does), not with ``Result.metrics()``'s defaults.
     """
     from servofunnel.experiments.build import build_bench, build_controller
     from servofunnel.studies.plan import structure_key
@@ -131,8 +133,12 @@ def simulate_cached(cfg: dict) -> Any:
     return sim.run(cfg["duration"], cfg["seed"])
 
 
-def _outcome(res: Any) -> dict[str, Any]:
-    m = res.metrics()
+def _outcome(res: Any, cfg: dict[str, Any]) -> dict[str, Any]:
+    """The record of one run: its metrics over the experiment's own windows."""
+    from servofunnel.sim.metrics import paper_metrics
+
+    m = paper_metrics(res.t, res.signals["u"], res.signals["e"],
+                      transient=tuple(cfg["transient"]), stationary=tuple(cfg["stationary"]))
     t_left = math.nan
     t_event = math.nan
     message = ""
@@ -182,7 +188,7 @@ def run_batch(batch: Sequence[tuple[str, dict, str]]) -> list[dict[str, Any]]:
         else:
             try:
                 cfg = load_experiment(doc).config
-                rec = _outcome(simulate_cached(cfg))
+                rec = _outcome(simulate_cached(cfg), cfg)
             except UserError as exc:
                 rec = {"status": "invalid", "error": str(exc)}
             except Exception as exc:  # a failed run is recorded, not dropped
