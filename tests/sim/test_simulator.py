@@ -12,31 +12,12 @@ from servofunnel.core.reference import paper_reference
 from servofunnel.core.systems import torsional_oscillator
 from servofunnel.core.twodof import TwoDOFController
 from servofunnel.sim.bench.presets import torsional_bench
-from servofunnel.sim.simulator import BenchTwin, Simulator, simulate
+from servofunnel.sim.simulator import Simulator, simulate
+from servofunnel.sim.twin import BenchTwin
 
 IDEAL = dict(
     sensor="ideal", noise_std=0.0, Fc=0.0, Fs=0.0, lag=None, delay=0, gain=1.0, saturation=None
 )
-
-
-class PythonOnly(Controller):
-    """Wraps a controller and hides its symbolic form: forces the Python path."""
-
-    def __init__(self, inner):
-        self.inner = inner
-        self.m = inner.m
-        self.log_names = inner.log_names
-        self.reference = inner.reference
-
-    def reset(self, t0=0.0, dt=None):
-        self.inner.reset(t0, dt)
-
-    def step(self, t, y):
-        return self.inner.step(t, y)
-
-    @property
-    def last(self):
-        return self.inner.last
 
 
 def _ffw_only(rate):
@@ -70,7 +51,7 @@ def test_feedback_alone_at_10khz_stays_in_funnel(name):
     assert np.all(np.abs(res.e) < res.psi)
 
 
-def test_compiled_path_equals_python_path():
+def test_compiled_path_equals_python_path(run_both):
     """The symbolic sample block and the Python step() path give the same run."""
     bench = torsional_bench()
     ref = paper_reference()
@@ -80,8 +61,7 @@ def test_compiled_path_equals_python_path():
         fb = FunnelController(ref, ExponentialFunnel(5.0, 0.3, 0.3), on_boundary="saturate")
         return TwoDOFController(ffw, fb, f_act=0.08, f_fric=0.16)
 
-    a = simulate(bench, make(), 1000.0, 3.0, seed=3)
-    b = simulate(bench, PythonOnly(make()), 1000.0, 3.0, seed=3)
+    a, b = run_both(bench, make, 1000.0, 3.0, seed=3)
     assert a.status == b.status == "ok"
     for name in ("y", "y_true", "u", "u_ffw", "u_fb", "psi", "tau", "q", "v"):
         np.testing.assert_allclose(a[name], b[name], rtol=1e-9, atol=1e-12, err_msg=name)
@@ -275,3 +255,69 @@ def test_rebind_reuses_the_map_for_new_numbers_only():
     # a new structure (two samples of delay instead of one) is refused, nothing changes
     assert sim.rebind(torsional_bench(delay=2), ctrl()) == "actuator"
     assert sim.bench is bench2
+
+
+def test_stop_on_exit_false_records_every_exit_and_reentry():
+    """Carrying on after an exit: all samples, status left_funnel, one event per crossing."""
+    bench = torsional_bench()
+    ref = paper_reference()
+    fb = FunnelController(ref, ExponentialFunnel(5.0, 0.3, 0.03), on_boundary="saturate")
+    res = Simulator(bench, TwoDOFController(None, fb), 250.0, stop_on_exit=False).run(15.0)
+    assert len(res.t) == 15 * 250 + 1  # every sample ran
+    assert res.status == "left_funnel"
+    # independent of the controller's flag: outside means ||e|| >= psi
+    outside = np.abs(res.e) >= res.psi
+    assert outside.sum() > 10
+    changes = np.flatnonzero(outside != np.concatenate([[False], outside[:-1]]))
+    kinds = [ev.kind for ev in res.events]
+    assert [ev.t for ev in res.events] == pytest.approx(res.t[changes].tolist())
+    assert kinds == [("left_funnel", "reentered_funnel")[i % 2] for i in range(len(changes))]
+    assert kinds.count("reentered_funnel") >= 1
+    first = res.events[0]
+    assert first.values["e_norm"] >= first.values["psi"]
+    assert "stop_on_exit = false" in first.message
+
+
+def test_stop_on_exit_false_inside_the_funnel_stays_ok():
+    bench = torsional_bench(sensor="ideal", noise_std=0.0, lag=None, delay=0)
+    ref = paper_reference()
+    fb = FunnelController(ref, paper_funnel("P_fb1"), on_boundary="saturate")
+    res = Simulator(bench, TwoDOFController(None, fb), 2000.0, stop_on_exit=False).run(2.0)
+    assert res.status == "ok" and res.events == ()
+
+
+def test_backend_option():
+    bench = torsional_bench()
+    ctrl = _ffw_only(1000.0)
+    with pytest.raises(ValueError, match="backend must be one of"):
+        Simulator(bench, ctrl, 1000.0, backend="fortran")
+
+    class NoBlock(TwoDOFController):
+        def sample_block(self, dt):
+            return None
+
+    with pytest.raises(ValueError, match="no symbolic sample block"):
+        Simulator(
+            bench,
+            NoBlock(None, FunnelController(paper_reference(), paper_funnel("P_fb1"))),
+            1000.0,
+            backend="compiled",
+        )
+    compiled = Simulator(bench, ctrl, 1000.0)
+    assert compiled.compiled_controller
+    with pytest.raises(RuntimeError, match="only on the Python path"):
+        compiled.measure(
+            0.0, compiled.initial_state(), np.zeros(compiled.layout.n_w), compiled.parameters(0.0)
+        )
+    assert not Simulator(bench, ctrl, 1000.0, backend="python").compiled_controller
+
+
+def test_twin_uses_the_public_seam_only():
+    """BenchTwin reaches no private simulator attribute (its source says so)."""
+    import inspect
+    import re
+
+    from servofunnel.sim import twin
+
+    src = inspect.getsource(twin)
+    assert not re.findall(r"_sim\._\w+", src)

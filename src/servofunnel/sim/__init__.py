@@ -20,7 +20,7 @@ from servofunnel._lazy import lazy_exports
 _EXPORTS = {
     "simulate": "simulator",
     "Simulator": "simulator",
-    "BenchTwin": "simulator",
+    "BenchTwin": "twin",
     "Result": "results",
     "Event": "results",
     "ResultError": "results",

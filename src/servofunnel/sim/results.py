@@ -53,7 +53,14 @@ __all__ = [
     "decimate",
 ]
 
-EVENT_KINDS: tuple[str, ...] = ("left_funnel", "diverged", "newton_failed", "nonfinite", "watchdog")
+EVENT_KINDS: tuple[str, ...] = (
+    "left_funnel",
+    "reentered_funnel",
+    "diverged",
+    "newton_failed",
+    "nonfinite",
+    "watchdog",
+)
 """Event kinds used by servofunnel's runners (other non-empty kinds are allowed)."""
 
 TIMESERIES_FILE = "timeseries.parquet"

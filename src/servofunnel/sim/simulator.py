@@ -25,8 +25,12 @@ The bench's sensor, actuator and plant blocks and the controller's block
 ``sample(t_k, X_k, w_k, p) -> (X_{k+1}, log_k)``, generated as C and run for all samples
 by a small C loop that stops at the first event (error outside the funnel, divergence,
 non-finite state). A controller without a symbolic form (``sample_block`` returns
-``None``) is called from Python between two compiled halves of the same map: slower,
-same semantics.
+``None``), or any controller with ``backend="python"``, is called from Python between two
+compiled halves of the same map, :meth:`Simulator.measure` and :meth:`Simulator.advance`:
+slower, same semantics. Those two halves are also the public seam of the bench stepped
+alone (:class:`~servofunnel.sim.twin.BenchTwin`).
+
+Statuses and events are those of :mod:`servofunnel.sim.status`.
 """
 
 from __future__ import annotations
@@ -44,8 +48,23 @@ from servofunnel.core.feedforward import NewtonFailure
 from servofunnel.core.kernels import backend, compile_functions
 from servofunnel.core.protocols import Controller, expand_names
 from servofunnel.sim.results import Event, Result, collect_versions
+from servofunnel.sim.status import STATUSES
 
-__all__ = ["BenchTwin", "Simulator", "simulate"]
+__all__ = ["BACKENDS", "SampleLayout", "Simulator", "simulate"]
+
+BACKENDS: tuple[str, ...] = ("auto", "compiled", "python")
+"""How the controller runs: ``"auto"`` (compiled if it has a symbolic sample block, else
+Python), ``"compiled"`` (required), ``"python"`` (its ``step`` method, even if it has a
+block)."""
+
+
+def __getattr__(name: str) -> Any:  # the twin moved to sim/twin.py; old imports keep working
+    if name == "BenchTwin":
+        from servofunnel.sim.twin import BenchTwin
+
+        return BenchTwin
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 _DRIVER_C = r"""
 #include <math.h>
@@ -113,7 +132,22 @@ def _group(names: tuple[str, ...], log: np.ndarray) -> dict[str, np.ndarray]:
 
 
 @dataclass(frozen=True)
-class _Layout:
+class SampleLayout:
+    """Where each block's part lies in the composed state, exogenous and parameter vectors.
+
+    Attributes
+    ----------
+    names : tuple of str
+        Log columns of the composed map (of :meth:`Simulator.advance` on the Python path).
+    n_x, n_w, n_p : int
+        Lengths of the composed state ``X``, per-sample exogenous data ``w`` and
+        parameters ``P``.
+    x_slices, w_slices, p_slices : dict of str to slice
+        Block name (``"plant"``, ``"sensor"``, ``"controller"``, ``"actuator"``; for ``P``
+        also ``"model"`` and ``"limit"``; for ``w`` also ``"reference"`` on the Python
+        path) -> its slice.
+    """
+
     names: tuple[str, ...]
     n_x: int
     n_w: int
@@ -146,13 +180,20 @@ class Simulator:
         A run whose true output exceeds this magnitude ends with status
         ``"diverged"``. Default ``1e3 * (1 + max |y_ref|)`` per run.
     stop_on_exit : bool
-        End the run when the error leaves the funnel (default). If false, the event is
-        recorded and the run continues under the controller's boundary policy.
+        End the run when the error leaves the funnel (default). If false, the run
+        continues under the controller's boundary policy; every exit is a
+        ``left_funnel`` event and every re-entry a ``reentered_funnel`` event, and the
+        status is ``"left_funnel"`` if the funnel was left at all.
+    backend : {"auto", "compiled", "python"}
+        How the controller runs (see :data:`BACKENDS`). ``"python"`` calls its ``step``
+        between :meth:`measure` and :meth:`advance`, e.g. to check a symbolic block
+        against the controller's own code.
 
     Raises
     ------
     ValueError
-        On a non-positive rate or substep count.
+        On a non-positive rate or substep count, an unknown backend, or
+        ``backend="compiled"`` for a controller without a symbolic sample block.
     """
 
     def __init__(
@@ -164,7 +205,10 @@ class Simulator:
         substeps: int | None = None,
         divergence_limit: float | None = None,
         stop_on_exit: bool = True,
+        backend: str = "auto",
     ):
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
         if not np.isfinite(rate) or rate <= 0:
             raise ValueError(f"rate must be > 0 Hz, got {rate}")
         if substeps is not None and (int(substeps) != substeps or substeps < 1):
@@ -179,7 +223,14 @@ class Simulator:
         self.model = bench.model
         sensor, actuator, plant = bench.blocks(self.dt, substeps)
         self.blocks = {"sensor": sensor, "actuator": actuator, "plant": plant}
-        cblock = controller.sample_block(self.dt) if controller is not None else None
+        use_block = controller is not None and backend != "python"
+        cblock = controller.sample_block(self.dt) if use_block else None
+        if backend == "compiled" and cblock is None:
+            raise ValueError(
+                "backend='compiled': the controller has no symbolic sample block "
+                "(its sample_block returns None); use 'auto' or 'python'"
+            )
+        self.backend = backend
         self.compiled_controller = cblock is not None
         if cblock is not None:
             self.blocks["controller"] = cblock
@@ -283,7 +334,7 @@ class Simulator:
                 ca.Function("sf_advance", [t, X, U, W, P], [X_next, log]),
             ]
             extra = ""
-        self._layout = _Layout(names, ix, iw, ip, x_sl, w_sl, p_sl)
+        self._layout = SampleLayout(names, ix, iw, ip, x_sl, w_sl, p_sl)
         self._lib = compile_functions(fns, extra)
         if ctrl is not None:
             self._kernel = self._lib.kernel("sf_sample")
@@ -362,6 +413,95 @@ class Simulator:
         self.bench, self.model, self.controller = bench, bench.model, controller
         self.blocks = {k: new[k] for k in self.blocks}
         return None
+
+    # ------------------------------------------------------------ public seam
+    @property
+    def layout(self) -> SampleLayout:
+        """The composed vectors' layout (see :class:`SampleLayout`)."""
+        return self._layout
+
+    def exogenous(self, t_grid: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Per-sample exogenous data ``w_k`` of every block on ``t_grid``.
+
+        Parameters
+        ----------
+        t_grid : numpy.ndarray, shape (N,)
+            The sample instants.
+        rng : numpy.random.Generator
+            Source of the measurement noise (draws in a fixed block order, so equal seeds
+            give equal data).
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, n_w)
+            Row ``k`` is ``w_k``. The reference columns (Python path) are left zero.
+        """
+        W = np.zeros((len(t_grid), self._layout.n_w))
+        self._fill_exogenous(W, np.asarray(t_grid, dtype=float), rng)
+        return W
+
+    def _python_half(self, what: str):
+        kernel = getattr(self, what, None)
+        if kernel is None:
+            raise RuntimeError(
+                f"Simulator.{what[1:]}: only on the Python path (controller None or "
+                "backend='python'); this simulator runs the compiled controller"
+            )
+        return kernel
+
+    def measure(self, t: float, X: np.ndarray, w: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """Step 1 of the sampling semantics: the measurement ``y_k`` at ``t_k``.
+
+        Parameters
+        ----------
+        t : float
+            The sample instant ``t_k`` in s.
+        X : numpy.ndarray, shape (n_x,)
+            The composed state at ``t_k`` (:meth:`initial_state`, then :meth:`advance`).
+        w : numpy.ndarray, shape (n_w,)
+            Row ``k`` of :meth:`exogenous`.
+        P : numpy.ndarray, shape (n_p,)
+            :meth:`parameters`.
+
+        Returns
+        -------
+        numpy.ndarray, shape (n_out,)
+            A view of an internal buffer, overwritten by the next call.
+
+        Raises
+        ------
+        RuntimeError
+            On the compiled path (the measurement is inside the compiled map).
+        """
+        (y,) = self._python_half("_measure")(t, X, w, P)
+        return y.reshape(-1)
+
+    def advance(
+        self, t: float, X: np.ndarray, u: np.ndarray, w: np.ndarray, P: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Steps 3-4: apply ``u_k`` over ``[t_k, t_{k+1})``; the next state and the log of k.
+
+        Parameters
+        ----------
+        t, X, w, P
+            As for :meth:`measure`.
+        u : numpy.ndarray, shape (m,)
+            The controller output ``u_k`` (actuator input units).
+
+        Returns
+        -------
+        (numpy.ndarray, numpy.ndarray)
+            ``X_{k+1}`` (shape ``(n_x,)``) and the log of sample ``k`` (shape
+            ``(len(layout.names),)``, columns :attr:`layout` ``.names``). Both are views of
+            internal buffers, overwritten by the next call; ``X`` is not changed.
+
+        Raises
+        ------
+        RuntimeError
+            On the compiled path.
+        """
+        xn, lg = self._python_half("_advance")(t, X, u, w, P)
+        return xn.reshape(-1), lg.reshape(-1)
 
     # ------------------------------------------------------------------ running
     def initial_state(self, q0=None, v0=None) -> np.ndarray:
@@ -597,7 +737,12 @@ class Simulator:
             signals["e"] = signals["y"] - signals["y_ref"]
         if "y_ref" in signals and "y_true" in signals:
             signals["e_true"] = signals["y_true"] - signals["y_ref"]
-        if status == "left_funnel" and len(t):
+        if not self.stop_on_exit and "outside" in signals and len(t):
+            crossings = _funnel_crossings(np.asarray(t), signals)
+            events.extend(crossings)
+            if crossings and status == "ok":
+                status = "left_funnel"
+        elif status == "left_funnel" and len(t):
             e = np.atleast_2d(signals["e"].T).T
             psi = signals.get("psi", np.full(len(t), np.nan))
             events.append(
@@ -620,7 +765,10 @@ class Simulator:
                     values={"y_true": float(np.max(np.abs(yt[-1])))},
                 )
             )
+        if status not in STATUSES:  # pragma: no cover - a status outside the one table
+            raise AssertionError(f"simulator produced status {status!r}, not in sim.status")
         meta = {
+            "stop_on_exit": self.stop_on_exit,
             "rate": self.rate,
             "dt": self.dt,
             "duration": float(duration),
@@ -634,6 +782,28 @@ class Simulator:
         return Result(t=np.asarray(t), signals=signals, status=status, events=events, meta=meta)
 
 
+def _funnel_crossings(t: np.ndarray, signals: dict[str, np.ndarray]) -> list[Event]:
+    """Every exit from the funnel (``left_funnel``) and re-entry (``reentered_funnel``).
+
+    Uses the controller's ``outside`` flag; ``e`` and ``psi`` give the values reported.
+    """
+    out = np.asarray(signals["outside"]).reshape(len(t), -1)[:, 0] != 0.0
+    prev = np.concatenate([[False], out[:-1]])
+    e = np.asarray(signals["e"]).reshape(len(t), -1)
+    psi = np.asarray(signals.get("psi", np.full(len(t), np.nan))).reshape(len(t), -1)[:, 0]
+    events = []
+    for k in np.flatnonzero(out != prev):
+        en, pk, tk = float(np.linalg.norm(e[k])), float(psi[k]), float(t[k])
+        if out[k]:
+            kind, msg = "left_funnel", f"|e| = {en:.6g} reached psi = {pk:.6g} at t = {tk:.6g} s"
+            msg += " (the run continued: stop_on_exit = false)"
+        else:
+            kind, msg = "reentered_funnel", f"|e| = {en:.6g} back below psi = {pk:.6g}"
+            msg += f" at t = {tk:.6g} s"
+        events.append(Event(t=tk, kind=kind, message=msg, values={"e_norm": en, "psi": pk}))
+    return events
+
+
 def _unique_bases(names) -> list[str]:
     seen: list[str] = []
     for nm in names:
@@ -641,100 +811,6 @@ def _unique_bases(names) -> list[str]:
         if base not in seen:
             seen.append(base)
     return seen
-
-
-class BenchTwin:
-    """The bench alone, stepped one sample at a time (for a real-time digital twin).
-
-    The same compiled sensor/actuator/plant map as :class:`Simulator`'s Python path,
-    driven from outside: :meth:`measure` returns ``y_k`` at the current ``t_k`` (step 1 of
-    the sampling semantics), :meth:`apply` takes ``u_k`` and advances the plant to
-    ``t_{k+1}`` (steps 3-4). Ground truth of the last :meth:`apply` is in :attr:`truth`
-    (a dict of views: ``y_true``, ``tau``, ``q``, ``v``).
-
-    Parameters
-    ----------
-    bench : Bench
-        The simulated bench.
-    rate : float
-        Sampling rate in Hz.
-    substeps : int, optional
-        Plant substeps per sample.
-    """
-
-    def __init__(self, bench: Any, rate: float, *, substeps: int | None = None):
-        self._sim = Simulator(bench, None, rate, substeps=substeps)
-        self.dt = self._sim.dt
-        self.model = bench.model
-        names = self._sim._layout.names
-        self._names = names
-        self.reset()
-        lg = self._sim._advance.outputs[1].reshape(-1)
-        sig = {}
-        for base in ("y_true", "tau", "q", "v"):
-            idx = [i for i, nm in enumerate(names) if nm.split("[")[0] == base]
-            if idx:
-                sig[base] = lg[idx[0] : idx[-1] + 1]
-        self.truth = sig
-
-    def reset(self, seed: int = 0, *, q0=None, v0=None, duration: float = 3600.0) -> None:
-        """Start again at ``t = 0``; noise for up to ``duration`` seconds drawn from ``seed``.
-
-        Parameters
-        ----------
-        seed : int
-            Seed of the measurement noise; equal seeds give bit-equal runs. Default 0.
-        q0, v0 : array_like, shape (n,), optional
-            Plant initial coordinates and velocities (default: the bench's, at rest).
-        duration : float
-            Length in s (> 0) of the precomputed noise; the twin can be stepped for
-            ``round(duration / dt)`` samples. Default 3600 s.
-        """
-        sim = self._sim
-        lay = sim._layout
-        self.k = 0
-        self.X = sim.initial_state(q0, v0)
-        self.P = sim.parameters(0.0)
-        self.P[lay.p_slices["limit"]] = np.inf
-        n = round(duration / self.dt) + 1
-        t_grid = np.arange(n) * self.dt
-        rng = np.random.default_rng(seed)
-        self.W = np.zeros((n, lay.n_w))
-        for name in ("plant", "sensor", "actuator"):
-            blk = sim.blocks.get(name)
-            if blk is not None and blk.n_w:
-                self.W[:, lay.w_slices[name]] = blk.exo(t_grid, rng)
-
-    @property
-    def t(self) -> float:
-        """The current sample instant ``t_k``."""
-        return self.k * self.dt
-
-    def measure(self) -> np.ndarray:
-        """Return the measurement ``y_k`` at ``t_k`` (a view, overwritten next call)."""
-        (y,) = self._sim._measure(self.t, self.X, self.W[self.k], self.P)
-        return y.reshape(-1)
-
-    def apply(self, u: np.ndarray) -> None:
-        """Apply ``u_k`` (held over ``[t_k, t_{k+1})``) and advance the plant to ``t_{k+1}``.
-
-        Parameters
-        ----------
-        u : numpy.ndarray, shape (m,)
-            Controller output ``u_k`` in the actuator's input units (passed through the
-            bench's actuator: delay, saturation, gain).
-
-        Raises
-        ------
-        FloatingPointError
-            If the plant state becomes non-finite.
-        """
-        xn, _ = self._sim._advance(self.t, self.X, u, self.W[self.k], self.P)
-        xn = xn.reshape(-1)
-        if not np.all(np.isfinite(xn)):
-            raise FloatingPointError(f"plant state became non-finite at t = {self.t:.6g} s")
-        self.X[:] = xn
-        self.k += 1
 
 
 def simulate(
