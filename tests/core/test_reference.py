@@ -338,3 +338,152 @@ def test_comb_formula_is_the_documented_one():
         assert transition_coefficients(s)[s + 1 + k] == (-1) ** k * comb(s + k, k) * comb(
             2 * s + 1, s - k
         )
+
+
+# -- excitation references: multisine, sine, chirp, spline ----------------------------------
+
+from servofunnel.core.reference import (  # noqa: E402
+    ChirpReference,
+    MultisineReference,
+    SineReference,
+    SplineReference,
+    schroeder_phases,
+)
+
+
+def _sympy_check(ref, expr, tsym, times, orders=range(6), rtol=1e-9):
+    """numpy and symbolic faces against sympy's derivative of an independent expression."""
+    for order in orders:
+        d = sp.lambdify(tsym, sp.diff(expr, tsym, order), "numpy")
+        exact = np.broadcast_to(np.asarray(d(times), dtype=float), times.shape)
+        scale = 1.0 + np.max(np.abs(exact))
+        np.testing.assert_allclose(ref(times, order)[:, 0], exact, rtol=0, atol=rtol * scale)
+        f = symbolic_function(ref, order)
+        sym = np.array(f(ca.DM(times).T)).reshape(-1)
+        np.testing.assert_allclose(sym, exact, rtol=0, atol=rtol * scale)
+
+
+def test_multisine_derivatives_match_sympy():
+    t = sp.Symbol("t")
+    amps, freqs, phases = [0.3, -0.2, 0.7], [0.4, 1.7, 5.0], [0.1, 2.0, -1.0]
+    expr = 0.5 + sum(a * sp.sin(2 * sp.pi * f * t + p) for a, f, p in zip(amps, freqs, phases))
+    ref = MultisineReference(amps, freqs, phases, offset=0.5)
+    _sympy_check(ref, expr, t, np.linspace(-1.0, 7.0, 301))
+
+
+def test_sine_is_one_line():
+    t = sp.Symbol("t")
+    ref = SineReference(2.0, 1.5, phase=0.3, offset=-1.0)
+    _sympy_check(ref, -1.0 + 2.0 * sp.sin(3 * sp.pi * t + 0.3), t, np.linspace(0, 3, 101))
+
+
+def test_chirp_derivatives_match_sympy_inside_and_zero_outside():
+    t = sp.Symbol("t")
+    a, f0, f1, T, t0 = 0.8, 0.2, 12.0, 5.0, 1.0
+    tau = t - t0
+    expr = a * sp.sin(2 * sp.pi * (f0 * tau + (f1 - f0) * tau**2 / (2 * T)))
+    ref = ChirpReference(a, f0, f1, T, t0=t0)
+    _sympy_check(ref, expr, t, np.linspace(t0, t0 + T, 401), orders=range(7))
+    outside = np.array([-1.0, 0.5, 6.01, 9.0])
+    for order in range(4):
+        assert np.all(ref(outside, order) == 0.0)
+        f = symbolic_function(ref, order)
+        assert np.all(np.array(f(ca.DM(outside).T)) == 0.0)
+    np.testing.assert_allclose(ref.frequency([t0, t0 + T / 2, t0 + T]), [f0, (f0 + f1) / 2, f1])
+
+
+def test_schroeder_phases_lower_crest_factor_than_zero_phases():
+    k = 16
+    np.testing.assert_allclose(schroeder_phases(3), [0.0, -2 * np.pi / 3, -2 * np.pi])
+    t = np.linspace(0, 10, 20001)
+    f = np.arange(1, k + 1) * 0.1
+    flat = MultisineReference(np.ones(k), f, np.zeros(k))(t)[:, 0]
+    sch = MultisineReference(np.ones(k), f)(t)[:, 0]
+    crest = lambda y: np.max(np.abs(y)) / np.sqrt(np.mean(y**2))  # noqa: E731
+    assert crest(sch) < 0.5 * crest(flat)
+
+
+def test_multisine_schroeder_periodic_lines():
+    ref = MultisineReference.schroeder(0.13, 20.0, 15, 0.1, period=20.0)
+    lines = ref.frequencies_hz * 20.0
+    np.testing.assert_allclose(lines, np.round(lines), atol=1e-12)
+    t = np.linspace(0, 3, 50)
+    np.testing.assert_allclose(ref(t), ref(t + 20.0), atol=1e-12)
+
+
+def test_spline_interpolates_and_matches_scipy_derivatives():
+    from scipy.interpolate import make_interp_spline
+
+    times = np.array([0.0, 0.7, 1.5, 2.0, 3.2, 4.0])
+    values = np.array([0.0, 1.0, -0.5, 0.3, 2.0, 1.0])
+    for s in (1, 2, 3):
+        ref = SplineReference(times, values, smoothness=s)
+        np.testing.assert_allclose(ref(times)[:, 0], values, atol=1e-12)
+        bc = [(j, 0.0) for j in range(1, s + 1)]
+        spl = make_interp_spline(times, values, k=2 * s + 1, bc_type=(bc, bc))
+        grid = np.linspace(0.0, 4.0, 333)
+        for order in range(2 * s + 3):
+            exact = spl(grid, nu=order) if order <= 2 * s + 1 else np.zeros_like(grid)
+            np.testing.assert_allclose(
+                ref(grid, order)[:, 0], exact, atol=1e-9 * (1 + abs(exact).max())
+            )
+            f = symbolic_function(ref, order)
+            sym = np.array(f(ca.DM(grid).T)).reshape(-1)
+            np.testing.assert_allclose(
+                sym, ref(grid, order)[:, 0], atol=1e-9 * (1 + abs(exact).max())
+            )
+
+
+@pytest.mark.parametrize("s", [1, 2, 3])
+def test_spline_is_C_s_at_the_ends(s):
+    ref = SplineReference([0.0, 1.0, 2.0, 3.0], [1.0, 2.0, 0.0, -1.0], smoothness=s)
+    eps = 1e-9
+    for order in range(s + 1):
+        for tb in (0.0, 3.0):
+            left, right = ref([tb - eps, tb + eps], order)[:, 0]
+            assert abs(left - right) < 1e-5, (order, tb, left, right)
+    # constant outside, all derivatives zero
+    assert ref(-5.0)[0] == 1.0 and ref(10.0)[0] == -1.0
+    assert ref(-5.0, 1)[0] == 0.0 and ref(10.0, 2)[0] == 0.0
+
+
+def test_vector_multisine_and_spline():
+    ref = MultisineReference([[1.0, 2.0], [0.5, 0.0]], [1.0, 3.0], offset=[0.0, 1.0])
+    assert ref.m == 2
+    y = ref(np.array([0.0, 0.1]))
+    assert y.shape == (2, 2)
+    f = symbolic_function(ref, 1)
+    np.testing.assert_allclose(np.array(f(0.1)).reshape(-1), ref(0.1, 1), atol=1e-12)
+    spl = SplineReference([0, 1, 2], [[0, 1], [1, 0], [0, 1]])
+    assert spl.m == 2 and spl(1.0).tolist() == pytest.approx([1.0, 0.0])
+
+
+@pytest.mark.parametrize(
+    "make, match",
+    [
+        (lambda: MultisineReference([1.0], [0.0]), "frequencies_hz must be > 0"),
+        (lambda: MultisineReference([1.0, 2.0], [1.0]), "amplitudes must have 1 entries"),
+        (lambda: MultisineReference.schroeder(2.0, 1.0, 3, 1.0), "f_min <= f_max"),
+        (lambda: ChirpReference(1.0, 0.0, 0.0, 1.0), "not both 0"),
+        (lambda: ChirpReference(1.0, 1.0, 2.0, -1.0), "duration must be > 0"),
+        (lambda: SplineReference([0.0, 0.0, 1.0], [1, 2, 3]), "strictly increasing"),
+        (lambda: SplineReference([0.0, 1.0], [1, 2], smoothness=4), "smoothness must be 1, 2 or 3"),
+        (lambda: SplineReference([0.0, 1.0], [1, 2, 3]), "values must have shape"),
+    ],
+)
+def test_excitation_bad_arguments(make, match):
+    with pytest.raises(ReferenceValueError, match=match):
+        make()
+
+
+def test_funnel_controller_keeps_fast_path_with_new_references():
+    from servofunnel.core.feedback import ExponentialFunnel, FunnelControllerR
+
+    for ref in (
+        SineReference(1.0, 2.0),
+        MultisineReference.schroeder(0.5, 5.0, 4, 0.2),
+        ChirpReference(1.0, 0.1, 5.0, 10.0),
+        SplineReference([0, 1, 2, 3], [0, 1, 0, 1]),
+    ):
+        ctrl = FunnelControllerR(ref, ExponentialFunnel(5.0, 0.3, 0.3), relative_degree=2)
+        assert ctrl.sample_block(1e-3) is not None, ref

@@ -12,9 +12,15 @@ A :class:`Reference` has two faces:
   path*: it evaluates the reference in numpy (precomputed on the sampling grid, or per step
   from Python) and feeds the values into the kernel as inputs.
 
-The paper's reference (SPEC section 6) is :func:`paper_reference`: a transition from 0 to
-``4 pi`` rad/s over ``[0, 10]`` s along the degree-15 polynomial whose first seven
-derivatives vanish at both ends (:class:`PolynomialTransition` with ``smoothness=7``).
+The paper's reference is :func:`paper_reference`: a transition from 0 to ``4 pi`` rad/s
+over ``[0, 10]`` s along the degree-15 polynomial whose first seven derivatives vanish at
+both ends (:class:`PolynomialTransition` with ``smoothness=7``).
+
+Besides polynomials, :class:`MultisineReference` (sum of sines; :class:`SineReference` is one
+line), :class:`ChirpReference` (linear frequency sweep) and :class:`SplineReference` (a smooth
+spline through given points) have exact derivatives of every order on both faces, so
+controllers that track them keep the compiled fast path; they are also the excitation
+signals of system identification (:mod:`servofunnel.ident`).
 """
 
 from __future__ import annotations
@@ -29,12 +35,17 @@ import numpy as np
 __all__ = [
     "ANY_ORDER",
     "CallableReference",
+    "ChirpReference",
     "ConstantReference",
+    "MultisineReference",
     "PolynomialTransition",
     "Reference",
     "ReferenceValueError",
+    "SineReference",
+    "SplineReference",
     "SumReference",
     "paper_reference",
+    "schroeder_phases",
     "transition_coefficients",
 ]
 
@@ -512,3 +523,458 @@ class SumReference(Reference):
         for p in parts[1:]:
             total = total + p
         return total
+
+
+# ---------------------------------------------------------------------------------------
+# Excitation signals: multisine, chirp, spline
+# ---------------------------------------------------------------------------------------
+
+
+def schroeder_phases(lines: int) -> np.ndarray:
+    """Schroeder's phases ``phi_k = -pi k (k - 1) / K`` for ``K`` equal-amplitude lines.
+
+    They keep the crest factor (peak over rms) of a flat multisine low, so an excitation
+    stays inside an actuator's range with the most power per line.
+
+    Parameters
+    ----------
+    lines : int
+        Number of lines ``K >= 1``.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(K,)`` phases in rad.
+    """
+    if isinstance(lines, bool) or not isinstance(lines, int | np.integer) or lines < 1:
+        raise ReferenceValueError(f"schroeder_phases: lines must be an integer >= 1, got {lines!r}")
+    k = np.arange(1, int(lines) + 1, dtype=float)
+    return -np.pi * k * (k - 1.0) / float(lines)
+
+
+def _line_table(values, name: str, lines: int, m: int | None) -> np.ndarray:
+    """``values`` as a ``(K, m)`` table (a scalar or ``(K,)`` is broadcast)."""
+    arr = np.asarray(values, dtype=float)
+    if arr.ndim == 0:
+        arr = np.full((lines, m or 1), float(arr))
+    elif arr.ndim == 1:
+        if arr.size != lines:
+            raise ReferenceValueError(
+                f"{name} must have {lines} entries (one per line), got {arr.size}"
+            )
+        arr = np.repeat(arr[:, None], m or 1, axis=1)
+    elif arr.ndim != 2 or arr.shape[0] != lines or (m is not None and arr.shape[1] != m):
+        raise ReferenceValueError(
+            f"{name} must have shape ({lines},) or ({lines}, m), got {arr.shape}"
+        )
+    if not np.all(np.isfinite(arr)):
+        raise ReferenceValueError(f"{name} must be finite")
+    return arr
+
+
+class MultisineReference(Reference):
+    """A sum of sines ``y(t) = offset + sum_k A_k sin(2 pi f_k t + phi_k)``.
+
+    Parameters
+    ----------
+    amplitudes : array_like, shape (K,) or (K, m)
+        Amplitude of each line (per output for ``(K, m)``).
+    frequencies_hz : array_like, shape (K,)
+        Frequencies in Hz (finite, > 0).
+    phases : array_like, shape (K,) or (K, m), optional
+        Phases in rad (default :func:`schroeder_phases`).
+    offset : float or array_like of shape (m,)
+        Constant added (default 0).
+
+    Notes
+    -----
+    Exact derivatives of every order: ``d^n/dt^n sin(w t + phi) = w^n sin(w t + phi + n pi/2)``,
+    on the numpy and the symbolic face.
+    """
+
+    max_order = ANY_ORDER
+
+    def __init__(self, amplitudes, frequencies_hz, phases=None, offset=0.0):
+        f = _as_vector(frequencies_hz, "MultisineReference.frequencies_hz")
+        if np.any(f <= 0):
+            raise ReferenceValueError(
+                f"MultisineReference.frequencies_hz must be > 0 Hz, got {f.tolist()}"
+            )
+        lines = int(f.size)
+        a_in = np.asarray(amplitudes, dtype=float)
+        m = int(a_in.shape[1]) if a_in.ndim == 2 else None
+        off = _as_vector(offset, "MultisineReference.offset")
+        if m is None and off.size > 1:
+            m = int(off.size)
+        amp = _line_table(amplitudes, "MultisineReference.amplitudes", lines, m)
+        m = amp.shape[1]
+        ph = _line_table(
+            schroeder_phases(lines) if phases is None else phases,
+            "MultisineReference.phases",
+            lines,
+            m,
+        )
+        if off.size == 1:
+            off = np.full(m, off[0])
+        elif off.size != m:
+            raise ReferenceValueError(
+                f"MultisineReference.offset must have {m} entries, got {off.size}"
+            )
+        self.frequencies_hz = f
+        self.omega = 2.0 * np.pi * f
+        self.amplitudes = amp
+        self.phases = ph
+        self.offset = off
+        self.m = m
+
+    @classmethod
+    def schroeder(
+        cls,
+        f_min: float,
+        f_max: float,
+        lines: int,
+        amplitude: float,
+        *,
+        spacing: str = "log",
+        offset: float = 0.0,
+        period: float | None = None,
+    ) -> MultisineReference:
+        """A flat multisine with Schroeder phases between ``f_min`` and ``f_max``.
+
+        Parameters
+        ----------
+        f_min, f_max : float
+            Lowest and highest line in Hz, ``0 < f_min <= f_max``.
+        lines : int
+            Number of lines (>= 1).
+        amplitude : float
+            Amplitude of every line.
+        spacing : {"log", "linear"}
+            Spacing of the lines.
+        offset : float
+            Constant added.
+        period : float, optional
+            If given (s), every line is rounded to a multiple of ``1 / period`` (duplicates
+            removed), so the signal is periodic with that period (no leakage over a record
+            of that length).
+        """
+        f_min = _check_real(f_min, "MultisineReference.f_min")
+        f_max = _check_real(f_max, "MultisineReference.f_max")
+        if not 0 < f_min <= f_max:
+            raise ReferenceValueError(
+                f"MultisineReference: need 0 < f_min <= f_max, got f_min={f_min:g}, f_max={f_max:g}"
+            )
+        if spacing not in ("log", "linear"):
+            raise ReferenceValueError(
+                f"MultisineReference.spacing must be 'log' or 'linear', got {spacing!r}"
+            )
+        if isinstance(lines, bool) or not isinstance(lines, int | np.integer) or lines < 1:
+            raise ReferenceValueError(
+                f"MultisineReference.lines must be an integer >= 1, got {lines!r}"
+            )
+        if spacing == "log":
+            f = np.geomspace(f_min, f_max, int(lines))
+        else:
+            f = np.linspace(f_min, f_max, int(lines))
+        if period is not None:
+            period = _check_real(period, "MultisineReference.period")
+            if period <= 0:
+                raise ReferenceValueError(
+                    f"MultisineReference.period must be > 0 s, got {period:g}"
+                )
+            f = np.unique(np.maximum(np.round(f * period), 1.0)) / period
+        return cls(np.full(f.size, float(amplitude)), f, schroeder_phases(int(f.size)), offset)
+
+    def __repr__(self) -> str:
+        return (
+            f"MultisineReference(lines={self.frequencies_hz.size}, "
+            f"f=[{self.frequencies_hz.min():g}, {self.frequencies_hz.max():g}] Hz, m={self.m})"
+        )
+
+    def _evaluate(self, t: np.ndarray, order: int) -> np.ndarray:
+        w = self.omega
+        arg = t[:, None] * w[None, :]  # (N, K)
+        out = np.zeros((t.size, self.m))
+        scale = w ** float(order) if order else np.ones_like(w)
+        shift = (order % 4) * (np.pi / 2.0)
+        for j in range(self.m):
+            out[:, j] = np.sin(arg + self.phases[:, j] + shift) @ (self.amplitudes[:, j] * scale)
+        if order == 0:
+            out += self.offset
+        return out
+
+    def _symbolic(self, t: ca.SX, order: int) -> ca.SX:
+        shift = (order % 4) * (np.pi / 2.0)
+        rows = []
+        for j in range(self.m):
+            acc = ca.SX(float(self.offset[j]) if order == 0 else 0.0)
+            for k, w in enumerate(self.omega):
+                c = float(self.amplitudes[k, j] * w**order)
+                acc = acc + c * ca.sin(float(w) * t + float(self.phases[k, j] + shift))
+            rows.append(acc)
+        return ca.vertcat(*rows)
+
+
+class SineReference(MultisineReference):
+    """One sine ``y(t) = offset + amplitude sin(2 pi f t + phase)`` (exact derivatives).
+
+    Parameters
+    ----------
+    amplitude : float or array_like of shape (m,)
+        Amplitude (per output).
+    frequency_hz : float
+        Frequency in Hz (> 0).
+    phase : float or array_like of shape (m,)
+        Phase in rad (default 0).
+    offset : float or array_like of shape (m,)
+        Constant added (default 0).
+    """
+
+    def __init__(self, amplitude, frequency_hz: float, phase=0.0, offset=0.0):
+        a = np.atleast_1d(np.asarray(amplitude, dtype=float))
+        ph = np.atleast_1d(np.asarray(phase, dtype=float))
+        m = max(a.size, ph.size, np.atleast_1d(offset).size)
+        super().__init__(
+            np.broadcast_to(a, (m,)).reshape(1, m),
+            [_check_real(frequency_hz, "SineReference.frequency_hz")],
+            np.broadcast_to(ph, (m,)).reshape(1, m),
+            offset,
+        )
+
+    def __repr__(self) -> str:
+        a = self.amplitudes[0]
+        amp = a.tolist() if self.m > 1 else float(a[0])
+        return f"SineReference({amp!r}, {self.frequencies_hz[0]:g})"
+
+
+class ChirpReference(Reference):
+    """A linear chirp ``offset + A sin(2 pi (f0 tau + (f1 - f0) tau^2 / (2 T)))``, ``tau = t - t0``.
+
+    Active on ``[t0, t0 + T]`` (``T = duration``); before and after, the reference is
+    ``offset`` (all derivatives zero). The value is continuous at ``t0`` (``sin 0 = 0``);
+    derivatives jump there and at the end.
+
+    Parameters
+    ----------
+    amplitude : float
+        Amplitude ``A``.
+    f0, f1 : float
+        Start and end frequency in Hz (>= 0, not both 0).
+    duration : float
+        Sweep length ``T`` in s (> 0).
+    t0 : float
+        Start of the sweep in s.
+    offset : float
+        Constant added.
+
+    Notes
+    -----
+    Exact derivatives of every order: ``y^(n) = A Im(exp(i phi) P_n(tau))`` with the complex
+    polynomials ``P_0 = 1``, ``P_{n+1} = P_n' + i phi' P_n`` (``phi'`` is linear in ``tau``),
+    evaluated with the same coefficients in numpy and CasADi.
+    """
+
+    max_order = ANY_ORDER
+    m = 1
+
+    def __init__(
+        self,
+        amplitude: float,
+        f0: float,
+        f1: float,
+        duration: float,
+        t0: float = 0.0,
+        offset: float = 0.0,
+    ):
+        self.amplitude = _check_real(amplitude, "ChirpReference.amplitude")
+        self.f0 = _check_real(f0, "ChirpReference.f0")
+        self.f1 = _check_real(f1, "ChirpReference.f1")
+        if self.f0 < 0 or self.f1 < 0 or (self.f0 == 0 and self.f1 == 0):
+            raise ReferenceValueError(
+                f"ChirpReference: f0, f1 must be >= 0 Hz and not both 0, got "
+                f"{self.f0:g}, {self.f1:g}"
+            )
+        self.duration = _check_real(duration, "ChirpReference.duration")
+        if self.duration <= 0:
+            raise ReferenceValueError(
+                f"ChirpReference.duration must be > 0 s, got {self.duration:g}"
+            )
+        self.t0 = _check_real(t0, "ChirpReference.t0")
+        self.offset = _check_real(offset, "ChirpReference.offset")
+        # phase phi(tau) = a1 tau + a2 tau^2
+        self._a1 = 2.0 * np.pi * self.f0
+        self._a2 = np.pi * (self.f1 - self.f0) / self.duration
+        self._polys: list[np.ndarray] = [np.array([1.0 + 0.0j])]
+
+    def __repr__(self) -> str:
+        return (
+            f"ChirpReference({self.amplitude!r}, f0={self.f0!r}, f1={self.f1!r}, "
+            f"duration={self.duration!r}, t0={self.t0!r})"
+        )
+
+    def frequency(self, t) -> np.ndarray:
+        """Instantaneous frequency in Hz at ``t`` (``f0`` before, ``f1`` after the sweep)."""
+        tau = np.clip(np.asarray(t, dtype=float) - self.t0, 0.0, self.duration)
+        return self.f0 + (self.f1 - self.f0) * tau / self.duration
+
+    def _poly(self, order: int) -> np.ndarray:
+        """Ascending complex coefficients of ``P_order(tau)``."""
+        dphi = np.array([self._a1, 2.0 * self._a2])  # phi'(tau)
+        while len(self._polys) <= order:
+            p = self._polys[-1]
+            dp = np.polynomial.polynomial.polyder(p) if p.size > 1 else np.zeros(1, complex)
+            nxt = np.polynomial.polynomial.polyadd(
+                dp, 1j * np.polynomial.polynomial.polymul(dphi, p)
+            )
+            self._polys.append(np.asarray(nxt, dtype=complex))
+        return self._polys[order]
+
+    def _evaluate(self, t: np.ndarray, order: int) -> np.ndarray:
+        tau = t - self.t0
+        inside = (tau >= 0.0) & (tau <= self.duration)
+        phi = self._a1 * tau + self._a2 * tau * tau
+        p = np.polynomial.polynomial.polyval(tau, self._poly(order))
+        val = self.amplitude * (np.sin(phi) * p.real + np.cos(phi) * p.imag)
+        val = np.where(inside, val, 0.0)
+        if order == 0:
+            val = val + self.offset
+        return val[:, None]
+
+    def _symbolic(self, t: ca.SX, order: int) -> ca.SX:
+        tau = t - self.t0
+        phi = self._a1 * tau + self._a2 * tau * tau
+        c = self._poly(order)
+        re, im = ca.SX(float(c[-1].real)), ca.SX(float(c[-1].imag))
+        for cj in reversed(c[:-1]):
+            re, im = re * tau + float(cj.real), im * tau + float(cj.imag)
+        val = self.amplitude * (ca.sin(phi) * re + ca.cos(phi) * im)
+        inside = ca.logic_and(tau >= 0.0, tau <= self.duration)
+        val = ca.if_else(inside, val, 0.0)
+        return val + self.offset if order == 0 else val
+
+
+class SplineReference(Reference):
+    """A smooth interpolating spline through points ``(t_i, y_i)``, constant outside.
+
+    The spline has odd degree ``2 s + 1`` (``s = smoothness``) and its first ``s``
+    derivatives vanish at the first and the last point, so the reference is ``C^s``
+    everywhere (``C^{2s}`` between the points) and holds ``y_0`` before ``t_0`` and
+    ``y_last`` after the last point.
+
+    Parameters
+    ----------
+    times : array_like, shape (P,)
+        Strictly increasing, finite; ``P >= 2``.
+    values : array_like, shape (P,) or (P, m)
+        Values at the points.
+    smoothness : int
+        ``s`` in ``1..3`` (degree 3, 5, 7); default 2 (quintic: ``C^2`` at the ends,
+        enough for relative degree 2 controllers, ``C^4`` inside).
+
+    Notes
+    -----
+    Derivatives of every order are exact (those of the piecewise polynomial, zero above
+    its degree; at a point the right piece's value is returned). The symbolic form is a
+    sum over the pieces (``P - 1`` polynomials selected by comparisons), so its cost per
+    evaluation grows with the number of points; at most :attr:`MAX_POINTS` are accepted.
+    """
+
+    #: largest number of points (the symbolic form costs O(points) per evaluation)
+    MAX_POINTS = 400
+    max_order = ANY_ORDER
+
+    def __init__(self, times, values, smoothness: int = 2):
+        from scipy.interpolate import PPoly, make_interp_spline
+
+        t = _as_vector(times, "SplineReference.times")
+        if t.size < 2 or t.size > self.MAX_POINTS:
+            raise ReferenceValueError(
+                f"SplineReference.times must have 2..{self.MAX_POINTS} points, got {t.size}"
+            )
+        if np.any(np.diff(t) <= 0):
+            raise ReferenceValueError("SplineReference.times must be strictly increasing")
+        v = np.asarray(values, dtype=float)
+        if v.ndim == 1:
+            v = v[:, None]
+        if v.ndim != 2 or v.shape[0] != t.size:
+            raise ReferenceValueError(
+                f"SplineReference.values must have shape ({t.size},) or ({t.size}, m), got "
+                f"{np.asarray(values).shape}"
+            )
+        if not np.all(np.isfinite(v)):
+            raise ReferenceValueError("SplineReference.values must be finite")
+        if isinstance(smoothness, bool) or smoothness not in (1, 2, 3):
+            raise ReferenceValueError(
+                f"SplineReference.smoothness must be 1, 2 or 3, got {smoothness!r}"
+            )
+        s = int(smoothness)
+        bc = [(j, np.zeros(v.shape[1])) for j in range(1, s + 1)]
+        spl = make_interp_spline(t, v, k=2 * s + 1, bc_type=(bc, bc))
+        coeffs = []
+        for j in range(v.shape[1]):
+            pp = PPoly.from_spline((spl.t, spl.c[:, j], spl.k), extrapolate=False)
+            # keep only the pieces between the points (from_spline pads with empty ones)
+            keep = np.flatnonzero(
+                (pp.x[:-1] >= t[0]) & (pp.x[1:] <= t[-1]) & (pp.x[1:] > pp.x[:-1])
+            )
+            coeffs.append(pp.c[:, keep])
+            breaks = np.append(pp.x[keep], pp.x[keep[-1] + 1])
+        self.breaks = breaks
+        self.coefficients = np.stack(coeffs, axis=2)  # (degree + 1, pieces, m), descending
+        self.times, self.values = t, v
+        self.smoothness = s
+        self.degree = 2 * s + 1
+        self.m = int(v.shape[1])
+
+    def __repr__(self) -> str:
+        return (
+            f"SplineReference(points={self.times.size}, smoothness={self.smoothness}, m={self.m})"
+        )
+
+    def _piece_coefficients(self, order: int) -> np.ndarray:
+        """Descending coefficients of the ``order``-th derivative, ``(deg+1-order, pieces, m)``."""
+        c = self.coefficients
+        deg = c.shape[0] - 1
+        if order > deg:
+            return np.zeros((1, *c.shape[1:]))
+        out = c[: deg + 1 - order].copy()
+        for i in range(deg + 1 - order):
+            power = deg - i
+            out[i] *= factorial(power) / factorial(power - order)
+        return out
+
+    def _evaluate(self, t: np.ndarray, order: int) -> np.ndarray:
+        b = self.breaks
+        c = self._piece_coefficients(order)
+        idx = np.clip(np.searchsorted(b, t, side="right") - 1, 0, b.size - 2)
+        tau = t - b[idx]
+        acc = c[0][idx]
+        for row in c[1:]:
+            acc = acc * tau[:, None] + row[idx]
+        before, after = t < b[0], t > b[-1]
+        if order == 0:
+            acc[before] = self.values[0]
+            acc[after] = self.values[-1]
+        else:
+            acc[before | after] = 0.0
+        return acc
+
+    def _symbolic(self, t: ca.SX, order: int) -> ca.SX:
+        b = self.breaks
+        c = self._piece_coefficients(order)
+        n_piece = b.size - 1
+        rows = []
+        for j in range(self.m):
+            total = ca.SX(0.0)
+            for i in range(n_piece):
+                tau = t - float(b[i])
+                acc = ca.SX(float(c[0, i, j]))
+                for row in c[1:]:
+                    acc = acc * tau + float(row[i, j])
+                upper = t <= float(b[i + 1]) if i == n_piece - 1 else t < float(b[i + 1])
+                total = total + ca.if_else(ca.logic_and(t >= float(b[i]), upper), acc, 0.0)
+            if order == 0:
+                total = ca.if_else(t < float(b[0]), float(self.values[0, j]), total)
+                total = ca.if_else(t > float(b[-1]), float(self.values[-1, j]), total)
+            rows.append(total)
+        return ca.vertcat(*rows)
