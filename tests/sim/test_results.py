@@ -405,7 +405,10 @@ def test_completion_marker(tmp_path):
     (tmp_path / "a.txt").write_text("abc")
     assert not sfio.is_complete(tmp_path)
     marker = sfio.mark_complete(tmp_path)
-    assert json.loads(marker.read_text()) == {"files": {"a.txt": 3}}
+    import hashlib
+
+    digest = hashlib.sha256(b"abc").hexdigest()
+    assert json.loads(marker.read_text()) == {"files": {"a.txt": {"size": 3, "sha256": digest}}}
     assert sfio.is_complete(tmp_path)
     (tmp_path / "a.txt").write_text("abcd")
     assert not sfio.is_complete(tmp_path)
@@ -419,3 +422,111 @@ def test_completion_marker(tmp_path):
     assert not marker.exists()
     with pytest.raises(NotADirectoryError):
         sfio.mark_complete(tmp_path / "absent")
+
+
+def test_marker_hashes_catch_flipped_bytes_of_the_same_size(tmp_path):
+    """Issue 10 item 6: 64 flipped bytes in the time series no longer read back complete."""
+    d = make_result().save(tmp_path / "run")
+    assert sfio.check_complete(d) is None
+    f = d / "timeseries.parquet"
+    data = bytearray(f.read_bytes())
+    mid = len(data) // 2
+    data[mid : mid + 64] = bytes(b ^ 0xFF for b in data[mid : mid + 64])
+    f.write_bytes(bytes(data))
+    assert f.stat().st_size == len(data)  # same size: a size check cannot see it
+    why = sfio.check_complete(d)
+    assert why is not None and "timeseries.parquet" in why and "SHA-256" in why
+    with pytest.raises(ResultError, match="content differs"):
+        Result.load(d)
+
+
+def test_marker_lists_only_the_files_named(tmp_path):
+    d = make_result().save(tmp_path / "run")
+    (d / "notes.txt").write_text("user's file")
+    assert sorted(sfio.manifest_files(d)) == ["run.json", "timeseries.parquet"]
+    sfio.mark_complete(d, ["run.json"])
+    assert sfio.manifest_files(d) == ["run.json"]
+    with pytest.raises(FileNotFoundError, match=r"figure\.png"):
+        sfio.mark_complete(d, ["figure.png"])
+    # a manifest of the old format (sizes only) is not accepted as complete
+    (d / "_COMPLETE").write_text('{"files": {"run.json": 10}}')
+    assert "not a manifest" in sfio.check_complete(d)
+
+
+def test_stale_temporaries_of_dead_writers_are_removed(tmp_path):
+    import subprocess
+    import sys
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)
+    pid = int(dead.stdout)
+    stale = tmp_path / f".run.json.{pid}.abc123.tmp"
+    live = tmp_path / f".run.json.{os.getpid()}.xyz789.tmp"  # a concurrent writer: kept
+    foreign = tmp_path / ".something.tmp"  # not ours: kept
+    for f in (stale, live, foreign):
+        f.write_text("partial")
+    sfio.atomic_write_text(tmp_path / "other.txt", "x")  # the next write cleans up
+    assert not stale.exists() and live.exists() and foreign.exists()
+    stale.write_text("partial")
+    assert sfio.remove_stale_temporaries(tmp_path) == [stale.name]
+
+
+def test_a_killed_atomic_write_leaves_no_temporary_after_the_next(tmp_path):
+    """kill -9 inside atomic_writer: the temporary stays until the next write removes it."""
+    import signal
+    import subprocess
+    import sys
+
+    code = (
+        "import os, signal, sys\n"
+        "from servofunnel.sim.files import atomic_writer\n"
+        "with atomic_writer(sys.argv[1], 'w') as fh:\n"
+        "    fh.write('half'); fh.flush()\n"
+        "    os.kill(os.getpid(), signal.SIGKILL)\n"
+    )
+    target = tmp_path / "run.json"
+    p = subprocess.run([sys.executable, "-c", code, str(target)], capture_output=True)
+    assert p.returncode == -signal.SIGKILL
+    left = [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
+    assert len(left) == 1 and not target.exists()
+    sfio.atomic_write_text(target, "{}")
+    assert sorted(os.listdir(tmp_path)) == ["run.json"]
+
+
+@pytest.mark.parametrize(
+    ("content", "needle"),
+    [
+        (b"garbage{", "not valid JSON"),
+        (b'{"status": "ok", "events": [', "not valid JSON"),
+        (b"", "empty"),
+        (b"\x89PNG\r\n\x1a\n\x00\xff\xfe", "not UTF-8"),
+        (b"[1, 2, 3]", "must hold a JSON object"),
+        (b'"ok"', "must hold a JSON object"),
+    ],
+)
+def test_corrupt_run_json_is_one_clear_error(tmp_path, content, needle):
+    d = make_result().save(tmp_path / "run")
+    (d / "run.json").write_bytes(content)
+    with pytest.raises(ResultError, match=needle):
+        Result.load(d, require_complete=False)
+    with pytest.raises(ResultError, match=needle):
+        Result.load_metrics(d)
+
+
+def test_run_json_of_wrong_types_is_one_clear_error(tmp_path):
+    d = make_result().save(tmp_path / "run")
+    run = json.loads((d / "run.json").read_text())
+    for key, bad in (("signals", [1, 2]), ("signals", {"u": 3}), ("events", [{"t": 1}]),
+                     ("status", 5)):
+        broken = dict(run, **{key: bad})
+        (d / "run.json").write_text(json.dumps(broken))
+        with pytest.raises(ResultError):
+            Result.load(d, require_complete=False)
+    for bad in ([1], {"u_sum_t": "x"}):
+        (d / "run.json").write_text(json.dumps(dict(run, metrics=bad)))
+        with pytest.raises(ResultError, match="metrics"):
+            Result.load_metrics(d)
+    (d / "run.json").unlink()
+    (d / "run.json").mkdir()
+    with pytest.raises(ResultError, match="is a directory"):
+        Result.load(d, require_complete=False)

@@ -8,19 +8,26 @@ therefore sees either the old file or the complete new one, never a partial file
 writing fails, the temporary file is removed and any old file is left untouched.
 
 A run directory holds several files. :func:`mark_complete` writes a ``_COMPLETE`` marker
-*last*; it lists the files present with their sizes. :func:`is_complete` checks the
-marker and the listed sizes, so a directory that was being written when the process died
-(or whose files were rewritten after marking) never looks complete.
+*last*; it lists the files of the run with their sizes and SHA-256 digests.
+:func:`is_complete` (and :func:`check_complete`, which says why not) checks the marker,
+the sizes and the digests, so a directory that was being written when the process died,
+whose files were rewritten after marking, or whose bytes were altered never looks complete.
+
+A process killed inside :func:`atomic_writer` leaves its hidden temporary file
+(``.NAME.PID.XXXX.tmp``). The next atomic write into the same directory, and
+:func:`remove_stale_temporaries` (which ``servofunnel show`` calls), remove those of
+processes that no longer run.
 """
 
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import math
 import os
 import tempfile
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import IO, Any
 
@@ -31,10 +38,14 @@ __all__ = [
     "atomic_write_bytes",
     "atomic_write_text",
     "atomic_writer",
+    "check_complete",
     "clear_complete",
+    "file_sha256",
     "is_complete",
     "jsonable",
+    "manifest_files",
     "mark_complete",
+    "remove_stale_temporaries",
     "write_json_atomic",
     "write_parquet_atomic",
 ]
@@ -106,7 +117,10 @@ def atomic_writer(
     directory = target.parent if str(target.parent) else Path(".")
     if not directory.is_dir():
         raise FileNotFoundError(f"{target}: directory {directory} does not exist")
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=directory)
+    remove_stale_temporaries(directory)
+    fd, tmp_name = tempfile.mkstemp(
+        prefix=f".{target.name}.{os.getpid()}.", suffix=".tmp", dir=directory
+    )
     tmp = Path(tmp_name)
     try:
         try:
@@ -128,6 +142,51 @@ def atomic_writer(
             tmp.unlink()
         raise
     _fsync_dir(directory)
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's live process
+        return True
+    return True
+
+
+def remove_stale_temporaries(directory: str | os.PathLike[str]) -> list[str]:
+    """Remove the temporary files that killed atomic writers left in ``directory``.
+
+    Parameters
+    ----------
+    directory : str or os.PathLike
+        The directory (nothing happens if it does not exist or cannot be listed).
+
+    Returns
+    -------
+    list of str
+        Names removed: hidden ``.NAME.PID.XXXX.tmp`` files of :func:`atomic_writer` whose
+        process ``PID`` no longer runs. Those of live processes (a concurrent writer) are
+        kept.
+    """
+    removed = []
+    try:
+        entries = list(os.scandir(directory))
+    except OSError:
+        return removed
+    for entry in entries:
+        name = entry.name
+        if not (name.startswith(".") and name.endswith(".tmp")):
+            continue
+        parts = name[:-4].split(".")
+        if len(parts) < 4 or not parts[-2].isdigit():  # not one of ours
+            continue
+        if _pid_alive(int(parts[-2])):
+            continue
+        with contextlib.suppress(OSError):
+            os.unlink(entry.path)
+            removed.append(name)
+    return removed
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> None:
@@ -242,35 +301,66 @@ def write_json_atomic(obj: Any, path: str | os.PathLike[str], *, indent: int = 2
     atomic_write_text(path, text + "\n")
 
 
-def mark_complete(directory: str | os.PathLike[str]) -> Path:
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """The SHA-256 digest of a file's bytes, as 64 hex digits.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        A regular file.
+    """
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def mark_complete(
+    directory: str | os.PathLike[str], files: Iterable[str] | None = None
+) -> Path:
     """Mark a run directory complete; call it after every other file is written.
 
     Parameters
     ----------
     directory : str or os.PathLike
         An existing directory.
+    files : iterable of str, optional
+        Names (relative to ``directory``) of the files this run wrote; only these are
+        listed. Default: every regular, non-hidden file in the directory.
 
     Returns
     -------
     pathlib.Path
-        The marker file ``directory/_COMPLETE``, a JSON manifest of the regular files in
-        the directory (names and sizes in bytes) at the time of marking.
+        The marker file ``directory/_COMPLETE``: a JSON manifest
+        ``{"files": {name: {"size": bytes, "sha256": hex}}}``.
 
     Raises
     ------
     NotADirectoryError
         If ``directory`` is not a directory.
+    FileNotFoundError
+        If a listed file does not exist.
     """
     d = Path(directory)
     if not d.is_dir():
         raise NotADirectoryError(f"{d}: not a directory")
-    files = {
-        p.name: p.stat().st_size
-        for p in sorted(d.iterdir())
-        if p.is_file() and p.name != COMPLETE_MARKER and not p.name.startswith(".")
-    }
+    if files is None:
+        names = [
+            p.name
+            for p in sorted(d.iterdir())
+            if p.is_file() and p.name != COMPLETE_MARKER and not p.name.startswith(".")
+        ]
+    else:
+        names = sorted(set(files) - {COMPLETE_MARKER})
+    manifest = {}
+    for name in names:
+        f = d / name
+        if not f.is_file():
+            raise FileNotFoundError(f"{f}: listed for the completion marker but not a file")
+        manifest[name] = {"size": f.stat().st_size, "sha256": file_sha256(f)}
     marker = d / COMPLETE_MARKER
-    write_json_atomic({"files": files}, marker)
+    write_json_atomic({"files": manifest}, marker)
     return marker
 
 
@@ -288,8 +378,72 @@ def clear_complete(directory: str | os.PathLike[str]) -> None:
         _fsync_dir(marker.parent)
 
 
+def manifest_files(directory: str | os.PathLike[str]) -> list[str]:
+    """The file names a directory's completion marker lists (empty if none is readable).
+
+    Parameters
+    ----------
+    directory : str or os.PathLike
+        A run directory.
+    """
+    try:
+        files = json.loads((Path(directory) / COMPLETE_MARKER).read_text(encoding="utf-8"))
+        files = files["files"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return []
+    return [str(k) for k in files] if isinstance(files, dict) else []
+
+
+def check_complete(directory: str | os.PathLike[str]) -> str | None:
+    """Why ``directory`` is not a complete run directory, or ``None`` if it is.
+
+    Parameters
+    ----------
+    directory : str or os.PathLike
+        The run directory.
+
+    Returns
+    -------
+    str or None
+        ``None`` if the marker exists, is a manifest of the current format, and every
+        file it lists exists with the recorded size and SHA-256 digest; else one line
+        saying what is wrong (missing marker, unreadable manifest, a file missing, of
+        another size or with other content).
+    """
+    d = Path(directory)
+    marker = d / COMPLETE_MARKER
+    try:
+        text = marker.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        return f"no completion marker {COMPLETE_MARKER} (the run did not finish writing)"
+    except (OSError, UnicodeDecodeError) as exc:
+        return f"completion marker unreadable ({exc.__class__.__name__})"
+    try:
+        files = json.loads(text)["files"]
+        if not isinstance(files, dict):
+            raise TypeError
+        entries = [(str(n), int(e["size"]), str(e["sha256"])) for n, e in files.items()]
+    except (ValueError, KeyError, TypeError):
+        return "completion marker is not a manifest of sizes and SHA-256 digests"
+    for name, size, digest in entries:
+        f = d / name
+        try:
+            actual = f.stat().st_size
+            if not f.is_file():
+                return f"{name}: listed in the marker but not a regular file"
+            if actual != size:
+                return f"{name}: {actual} bytes, the marker says {size}"
+            if file_sha256(f) != digest:
+                return f"{name}: content differs from its SHA-256 digest in the marker"
+        except FileNotFoundError:
+            return f"{name}: listed in the marker but missing"
+        except OSError as exc:
+            return f"{name}: unreadable ({exc.strerror or exc.__class__.__name__})"
+    return None
+
+
 def is_complete(directory: str | os.PathLike[str]) -> bool:
-    """Whether ``directory`` carries a valid completion marker.
+    """Whether ``directory`` carries a valid completion marker (see :func:`check_complete`).
 
     Parameters
     ----------
@@ -299,18 +453,7 @@ def is_complete(directory: str | os.PathLike[str]) -> bool:
     Returns
     -------
     bool
-        True if the marker exists, is a readable manifest, and every file it lists exists
-        with the recorded size. False otherwise (including a missing directory).
+        True if every file the marker lists has the recorded size and SHA-256 digest.
+        False otherwise (including a missing directory).
     """
-    d = Path(directory)
-    try:
-        manifest = json.loads((d / COMPLETE_MARKER).read_text(encoding="utf-8"))
-        files = manifest["files"]
-        if not isinstance(files, dict):
-            return False
-        for name, size in files.items():
-            if (d / name).stat().st_size != size:
-                return False
-    except (OSError, ValueError, KeyError, TypeError):
-        return False
-    return True
+    return check_complete(directory) is None

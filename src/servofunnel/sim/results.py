@@ -35,8 +35,8 @@ import numpy as np
 
 from servofunnel.sim.files import (
     atomic_writer,
+    check_complete,
     clear_complete,
-    is_complete,
     jsonable,
     mark_complete,
     write_json_atomic,
@@ -51,6 +51,7 @@ __all__ = [
     "ResultError",
     "collect_versions",
     "decimate",
+    "read_run_json",
 ]
 
 EVENT_KINDS: tuple[str, ...] = (
@@ -65,6 +66,8 @@ EVENT_KINDS: tuple[str, ...] = (
 
 TIMESERIES_FILE = "timeseries.parquet"
 RUN_FILE = "run.json"
+RUN_FILES: tuple[str, ...] = (TIMESERIES_FILE, RUN_FILE)
+"""The files :meth:`Result.save` writes (the completion marker lists them)."""
 _FORMAT = "servofunnel-run"
 _FORMAT_VERSION = 1
 
@@ -183,6 +186,46 @@ def _versions() -> dict[str, str]:
         except importlib.metadata.PackageNotFoundError:
             out[pkg] = "not installed"
     return out
+
+
+def read_run_json(directory: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read a run directory's ``run.json`` as a JSON object, or say in one line why not.
+
+    Parameters
+    ----------
+    directory : str or os.PathLike
+        A run directory.
+
+    Returns
+    -------
+    dict
+
+    Raises
+    ------
+    ResultError
+        If the file is missing, not a regular file, unreadable, not UTF-8, not JSON, or
+        not a JSON object.
+    """
+    f = Path(directory) / RUN_FILE
+    try:
+        raw = f.read_bytes()
+    except FileNotFoundError:
+        raise ResultError(f"{Path(directory)}: not a run directory (no {RUN_FILE})") from None
+    except IsADirectoryError:
+        raise ResultError(f"{f}: is a directory, not a file") from None
+    except OSError as exc:
+        raise ResultError(f"{f}: cannot read ({exc.strerror or exc})") from None
+    if not raw.strip():
+        raise ResultError(f"{f}: empty (the run was interrupted before writing it)")
+    try:
+        run = json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise ResultError(f"{f}: not UTF-8 text (corrupt or binary)") from None
+    except ValueError as exc:
+        raise ResultError(f"{f}: not valid JSON ({exc})") from None
+    if not isinstance(run, dict):
+        raise ResultError(f"{f}: must hold a JSON object, got {type(run).__name__}")
+    return run
 
 
 def _matlab_name(name: str) -> str:
@@ -507,14 +550,15 @@ class Result:
         complete : bool
             Write the ``_COMPLETE`` marker at the end (default). Pass False when more
             files (e.g. a figure) follow, and call :func:`servofunnel.sim.files.mark_complete`
-            after the last one.
+            with :data:`RUN_FILES` and those files after the last one.
 
         Returns
         -------
         pathlib.Path
             The directory, containing ``timeseries.parquet``, ``run.json`` and, written
-            last, the ``_COMPLETE`` marker (if ``complete``). Any old marker is removed
-            before the first file is rewritten.
+            last, the ``_COMPLETE`` marker (if ``complete``) listing the two with their sizes
+            and SHA-256 digests. Any old marker is removed before the first file is
+            rewritten.
 
         Notes
         -----
@@ -533,7 +577,7 @@ class Result:
         write_parquet_atomic(table, d / TIMESERIES_FILE)
         write_json_atomic(self._run_json(), d / RUN_FILE)
         if complete:
-            mark_complete(d)
+            mark_complete(d, RUN_FILES)
         return d
 
     @classmethod
@@ -561,15 +605,25 @@ class Result:
         import pyarrow.parquet as pq
 
         d = Path(directory)
-        if require_complete and not is_complete(d):
-            raise ResultError(
-                f"{d}: not a complete run directory (missing or stale {d / '_COMPLETE'})"
-            )
+        why = check_complete(d) if require_complete else None
+        if why is not None:
+            raise ResultError(f"{d}: not a complete run directory: {why}")
+        run = read_run_json(d)
         try:
-            run = json.loads((d / RUN_FILE).read_text(encoding="utf-8"))
             table = pq.read_table(d / TIMESERIES_FILE)
         except (OSError, ValueError) as exc:
-            raise ResultError(f"{d}: cannot read run files ({exc})") from exc
+            raise ResultError(f"{d / TIMESERIES_FILE}: cannot read ({exc})") from exc
+        try:
+            return cls._from_files(d, run, table)
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            if isinstance(exc, ResultError):
+                raise
+            raise ResultError(
+                f"{d / RUN_FILE}: inconsistent with the format ({exc.__class__.__name__}: {exc})"
+            ) from None
+
+    @classmethod
+    def _from_files(cls, d: Path, run: dict[str, Any], table: Any) -> Result:
         if run.get("format") != _FORMAT or run.get("format_version") != _FORMAT_VERSION:
             raise ResultError(
                 f"{d / RUN_FILE}: format: expected {_FORMAT!r} version {_FORMAT_VERSION}, "
@@ -618,8 +672,16 @@ class Result:
         dict
             Metric name -> float (``null`` read back as NaN).
         """
-        run = json.loads((Path(directory) / RUN_FILE).read_text(encoding="utf-8"))
-        return {k: _json_number(v) for k, v in run.get("metrics", {}).items()}
+        run = read_run_json(directory)
+        metrics = run.get("metrics") or {}
+        if not isinstance(metrics, dict):
+            raise ResultError(f"{Path(directory) / RUN_FILE}: metrics: must be an object")
+        try:
+            return {str(k): _json_number(v) for k, v in metrics.items()}
+        except (TypeError, ValueError):
+            raise ResultError(
+                f"{Path(directory) / RUN_FILE}: metrics: must map names to numbers"
+            ) from None
 
     def to_csv(self, path: str | os.PathLike[str]) -> None:
         """Write the signals as CSV (columns as :meth:`to_pandas`), atomically.
