@@ -32,13 +32,24 @@ from servofunnel.paper.findings import (
     count_step,
     evaluate_findings,
     exit_time,
+    RobustFinding,
     finding_combined_best,
     finding_combined_holds,
+    finding_fb6_alike,
+    finding_fb6_jumps_out,
     finding_fb6_rates,
+    finding_fb_best_worst,
+    finding_fb_c_clusters,
+    finding_fb_tight_chatter,
     finding_feedback_lag,
     finding_ffw_best,
     finding_ffw_no_friction,
+    finding_stationary_regimes,
+    finding_transient_energy,
+    finding_u_sum_constant,
     required_runs,
+    robust,
+    robust_findings,
 )
 from servofunnel.sim.results import Event, Result
 
@@ -54,7 +65,7 @@ def runs() -> dict[str, Result]:
 
 def test_every_finding_run_is_shipped():
     shipped = {n for n, _ in list_experiments()}
-    for fid in ("F1", "F2", "F3", "F4", "F5", "F6"):
+    for fid in (f"F{i}" for i in range(1, 15)):
         assert set(required_runs(fid)) <= shipped
     assert set(FFW_RUNS + FB_RUNS + FB6_RUNS + COMBINED_RUNS) == set(PAPER_RUNS) <= shipped
     assert len(PAPER_RUNS) == 14
@@ -128,6 +139,48 @@ def test_f6_combined_has_lowest_stationary_variance_and_error(runs):
     assert f.holds, f.evidence
 
 
+@pytest.mark.parametrize(
+    ("fid", "reason"),
+    [
+        ("F7", None),
+        (
+            "F8",
+            "the tight funnel's error stays at about half the funnel radius on the twin "
+            "(max |e|/psi 0.53 after 1 s), not very close to it",
+        ),
+        (
+            "F9",
+            "feedforward-only input energy is not larger than feedback-only (P_ffw5 is an exact "
+            "inverse on the twin), and P_ffw2..4's errors are far above every feedback run",
+        ),
+        ("F10", None),
+        (
+            "F11",
+            "on the twin e_sum_t of P_fb1 (c = 0.3) lies inside the c = 0.5 group: the lag, "
+            "not the funnel offset, sets the transient error",
+        ),
+        ("F12", None),
+        ("F13", "fb_P6_1kHz does not leave the funnel on the twin (F4)"),
+        (
+            "F14",
+            "P_ffw5 is an exact inverse on the twin (stationary error below the combined "
+            "runs'), and the feedback-only stationary errors span less than a factor 2",
+        ),
+    ],
+)
+def test_further_findings_on_the_documented_bench(runs, fid, reason):
+    if reason is not None:
+        pytest.xfail(reason)  # re-checked by test_documented_bench_verdicts_are_as_documented
+    f = next(f for f in evaluate_findings(runs) if f.id == fid)
+    assert f.holds, f.evidence
+
+
+def test_documented_bench_verdicts_are_as_documented(runs):
+    # the findings that do not hold on the documented twin are exactly those with a reason above
+    held = {f.id for f in evaluate_findings(runs) if f.holds}
+    assert held == {"F1", "F2", "F3", "F7", "F10", "F12"}
+
+
 def test_the_combined_1khz_run_has_the_lowest_variance_of_the_feedback_runs(runs):
     # the part of F6 that does reproduce, checked on its own
     cv = runs["combined_P6_1kHz"].metrics()["sigma2_u_s"]
@@ -147,7 +200,7 @@ def test_table_cells_and_findings_cover_the_paper(runs):
         for n in c.runs:
             assert n in c.observed
     fs = evaluate_findings(runs)
-    assert [f.id for f in fs] == ["F1", "F2", "F3", "F4", "F5", "F6"]
+    assert [f.id for f in fs] == [f"F{i}" for i in range(1, 15)]
     # the table's feedback and combined cells follow the same exits as F4 / F5
     cm = {(c.rate, c.column): c for c in cells}
     assert (cm[("1 kHz", "combined")].agreement == "agrees") == (
@@ -301,7 +354,7 @@ def test_missing_run_is_named():
     with pytest.raises(FindingsError, match="ffw_P1_1kHz"):
         finding_ffw_no_friction({})
     with pytest.raises(FindingsError, match="finding_id"):
-        required_runs("F9")
+        required_runs("F15")
 
 
 @pytest.mark.parametrize("rate", [1000.0, 2000.0])
@@ -330,3 +383,149 @@ def test_count_step_matches_independent_filter_designs(rate, fc):
     assert count_step(cfg) == pytest.approx(raw)
     cfg["bench"]["sensor"] = "ideal"
     assert count_step(cfg) is None
+
+
+# -- the further findings' criteria on constructed results --------------------------------
+
+
+def _const(e: float = 0.0, u: float = 0.0, ctrl: str = "feedback", psi: float = 1.0) -> Result:
+    return _fake(T, e=np.full(T.size, e), u=np.full(T.size, u), psi=np.full(T.size, psi), ctrl=ctrl)
+
+
+def test_f7_criterion_needs_p2_best_and_p5_worst():
+    errs = [0.2, 0.1, 0.3, 0.4, 0.5]
+    runs = {n: _const(e) for n, e in zip(FB_RUNS, errs, strict=True)}
+    assert finding_fb_best_worst(runs).holds
+    runs[FB_RUNS[3]] = _const(0.6)  # P_fb4 worst
+    assert not finding_fb_best_worst(runs).holds
+    runs[FB_RUNS[3]] = _const(0.4)
+    runs[FB_RUNS[0]] = _const(0.05)  # P_fb1 best
+    assert not finding_fb_best_worst(runs).holds
+
+
+def test_f8_criterion_needs_closeness_and_chatter():
+    psi = np.full(T.size, 1.0)
+    chatter = np.where(np.arange(T.size) % 2 == 0, 1.0, -1.0)
+    tight = _fake(T, e=np.full(T.size, -0.95), psi=psi, u=chatter)
+    wide = _fake(T, e=np.full(T.size, -0.2), psi=psi, u=np.zeros(T.size))
+    assert finding_fb_tight_chatter({FB_RUNS[1]: tight, FB_RUNS[4]: wide}).holds
+    far = _fake(T, e=np.full(T.size, -0.5), psi=psi, u=chatter)
+    assert not finding_fb_tight_chatter({FB_RUNS[1]: far, FB_RUNS[4]: wide}).holds
+    smooth = _fake(T, e=np.full(T.size, -0.95), psi=psi, u=np.zeros(T.size))
+    assert not finding_fb_tight_chatter({FB_RUNS[1]: smooth, FB_RUNS[4]: wide}).holds
+
+
+def _energy_runs(u_ffw=3.0, e_ffw=0.4, u_comb=2.0, e_comb=0.1) -> dict[str, Result]:
+    # u_sum_t = 10 u^2 and e_sum_t = 10 e^2 for constant signals on [0, 10] s
+    runs = {n: _const(e_ffw, u_ffw, "feedforward") for n in FFW_RUNS}
+    for n, e in zip(FB_RUNS, [0.1, 0.2, 0.3, 0.5, 1.0], strict=True):
+        runs[n] = _const(e, 1.0)
+    for n in COMBINED_RUNS:
+        runs[n] = _const(e_comb, u_comb, "combined")
+    return runs
+
+
+def test_f9_criterion_energy_and_error_ordering():
+    assert finding_transient_energy(_energy_runs()).holds
+    assert not finding_transient_energy(_energy_runs(u_ffw=0.5)).holds  # (a) ffw less energy
+    assert not finding_transient_energy(_energy_runs(e_ffw=2.0)).holds  # (b) not medium
+    assert not finding_transient_energy(_energy_runs(u_comb=0.5)).holds  # (c) less energy
+    assert not finding_transient_energy(_energy_runs(e_comb=0.2)).holds  # (c) larger error
+
+
+def test_f10_criterion_almost_constant_and_decreasing_with_funnel_size():
+    # funnel sizes over [0, 10] s: P_fb2 < P_fb3 < P_fb1 < P_fb4 < P_fb5
+    order = [FB_RUNS[i] for i in (1, 2, 0, 3, 4)]
+    dec = {n: _const(0.1, math.sqrt((1.0 - 0.01 * i) / 10)) for i, n in enumerate(order)}
+    assert finding_u_sum_constant(dec).holds
+    inc = {n: _const(0.1, math.sqrt((1.0 + 0.01 * i) / 10)) for i, n in enumerate(order)}
+    assert not finding_u_sum_constant(inc).holds
+    steep = {n: _const(0.1, math.sqrt((1.0 - 0.1 * i) / 10)) for i, n in enumerate(order)}
+    assert not finding_u_sum_constant(steep).holds  # decreasing, but not almost constant
+
+
+def test_f11_criterion_clusters_by_c():
+    e = [0.1, 1.0, 1.02, 1.04, 1.06]  # e_sum_t = 10 e^2; P_fb1 has c = 0.3, the rest 0.5
+    runs = {n: _const(x) for n, x in zip(FB_RUNS, e, strict=True)}
+    assert finding_fb_c_clusters(runs).holds
+    runs[FB_RUNS[0]] = _const(1.03)
+    assert not finding_fb_c_clusters(runs).holds  # c = 0.3 inside the c = 0.5 group
+    runs[FB_RUNS[0]] = _const(0.99)
+    assert not finding_fb_c_clusters(runs).holds  # below, but the gap is not a cluster gap
+
+
+def test_f12_criterion_alike_until_the_first_exit():
+    base = 0.3 * np.sin(T)
+    psi = np.full(T.size, 1.0)
+    a = _fake(T, e=base, psi=psi)
+    assert finding_fb6_alike({FB6_RUNS[0]: a, FB6_RUNS[1]: _fake(T, e=base + 0.1, psi=psi)}).holds
+    off = _fake(T, e=base + 0.4, psi=psi)
+    assert not finding_fb6_alike({FB6_RUNS[0]: a, FB6_RUNS[1]: off}).holds
+    # different after the earlier run has left: not compared
+    late = base + np.where(T > 8.0, 0.5, 0.0)
+    ev = Event(t=8.0, kind="left_funnel", message="x")
+    k = int(np.searchsorted(T, 8.0)) + 1
+    short = _fake(T[:k], e=base[:k], psi=psi[:k], status="left_funnel", events=(ev,))
+    assert finding_fb6_alike({FB6_RUNS[0]: short, FB6_RUNS[1]: _fake(T, e=late, psi=psi)}).holds
+
+
+def test_f13_criterion_needs_a_jump_across_the_boundary():
+    psi = np.full(T.size, 1.0)
+    k = int(np.searchsorted(T, 5.0))
+    jump = np.full(k + 1, 0.9)
+    jump[k] = 1.2
+    assert finding_fb6_jumps_out({FB6_RUNS[0]: _fake(T[: k + 1], e=jump, psi=psi[: k + 1])}).holds
+    drift = np.linspace(0.0, 1.001, k + 1)  # crosses by a slow drift
+    assert not finding_fb6_jumps_out(
+        {FB6_RUNS[0]: _fake(T[: k + 1], e=drift, psi=psi[: k + 1])}
+    ).holds
+    assert not finding_fb6_jumps_out({FB6_RUNS[0]: _fake(T, e=0.5 * psi, psi=psi)}).holds
+
+
+def _stationary_runs(e_ffw=0.5, e_fb=(0.1, 0.2, 0.3, 0.2, 0.2)) -> dict[str, Result]:
+    rng = np.random.default_rng(3)
+    runs = {n: _const(e_ffw, 1.0, "feedforward") for n in FFW_RUNS}
+    for n, e in zip(FB_RUNS, e_fb, strict=True):
+        runs[n] = _fake(T, e=np.full(T.size, e), u=rng.standard_normal(T.size), psi=np.ones(T.size))
+    for n in COMBINED_RUNS:
+        u = 0.1 * rng.standard_normal(T.size)
+        runs[n] = _fake(T, e=np.full(T.size, 0.01), u=u, psi=np.ones(T.size), ctrl="combined")
+    return runs
+
+
+def test_f14_criterion_stationary_regimes():
+    assert finding_stationary_regimes(_stationary_runs()).holds
+    assert not finding_stationary_regimes(_stationary_runs(e_ffw=0.001)).holds
+    assert not finding_stationary_regimes(_stationary_runs(e_fb=(0.2,) * 5)).holds
+    runs = _stationary_runs()
+    runs[FFW_RUNS[2]] = _fake(T, e=np.full(T.size, 0.5), u=np.sin(T), ctrl="feedforward")
+    assert not finding_stationary_regimes(runs).holds  # feedforward input with variance
+
+
+def test_robust_needs_four_of_five_seeds():
+    assert robust(4, 5) and robust(5, 5) and not robust(3, 5)
+    assert robust(1, 1) and not robust(0, 1) and not robust(2, 3)
+    with pytest.raises(FindingsError, match="n_seeds"):
+        robust(2, 1)
+
+
+def test_robust_findings_counts_seeds():
+    # a full fake run set; F1 holds only on the seeds whose P_ffw1 falls back
+    ramp = np.clip(T, 0, 10) / 10 * 4 * np.pi
+    fell = np.where(T < 6, ramp, np.maximum(0.0, ramp[600] * (1 - (T - 6) / 2)))
+
+    def seed(falls: bool) -> dict[str, Result]:
+        runs = _stationary_runs()
+        runs.update({n: _const(0.1) for n in FB6_RUNS})
+        y = fell if falls else ramp
+        runs[FFW_RUNS[0]] = _fake(T, y=y, yref=ramp, ctrl="feedforward", psi=np.ones(T.size))
+        return runs
+
+    rf = robust_findings([seed(True)] * 4 + [seed(False)])
+    assert [r.id for r in rf] == [f"F{i}" for i in range(1, 15)]
+    f1 = rf[0]
+    assert isinstance(f1, RobustFinding) and (f1.n_holds, f1.n_seeds) == (4, 5) and f1.holds
+    rf = robust_findings([seed(True)] * 3 + [seed(False)] * 2)
+    assert rf[0].n_holds == 3 and not rf[0].holds and "3/5" in rf[0].verdict
+    with pytest.raises(FindingsError, match="per_seed"):
+        robust_findings([])
