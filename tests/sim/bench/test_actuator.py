@@ -122,3 +122,53 @@ def test_state_layout(delay, lag, m):
     n_x = delay * m + (m if lag is not None else 0)
     assert block.fn.numel_out(0) == block.n_x == n_x
     assert block.fn.numel_out(1) == 3 * m and block.fn.numel_out(2) == m
+
+
+@pytest.mark.parametrize(("fn", "zeta"), [(300.0, 0.2), (1000.0, 0.7), (2500.0, 0.05)])
+def test_current_loop_substep_torque_is_the_exact_mean_of_the_second_order_torque(fn, zeta):
+    """Independent reference: solve_ivp of tau'' + 2 zeta w tau' + w^2 tau = w^2 tau_c."""
+    dt, ns, g = 1e-3, 4, 12.5
+    w = 2 * np.pi * fn
+    rng = np.random.default_rng(5)
+    u = rng.uniform(-1, 1, size=(6, 1))
+    act = Actuator(gain=g, saturation=None, current_loop=(fn, zeta))
+    block = act.sample_block(dt, ns, 1)
+    assert block.n_x == 2 and block.p.size == 4
+    out, log = run(block, u)
+    h = dt / ns
+    z = np.zeros(2)
+    for k, uk in enumerate(u[:, 0]):
+        tc = g * uk
+        for j in range(ns):
+            sol = solve_ivp(
+                lambda _t, y, tc=tc: [y[1], w * w * (tc - y[0]) - 2 * zeta * w * y[1], y[0]],
+                (0, h),
+                [z[0], z[1], 0.0],
+                rtol=1e-12,
+                atol=1e-14,
+            )
+            z = sol.y[:2, -1]
+            assert out[k, j] == pytest.approx(sol.y[2, -1] / h, rel=1e-8, abs=1e-10)
+        assert log[k, 0] == pytest.approx(out[k].mean(), rel=1e-12)
+
+
+def test_current_loop_step_settles_to_the_static_gain_and_peaks_per_closed_form():
+    fn, zeta, dt = 200.0, 0.3, 1e-4
+    block = Actuator(gain=2.0, saturation=None, current_loop=(fn, zeta)).sample_block(dt, 1, 1)
+    out, _ = run(block, np.ones((400, 1)))
+    assert out[-1, 0] == pytest.approx(2.0, rel=1e-6)
+    # overshoot of a second-order step: exp(-pi zeta / sqrt(1 - zeta^2)) (sampled as means,
+    # so slightly below the continuous peak)
+    over = (out.max() - 2.0) / 2.0
+    assert over == pytest.approx(np.exp(-np.pi * zeta / np.sqrt(1 - zeta**2)), rel=0.05)
+
+
+def test_current_loop_validation():
+    with pytest.raises(BenchError, match="either lag or current_loop"):
+        Actuator(lag=1e-4, current_loop=(1000.0, 0.5))
+    with pytest.raises(BenchError, match="zeta must be in"):
+        Actuator(current_loop=(1000.0, 1.0))
+    with pytest.raises(BenchError, match="f_n must be > 0"):
+        Actuator(current_loop=(0.0, 0.5))
+    with pytest.raises(BenchError, match="current_loop must be"):
+        Actuator(current_loop=(1.0,))

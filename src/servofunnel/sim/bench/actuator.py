@@ -1,4 +1,4 @@
-"""The actuator of the simulated bench: delay, saturation, gain, first-order lag.
+"""The actuator of the simulated bench: delay, saturation, gain, first- or second-order lag.
 
 :class:`Actuator` turns the controller's input ``u_k`` (the bench's input unit: a current
 or voltage command, not a torque) into the torque the plant feels on each integration
@@ -19,9 +19,11 @@ substep of ``[t_k, t_k + dt)``, in this order (see ``docs/architecture.md``, *ap
 
 Block layout (:meth:`Actuator.sample_block`): ``inp = u_k`` (``m`` entries); state
 ``x = [u_{k-1}, ..., u_{k-d}  (d*m, newest first); tau (m, lag state, only with a lag)]``;
-``out`` = torque for each substep, ``n_sub * m`` entries substep-major; ``log`` = the mean
-torque applied over the period (``tau`` or ``tau[i]``); ``p = [gain (m), saturation (m),
-T]`` (``T`` only with a lag), so gain, limits and time constant vary without recompiling.
+(with a second-order current loop: ``tau (m), tau' (m)``); ``out`` = torque for each
+substep, ``n_sub * m`` entries substep-major; ``log`` = the mean torque applied over the
+period (``tau`` or ``tau[i]``); ``p = [gain (m), saturation (m), T]`` (``T`` only with a
+lag; ``w, zeta`` instead with a current loop), so gain, limits and time constants vary
+without recompiling.
 """
 
 from __future__ import annotations
@@ -73,12 +75,15 @@ class Actuator:
     delay : int
         Transport delay in whole samples (>= 0). Default 0; a sampled controller that
         writes its output at the start of the next period has delay 1 (see the preset).
+    current_loop : tuple of float or None
+        ``(f_n, zeta)``: natural frequency in Hz (> 0) and damping ratio (``0 < zeta < 1``)
+        of a second-order current loop, instead of ``lag``. Default ``None``.
 
     Raises
     ------
     BenchError
         On a zero or non-finite gain, a non-positive saturation or lag, or a negative or
-        non-integer delay.
+        non-integer delay, a current loop out of range or given together with a lag.
     """
 
     def __init__(
@@ -87,6 +92,7 @@ class Actuator:
         saturation: float | Sequence[float] | None = 10.0,
         lag: float | None = None,
         delay: int = 0,
+        current_loop: tuple[float, float] | None = None,
     ):
         g = np.atleast_1d(np.asarray(gain, dtype=float)).reshape(-1)
         if g.size == 0 or not np.all(np.isfinite(g)) or np.any(g == 0):
@@ -111,11 +117,32 @@ class Actuator:
         if isinstance(delay, bool) or int(delay) != delay or delay < 0:
             raise BenchError(f"Actuator.delay must be an integer >= 0 (samples), got {delay!r}")
         self.delay = int(delay)
+        if current_loop is not None:
+            if lag is not None:
+                raise BenchError("Actuator: give either lag or current_loop, not both")
+            try:
+                fn, zeta = (float(v) for v in current_loop)
+            except (TypeError, ValueError):
+                raise BenchError(
+                    f"Actuator.current_loop must be (f_n in Hz, zeta), got {current_loop!r}"
+                ) from None
+            if not np.isfinite(fn) or fn <= 0:
+                raise BenchError(f"Actuator.current_loop: f_n must be > 0 Hz, got {fn}")
+            if not 0 < zeta < 1:
+                raise BenchError(f"Actuator.current_loop: zeta must be in (0, 1), got {zeta}")
+            current_loop = (fn, zeta)
+        self.current_loop = current_loop
+
+    @property
+    def _n_lag(self) -> int:
+        """Lag states per input: 0 (none), 1 (first order), 2 (current loop)."""
+        return 2 if self.current_loop is not None else (1 if self.lag is not None else 0)
 
     def params(self, m: int) -> np.ndarray:
         """Return the block parameters ``[gain (m), saturation (m), T]`` for ``m`` inputs.
 
-        ``T`` (the lag time constant in s) is present only when :attr:`lag` is set; a
+        ``T`` (the lag time constant in s) is present only when :attr:`lag` is set; with
+        :attr:`current_loop` ``w = 2 pi f_n`` (rad/s) and ``zeta`` take its place; a
         missing saturation is encoded as ``inf``.
 
         Parameters
@@ -135,6 +162,9 @@ class Actuator:
             else _vector("saturation", self.saturation, m)
         )
         parts = [g, sat] + ([np.array([self.lag])] if self.lag is not None else [])
+        if self.current_loop is not None:
+            fn, zeta = self.current_loop
+            parts.append(np.array([2.0 * np.pi * fn, zeta]))
         return np.concatenate(parts)
 
     def x0(self, m: int) -> np.ndarray:
@@ -144,9 +174,10 @@ class Actuator:
         ----------
         m : int
             Number of inputs, ``>= 1``; the state has ``delay * m`` delay-line entries
-            plus ``m`` lagged torques when :attr:`lag` is set.
+            plus ``m`` lagged torques when :attr:`lag` is set (``2 m``, torque and its rate,
+            with :attr:`current_loop`).
         """
-        return np.zeros(self.delay * m + (m if self.lag is not None else 0))
+        return np.zeros(self.delay * m + self._n_lag * m)
 
     def sample_block(self, dt: float, n_sub: int, m: int) -> SampleBlock:
         """Return the actuator's update over one sampling period.
@@ -169,9 +200,32 @@ class Actuator:
         n_sub = _substeps(n_sub, "n_sub")
         m = _substeps(m, "m")
         d = self.delay
-        has_lag = self.lag is not None
+        has_lag = self._n_lag > 0
+        second = self.current_loop is not None
         h = dt / n_sub
         pv = self.params(m)
+
+        def _second_order(buf_next, tau_c, z, pc):
+            w, zeta = pc[0], pc[1]
+            sigma, wd = zeta * w, w * ca.sqrt(1.0 - zeta * zeta)
+            ex = ca.exp(-sigma * h)
+            c, s_ = ca.cos(wd * h), ca.sin(wd * h) / wd
+            # exp(A h) with A = [[0, 1], [-w^2, -2 zeta w]]
+            e00, e01 = ex * (c + sigma * s_), ex * s_
+            e10, e11 = ex * (-w * w * s_), ex * (c - sigma * s_)
+            tau, rate = z[:m], z[m:]
+            outs = []
+            for _ in range(n_sub):
+                a0, a1 = tau - tau_c, rate
+                # first row of A^{-1} (exp(A h) - I) z0, A^{-1} = [[-2 zeta / w, -1 / w^2], [1, 0]]
+                m0 = (e00 - 1.0) * a0 + e01 * a1
+                m1 = e10 * a0 + (e11 - 1.0) * a1
+                outs.append(tau_c + (-2.0 * zeta / w * m0 - m1 / (w * w)) / h)
+                tau, rate = tau_c + e00 * a0 + e01 * a1, e10 * a0 + e11 * a1
+            total = outs[0]
+            for o in outs[1:]:
+                total = total + o
+            return ca.vertcat(buf_next, tau, rate), ca.vertcat(*outs), total / n_sub
 
         def body(t, x, inp, w, p):
             gain, sat = p[:m], p[m : 2 * m]
@@ -184,6 +238,8 @@ class Actuator:
             if not has_lag:
                 out = ca.repmat(tau_c, n_sub, 1)
                 return ca.vertcat(buf_next), out, tau_c
+            if second:
+                return _second_order(buf_next, tau_c, x[d * m : d * m + 2 * m], p[2 * m :])
             T = p[2 * m]
             a = ca.exp(-h / T)
             mean_factor = T / h * (1.0 - a)
@@ -212,5 +268,5 @@ class Actuator:
     def __repr__(self) -> str:
         return (
             f"Actuator(gain={self.gain!r}, saturation={self.saturation!r}, lag={self.lag!r}, "
-            f"delay={self.delay})"
+            f"delay={self.delay}, current_loop={self.current_loop!r})"
         )
