@@ -22,18 +22,30 @@ Environment variables
 ``CC``
     C compiler (default ``cc``, then ``gcc``).
 ``SERVOFUNNEL_CFLAGS``
-    Optimisation flags (default ``-O2``).
+    Optimisation flags (default ``-O2 -fno-semantic-interposition``, see :func:`cflags`).
+``SERVOFUNNEL_CACHE_MAX_MB``, ``SERVOFUNNEL_CACHE_MAX_AGE_DAYS``
+    Bounds of the cache (default 512 MiB, 30 days), applied by :func:`prune_cache` after
+    every compilation of a new kernel.
+
+Cache
+-----
+A library is named by :func:`cache_key`: a hash of the generated source, the compiler's
+path and ``--version`` line, and the flags. Sources and libraries are written to a
+temporary file and renamed into place, so concurrent processes never see a partial file.
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import functools
 import hashlib
 import os
 import shutil
 import subprocess
 import tempfile
 import threading
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -41,14 +53,24 @@ import casadi as ca
 import numpy as np
 
 __all__ = [
+    "DEFAULT_CFLAGS",
     "CompileError",
     "Kernel",
     "KernelLibrary",
     "backend",
     "cache_dir",
+    "cache_key",
+    "cflags",
     "compile_functions",
     "dense_function",
+    "prune_cache",
 ]
+
+#: Default optimisation flags (see :func:`cflags`).
+DEFAULT_CFLAGS: tuple[str, ...] = ("-O2", "-fno-semantic-interposition")
+#: Default bounds of the kernel cache (see :func:`prune_cache`).
+DEFAULT_CACHE_MAX_MB = 512.0
+DEFAULT_CACHE_MAX_AGE_DAYS = 30.0
 
 _D = ctypes.POINTER(ctypes.c_double)
 _lock = threading.Lock()
@@ -153,6 +175,11 @@ class Kernel:
         self._iw = (ctypes.c_longlong * n_iw)()
         self._w = (ctypes.c_double * n_w)()
         self._c_fn = c_fn
+        self._lib = lib
+        # the four work pointers, as one ``void*[4]`` for hand-written C (see bind)
+        self._ctx = (ctypes.c_void_p * 4)(
+            *[ctypes.addressof(b) for b in (self._arg, self._res, self._iw, self._w)]
+        )
         self._args = (
             ctypes.addressof(self._arg),
             ctypes.addressof(self._res),
@@ -161,6 +188,42 @@ class Kernel:
             0,
         )
         self._run = self._run_c
+
+    def bind(self, symbol: str, *argtypes, restype=ctypes.c_int):
+        """Return a C function of the library, called with this kernel's work context.
+
+        The C function must take ``void** ctx`` first: ``ctx[0..3]`` are the kernel's
+        ``arg``, ``res``, ``iw`` and ``w`` arrays (the buffers :attr:`inputs` and
+        :attr:`outputs` point into), so that hand-written C compiled into the same library
+        (``extra_c`` of :func:`compile_functions`) can set inputs and call the generated
+        function in one ctypes call. This is the one place where C symbols are bound to
+        kernel buffers.
+
+        Parameters
+        ----------
+        symbol : str
+            Name of the C function.
+        *argtypes
+            ctypes types of the arguments after ``ctx``.
+        restype
+            ctypes return type (default ``c_int``).
+
+        Returns
+        -------
+        callable
+            ``f(*args)`` calling ``symbol(ctx, *args)``.
+
+        Raises
+        ------
+        RuntimeError
+            On the CasADi VM backend (no compiled library).
+        """
+        if not self.compiled:
+            raise RuntimeError(f"kernel {self.name}: no compiled library (CasADi VM backend)")
+        fn = getattr(self._lib, symbol)
+        fn.restype = restype
+        fn.argtypes = [ctypes.c_void_p, *argtypes]
+        return functools.partial(fn, ctypes.addressof(self._ctx))
 
     def _run_c(self) -> None:
         if self._c_fn(*self._args) != 0:
@@ -246,21 +309,176 @@ class KernelLibrary:
 
 
 def _generate(functions: Sequence[ca.Function], extra_c: str) -> str:
-    with tempfile.TemporaryDirectory() as tmp:
-        cwd = os.getcwd()
-        os.chdir(tmp)
-        try:
-            cg = ca.CodeGenerator(
-                "kernel.c",
-                {"with_header": False, "casadi_real": "double", "casadi_int": "long long int"},
-            )
-            for f in functions:
-                cg.add(f)
-            cg.generate()
-            src = Path(tmp, "kernel.c").read_text()
-        finally:
-            os.chdir(cwd)
+    """Generated C of ``functions`` plus ``extra_c`` (no change of working directory).
+
+    CasADi writes into ``prefix + "kernel.c"``; an absolute prefix in a private
+    temporary directory keeps this safe while other threads run (``os.chdir`` would
+    change the directory of every thread of the process).
+    """
+    with tempfile.TemporaryDirectory(prefix="sf_gen_") as tmp:
+        cg = ca.CodeGenerator(
+            "kernel.c",
+            {"with_header": False, "casadi_real": "double", "casadi_int": "long long int"},
+        )
+        for f in functions:
+            cg.add(f)
+        cg.generate(str(Path(tmp).resolve()) + os.sep)
+        src = Path(tmp, "kernel.c").read_text()
     return src + "\n" + extra_c
+
+
+@functools.lru_cache(maxsize=8)
+def _compiler_version(cc: str) -> str:
+    """First line of ``cc --version`` (part of the cache key); ``""`` if it cannot run."""
+    try:
+        proc = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.SubprocessError):
+        return ""
+    return (proc.stdout or proc.stderr).strip().splitlines()[0] if proc.returncode == 0 else ""
+
+
+def cflags() -> list[str]:
+    """Return the optimisation flags used for kernels (``SERVOFUNNEL_CFLAGS`` or the default).
+
+    The default, ``-O2 -fno-semantic-interposition``, lets gcc inline CasADi's helper
+    functions inside the ``-fPIC`` library (they are non-static, so without the flag every
+    call goes through the PLT); results are bit-identical to plain ``-O2`` (tested).
+    ``-O3 -march=native`` is faster still but changes results in the last bits and ties a
+    cache entry to one CPU: set it explicitly if speed matters more than bit-reproducibility.
+    """
+    env = os.environ.get("SERVOFUNNEL_CFLAGS")
+    return env.split() if env is not None else list(DEFAULT_CFLAGS)
+
+
+def cache_key(src: str, compiler: str, flags: Sequence[str]) -> str:
+    """Return the cache key of a generated source for one compiler and set of flags.
+
+    Parameters
+    ----------
+    src : str
+        The complete translation unit.
+    compiler : str
+        Path of the C compiler; its ``--version`` line enters the key too, so an upgraded
+        or different compiler never reuses a library built by another.
+    flags : sequence of str
+        Compiler flags (optimisation flags; ``-shared -fPIC`` are always added).
+    """
+    h = hashlib.sha256()
+    for part in (src, compiler, _compiler_version(compiler), " ".join(flags)):
+        h.update(part.encode())
+        h.update(b"\0")
+    return h.hexdigest()[:20]
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def _entries(d: Path) -> dict[str, list[Path]]:
+    groups: dict[str, list[Path]] = {}
+    for f in d.iterdir():
+        name = f.name
+        if name.startswith("k_") and (name.endswith(".so") or name.endswith(".c")):
+            groups.setdefault(name.split(".", 1)[0], []).append(f)
+    return groups
+
+
+def prune_cache(
+    max_bytes: int | None = None,
+    max_age_days: float | None = None,
+    *,
+    directory: Path | None = None,
+) -> list[Path]:
+    """Remove old kernel cache entries; return the files removed.
+
+    An entry (``k_<key>.so`` and its ``k_<key>.c``) is removed when it was last used more
+    than ``max_age_days`` ago, then the least recently used entries are removed until the
+    cache holds at most ``max_bytes``. "Used" is the modification time of the ``.so``,
+    which :func:`compile_functions` refreshes on every cache hit. Removing a library that
+    another process has loaded is safe on POSIX systems (the mapping stays valid); that
+    process recompiles it when it asks for it again. Leftover temporary files of an
+    interrupted compilation older than one hour are removed too.
+
+    Parameters
+    ----------
+    max_bytes : int, optional
+        Size bound (>= 0) in bytes; default ``SERVOFUNNEL_CACHE_MAX_MB`` (MiB, default
+        512).
+    max_age_days : float, optional
+        Age bound (> 0) in days; default ``SERVOFUNNEL_CACHE_MAX_AGE_DAYS`` (default 30).
+    directory : pathlib.Path, optional
+        The cache directory (default :func:`cache_dir`).
+
+    Raises
+    ------
+    ValueError
+        If a bound is negative (or the age not > 0), naming the bound.
+    """
+    if max_bytes is None:
+        max_bytes = int(_env_float("SERVOFUNNEL_CACHE_MAX_MB", DEFAULT_CACHE_MAX_MB) * 2**20)
+    if max_age_days is None:
+        max_age_days = _env_float("SERVOFUNNEL_CACHE_MAX_AGE_DAYS", DEFAULT_CACHE_MAX_AGE_DAYS)
+    if not max_bytes >= 0:
+        raise ValueError(f"prune_cache: max_bytes must be >= 0, got {max_bytes!r}")
+    if not max_age_days > 0:
+        raise ValueError(f"prune_cache: max_age_days must be > 0, got {max_age_days!r}")
+    d = directory if directory is not None else cache_dir()
+    now = time.time()
+    removed: list[Path] = []
+
+    def drop(files: list[Path]) -> None:
+        for f in files:
+            with contextlib.suppress(FileNotFoundError):
+                f.unlink()
+                removed.append(f)
+
+    with _lock:
+        for f in d.glob(".*.tmp"):
+            with contextlib.suppress(OSError):
+                if now - f.stat().st_mtime > 3600:
+                    drop([f])
+        entries = []
+        for key, files in _entries(d).items():
+            try:
+                stats = [f.stat() for f in files]
+            except FileNotFoundError:
+                continue
+            pairs = list(zip(files, stats, strict=True))
+            so = [st.st_mtime for f, st in pairs if f.suffix == ".so"]
+            used = so[0] if so else max(st.st_mtime for _, st in pairs)
+            entries.append((used, sum(st.st_size for st in stats), key, files))
+        entries.sort()
+        keep = []
+        for used, size, key, files in entries:
+            if now - used > max_age_days * 86400.0:
+                drop(files)
+            else:
+                keep.append((used, size, key, files))
+        total = sum(size for _, size, _, _ in keep)
+        for _used, size, _key, files in keep:
+            if total <= max_bytes:
+                break
+            drop(files)
+            total -= size
+    return removed
+
+
+def _env_float(name: str, default: float) -> float:
+    raw = os.environ.get(name)
+    if raw is None or raw.strip() == "":
+        return default
+    try:
+        return float(raw)
+    except ValueError:
+        raise ValueError(f"{name} must be a number, got {raw!r}") from None
 
 
 def compile_functions(
@@ -294,18 +512,24 @@ def compile_functions(
             )
         return KernelLibrary(functions, None, None)
     src = _generate(functions, extra_c)
-    cflags = os.environ.get("SERVOFUNNEL_CFLAGS", "-O2").split()
-    key = hashlib.sha256((src + " ".join(cflags)).encode()).hexdigest()[:20]
+    cc = _compiler()
+    flags = cflags()
+    key = cache_key(src, cc, flags)
     with _lock:
+        d = cache_dir()
+        so = d / f"k_{key}.so"
         if key in _loaded:
-            return KernelLibrary(functions, _loaded[key], cache_dir() / f"k_{key}.so")
-        so = cache_dir() / f"k_{key}.so"
-        if not so.exists():
-            c_file = cache_dir() / f"k_{key}.c"
-            c_file.write_text(src)
-            fd, tmp_so = tempfile.mkstemp(suffix=".so", dir=cache_dir())
+            return KernelLibrary(functions, _loaded[key], so)
+        if so.exists():
+            with contextlib.suppress(OSError):
+                os.utime(so)  # least-recently-used bookkeeping for prune_cache
+            fresh = False
+        else:
+            c_file = d / f"k_{key}.c"
+            _atomic_write_text(c_file, src)
+            fd, tmp_so = tempfile.mkstemp(prefix=f".k_{key}.", suffix=".so.tmp", dir=d)
             os.close(fd)
-            cmd = [_compiler(), *cflags, "-shared", "-fPIC", "-o", tmp_so, str(c_file), "-lm"]
+            cmd = [cc, *flags, "-shared", "-fPIC", "-o", tmp_so, str(c_file), "-lm"]
             proc = subprocess.run(cmd, capture_output=True, text=True)
             if proc.returncode != 0:
                 os.unlink(tmp_so)
@@ -313,6 +537,9 @@ def compile_functions(
                     f"C compilation failed ({' '.join(cmd)}):\n{proc.stderr[-4000:]}"
                 )
             os.replace(tmp_so, so)  # atomic: another process sees all or nothing
+            fresh = True
         lib = ctypes.CDLL(str(so))
         _loaded[key] = lib
+    if fresh:
+        prune_cache()
     return KernelLibrary(functions, lib, so)

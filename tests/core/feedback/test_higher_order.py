@@ -15,8 +15,8 @@ from servofunnel.core.feedback import (
     DerivativeObserver,
     ExponentialFunnel,
     FunnelController,
-    FunnelControllerR,
     FunnelError,
+    HigherOrderFunnelController,
 )
 from servofunnel.core.model import MultibodyModel
 from servofunnel.core.reference import PolynomialTransition
@@ -31,7 +31,7 @@ FUNNEL = ExponentialFunnel(1.0, 1.0, 0.1)
 @settings(max_examples=30, deadline=None)
 @given(t=st.floats(0.0, 3.0), frac=st.floats(-0.99, 0.99))
 def test_r1_is_the_papers_law_divided_by_psi(t, frac):
-    r_ctrl = FunnelControllerR(REF, FUNNEL, relative_degree=1)
+    r_ctrl = HigherOrderFunnelController(REF, FUNNEL, relative_degree=1)
     paper = FunnelController(REF, FUNNEL)
     r_ctrl.reset(0.0, 1e-3)
     paper.reset(0.0, 1e-3)
@@ -51,9 +51,9 @@ def test_deadbeat_observer_is_backward_difference_and_poles_placed():
         # an r-fold eigenvalue is ill-conditioned: compare the characteristic polynomial
         np.testing.assert_allclose(np.poly(closed), np.poly([o.pole] * r), atol=1e-9)
     with pytest.raises(FunnelError, match="bandwidth"):
-        FunnelControllerR(REF, FUNNEL, bandwidth=-1.0)
+        HigherOrderFunnelController(REF, FUNNEL, bandwidth=-1.0)
     with pytest.raises(FunnelError, match="relative_degree"):
-        FunnelControllerR(REF, FUNNEL, relative_degree=0)
+        HigherOrderFunnelController(REF, FUNNEL, relative_degree=0)
 
 
 def _double_integrator_bench() -> Bench:
@@ -88,7 +88,7 @@ def test_double_integrator_simulator_converges_to_continuous_law():
     bench = _double_integrator_bench()
     errs = []
     for rate in (4000.0, 8000.0, 16000.0):
-        ctrl = FunnelControllerR(REF, FUNNEL, relative_degree=2, on_boundary="saturate")
+        ctrl = HigherOrderFunnelController(REF, FUNNEL, relative_degree=2, on_boundary="saturate")
         res = Simulator(bench, ctrl, rate).run(T, q0=[0.3], v0=[0.0])
         assert res.status == "ok"
         assert np.max(res.signals["w_norm"]) < 1.0  # all error variables below 1
@@ -122,7 +122,7 @@ class _PythonOnly:
 
 def test_compiled_block_and_python_step_agree():
     bench = _double_integrator_bench()
-    make = lambda: FunnelControllerR(REF, FUNNEL, relative_degree=2, bandwidth=500.0)  # noqa: E731
+    make = lambda: HigherOrderFunnelController(REF, FUNNEL, relative_degree=2, bandwidth=500.0)  # noqa: E731
     a = Simulator(bench, make(), 2000.0).run(2.0, q0=[0.3], v0=[0.0])
     b = Simulator(bench, _PythonOnly(make()), 2000.0).run(2.0, q0=[0.3], v0=[0.0])
     assert a.meta["compiled"] and not b.meta["compiled"]
@@ -131,7 +131,7 @@ def test_compiled_block_and_python_step_agree():
 
 
 def test_torsional_angle_output_with_servo_constraint_feedforward():
-    """Output phi1 (r = 2): feedforward (servo-constraints) + FunnelControllerR."""
+    """Output phi1 (r = 2): feedforward (servo-constraints) + HigherOrderFunnelController."""
     exp = load_experiment("angle_rd2_1kHz", ["duration=12.0"])
     res = simulate_experiment(exp)
     assert res.status == "ok"

@@ -4,24 +4,27 @@
   parameter sets, constant and user-defined funnels);
 * :mod:`.controller`: the funnel controller for relative degree one (SPEC section 4);
 * :mod:`.higher_order`: the funnel controller of any relative degree (SPEC A.1), with
-  measured or observer-estimated output derivatives;
+  measured or observer-estimated output derivatives (:class:`HigherOrderFunnelController`;
+  ``FunnelControllerR`` is its deprecated name);
 * :mod:`.sampled`: the sampled-data (zero-order-hold) funnel controller (SPEC A.2) and its
   design helper.
 """
 
-from servofunnel.core.feedback.controller import FunnelController, FunnelViolation, funnel_law
+from servofunnel.core.controller import FunnelError, FunnelViolation
+from servofunnel.core.feedback.controller import FunnelController, funnel_law
 from servofunnel.core.feedback.funnel import (
     PAPER_FUNNELS,
     CallableFunnel,
     ConstantFunnel,
     ExponentialFunnel,
     Funnel,
-    FunnelError,
     paper_funnel,
 )
 from servofunnel.core.feedback.higher_order import (
     DerivativeObserver,
+    ErrorVariableViolation,
     FunnelControllerR,
+    HigherOrderFunnelController,
     error_variables,
     funnel_alpha,
 )
@@ -38,12 +41,14 @@ __all__ = [
     "CallableFunnel",
     "ConstantFunnel",
     "DerivativeObserver",
+    "ErrorVariableViolation",
     "ExponentialFunnel",
     "Funnel",
     "FunnelController",
     "FunnelControllerR",
     "FunnelError",
     "FunnelViolation",
+    "HigherOrderFunnelController",
     "SampledFunnelController",
     "SampledFunnelDesign",
     "SamplingTimeError",

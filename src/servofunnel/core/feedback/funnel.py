@@ -19,6 +19,7 @@ from math import isfinite
 import casadi as ca
 import numpy as np
 
+from servofunnel.core.controller import FunnelError
 from servofunnel.core.reference import _as_times
 
 __all__ = [
@@ -30,10 +31,6 @@ __all__ = [
     "FunnelError",
     "paper_funnel",
 ]
-
-
-class FunnelError(ValueError):
-    """A funnel function is defined with invalid parameters or takes invalid values."""
 
 
 def _real(value, name: str) -> float:

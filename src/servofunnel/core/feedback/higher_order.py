@@ -24,7 +24,8 @@ Reference and output derivatives
 * ``derivatives="measured"``: part of the measurement, ``inp = [y; y'; ...; y^(r-1)]``
   (``r m`` entries, stacked by order). A bench whose sensor delivers them is needed; the
   two-degree-of-freedom controller (which passes ``m`` measured outputs) cannot use this
-  mode.
+  mode. ``step`` refuses a measurement of any other size (:class:`MeasurementError`): a
+  lone ``y`` is never spread over its derivatives.
 * ``derivatives="estimate"`` (default): ``inp = y`` and a discrete linear observer
   estimates the error derivatives from the sampled error (:class:`DerivativeObserver`).
   Its state lives in the block's ``x``.
@@ -56,7 +57,7 @@ simulated bench with an ideal angle sensor:
     import dataclasses
     from servofunnel.sim.bench import Plant, torsional_bench
     from servofunnel.core.twodof import TwoDOFController
-    from servofunnel.core.feedback import ExponentialFunnel, FunnelControllerR
+    from servofunnel.core.feedback import ExponentialFunnel, HigherOrderFunnelController
     from servofunnel.core.feedforward import ServoConstraintFeedforward
     from servofunnel.core.reference import PolynomialTransition
     from servofunnel.sim.simulator import simulate
@@ -68,8 +69,8 @@ simulated bench with an ideal angle sensor:
         bench, model=angle, plant=Plant(angle, friction=bench.plant.friction))
     ref = PolynomialTransition(0.0, 62.83185307179586, 0.0, 10.0)   # ten revolutions
     ffw = ServoConstraintFeedforward(angle, ref, 1e-3)
-    fb = FunnelControllerR(ref, ExponentialFunnel(1.0, 0.5, 0.2), relative_degree=2,
-                           bandwidth=100.0, scale=0.1)
+    fb = HigherOrderFunnelController(ref, ExponentialFunnel(1.0, 0.5, 0.2),
+                                     relative_degree=2, bandwidth=100.0, scale=0.1)
     ctrl = TwoDOFController(ffw, fb, f_act=0.08, f_fric=0.16, friction_mode="reference")
     res = simulate(bench, ctrl, 1000.0, 15.0)
     assert res.status == "ok"            # every ||w_k|| < 1 at every sample
@@ -80,29 +81,29 @@ The same run from an experiment file: ``servofunnel run angle_rd2_1kHz``.
 from __future__ import annotations
 
 import math
+import warnings
 from abc import abstractmethod
 from math import factorial
 
 import casadi as ca
 import numpy as np
 
-from servofunnel.core.blocks import SampleBlock, make_block
-from servofunnel.core.feedback.controller import FunnelViolation
-from servofunnel.core.feedback.funnel import Funnel, FunnelError
-from servofunnel.core.kernels import compile_functions
-from servofunnel.core.protocols import Controller, expand_names
+from servofunnel.core.controller import FunnelError, FunnelViolation, SampledController
+from servofunnel.core.feedback.controller import _validated_gain, funnel_signals
+from servofunnel.core.feedback.funnel import Funnel
 from servofunnel.core.reference import Reference
 
 __all__ = [
     "DerivativeObserver",
+    "ErrorVariableController",
     "ErrorVariableViolation",
     "FunnelControllerR",
+    "HigherOrderFunnelController",
     "error_variables",
     "funnel_alpha",
 ]
 
 _DERIVATIVES = ("estimate", "measured")
-_POLICIES = ("raise", "saturate")
 
 
 def funnel_alpha(s: ca.SX, max_gain: ca.SX | float) -> ca.SX:
@@ -151,6 +152,9 @@ def error_variables(
 class ErrorVariableViolation(FunnelViolation):
     """Some error variable reached the unit ball's boundary: ``||w_k(t)|| >= 1``.
 
+    ``variable`` is ``"||w_k||"`` for the first ``k`` that reached 1, ``value`` its norm
+    and ``bound`` 1.
+
     Parameters
     ----------
     t : float
@@ -166,13 +170,16 @@ class ErrorVariableViolation(FunnelViolation):
     """
 
     def __init__(self, t: float, e, psi: float, w_norms, initial: bool = False):
-        super().__init__(t, e, psi, initial)
-        self.w_norms = np.array(w_norms, dtype=float).reshape(-1)
-        k = int(np.argmax(self.w_norms >= 1.0)) + 1
+        norms = np.array(w_norms, dtype=float).reshape(-1)
+        k = int(np.argmax(norms >= 1.0)) + 1
+        super().__init__(
+            t, e, psi, initial, variable=f"||w_{k}||", value=float(norms[k - 1]), bound=1.0
+        )
+        self.w_norms = norms
         what = "initial error variables are not inside" if initial else "an error variable left"
         self.args = (
             f"{what} the unit ball: at t={self.t:.6g} s, ||w_{k}|| = "
-            f"{self.w_norms[k - 1]:.6g} >= 1 (||w|| = {np.round(self.w_norms, 6).tolist()}, "
+            f"{self.value:.6g} >= 1 (||w|| = {np.round(norms, 6).tolist()}, "
             f"||e|| = {self.norm:.6g}, psi = {self.psi:.6g})",
         )
 
@@ -281,39 +288,59 @@ class DerivativeObserver:
         return np.concatenate([self.A.reshape(-1), self.L])
 
 
-class ErrorVariableController(Controller):
-    """Common machinery of the relative-degree-``r`` funnel laws (not used directly).
+class ErrorVariableController(SampledController):
+    """The error variables of SPEC A.1 and a subclass's input law ``u(w_r)``.
 
-    Builds ``e, e', ..., e^(r-1)`` (measured or estimated), the error variables of
-    :func:`error_variables`, and a subclass's input law ``u(w_r)``; one symbolic body
-    gives both the compiled step kernel and the sample block.
+    Builds ``e, e', ..., e^(r-1)`` (measured or estimated by :class:`DerivativeObserver`)
+    and the error variables of :func:`error_variables`; a subclass adds only its input law
+    (:meth:`input_law`), its parameters and log fields. Everything else is
+    :class:`~servofunnel.core.controller.SampledController`'s.
+
+    Parameters
+    ----------
+    reference : Reference
+        ``y_ref`` (m outputs) with exact derivatives up to order ``r - 1``.
+    funnel : Funnel
+        The funnel radius ``psi``.
+    relative_degree : int
+        ``r`` in ``[1, 8]``.
+    derivatives : {"estimate", "measured"}
+        Where ``y', ..., y^(r-1)`` come from (module docstring). Ignored for ``r = 1``.
+    bandwidth : float
+        Observer bandwidth in rad/s (> 0, ``inf``: backward differences).
+    on_boundary : {"raise", "saturate"}
+        Policy when some ``||w_k|| >= 1``.
+    max_gain : float
+        Clamp of every ``alpha`` in ``(1, 1e300]``.
+    sign : {+1, -1}
+        Sign of the high-frequency gain.
     """
 
     #: extra law parameters (names, documented by the subclass)
-    _law_param_names: tuple[str, ...] = ()
-    #: extra scalar log signals of the law, ``(name, size)``, logged after ``w_norm``
-    _law_log_fields: tuple[tuple[str, int], ...] = ()
-    _block_name = "funnel_r"
+    law_parameter_names: tuple[str, ...] = ()
+    #: extra log signals of the law, ``(name, size)``, logged after ``w_norm``
+    law_log_fields: tuple[tuple[str, int], ...] = ()
+    needs_dt = True
 
     def __init__(
         self,
         reference: Reference,
         funnel: Funnel,
-        *,
         relative_degree: int,
         derivatives: str,
         bandwidth: float,
         on_boundary: str,
         max_gain: float,
         sign: int,
-        owner: str,
     ):
+        owner = self.owner
         if not isinstance(reference, Reference):
             raise TypeError(f"{owner}.reference must be a Reference, got {reference!r}")
         if not isinstance(funnel, Funnel):
             raise TypeError(f"{owner}.funnel must be a Funnel, got {funnel!r}")
         if (
             isinstance(relative_degree, bool)
+            or not isinstance(relative_degree, int | float | np.integer)
             or int(relative_degree) != relative_degree
             or not (1 <= relative_degree <= 8)
         ):
@@ -338,277 +365,95 @@ class ErrorVariableController(Controller):
             ) from None
         if not bw > 0:
             raise FunnelError(f"{owner}.bandwidth must be > 0 rad/s (or inf), got {bandwidth!r}")
-        if on_boundary not in _POLICIES:
-            raise FunnelError(
-                f"{owner}.on_boundary must be one of {_POLICIES}, got {on_boundary!r}"
-            )
-        gmax = float(max_gain)
-        if not (np.isfinite(gmax) and 1.0 < gmax <= 1e300):
-            raise FunnelError(
-                f"{owner}.max_gain must be finite and in (1, 1e300], got {max_gain!r}"
-            )
-        if sign not in (1, -1) or isinstance(sign, bool):
-            raise FunnelError(f"{owner}.sign must be +1 or -1, got {sign!r}")
+        super().__init__(m=reference.m, on_boundary=on_boundary)
+        self.max_gain, self.sign = _validated_gain(max_gain, sign, owner)
         self.reference = reference
         self.funnel = funnel
         self.relative_degree = r
         self.derivatives = derivatives if r > 1 else "measured"
         self.bandwidth = bw
-        self.on_boundary = on_boundary
-        self.max_gain = gmax
-        self.sign = int(sign)
-        self.m = m = reference.m
-        self._owner = owner
         self._estimate = self.derivatives == "estimate"
-        base = (
-            ("y_ref", m),
-            ("e", m),
-            ("psi", 1),
-            ("gain", 1),
-            ("outside", 1),
-            ("u_fb", m),
-            ("u", m),
-        )
-        extra = [("w_norm", r), *self._law_log_fields] + [(f"e_d{j}", m) for j in range(1, r)]
-        self._fields = base + tuple(extra)
-        self.log_names = tuple(n for b, k in self._fields for n in expand_names(b, k))
-        self.n_in = m * (r if not self._estimate else 1)
-        self.dt: float | None = None
-        self._kernel = None
-        self._kernel_dt: float | None = None
-        self._first = True
 
-    # -- pieces for subclasses -------------------------------------------------------
-
+    # -- what a subclass adds ----------------------------------------------------------
     @abstractmethod
-    def _law(self, w_r: ca.SX, p_law: ca.SX, max_gain: ca.SX) -> tuple[ca.SX, ca.SX, list[ca.SX]]:
+    def input_law(
+        self, w_r: ca.SX, p_law: ca.SX, max_gain: ca.SX
+    ) -> tuple[ca.SX, ca.SX, list[ca.SX]]:
         """Return ``(u_fb, gain, extra logs)`` for the last error variable ``w_r``.
 
-        ``u_fb`` before the ``sign``; the extra logs match ``_law_log_fields``.
+        ``u_fb`` before the ``sign``; the extra logs match :attr:`law_log_fields`.
         """
 
     @abstractmethod
-    def _law_params(self) -> np.ndarray:
-        """Numeric values of the law parameters (``len == len(_law_param_names)``)."""
+    def law_parameters(self) -> np.ndarray:
+        """Numeric values of the law parameters (``len == len(law_parameter_names)``)."""
 
-    def _check_dt(self, dt: float, where: str) -> float:
-        if not (dt is not None and np.isfinite(dt) and dt > 0):
-            raise FunnelError(f"{self._owner}.{where}: dt must be finite and > 0, got {dt!r}")
-        return float(dt)
-
-    # -- the one symbolic body -------------------------------------------------------
+    # -- the law (SampledController) ---------------------------------------------------
+    @property
+    def n_in(self) -> int:
+        """Measurement size: ``m`` (``"estimate"``) or ``r m`` (``"measured"``)."""
+        return self.m * (1 if self._estimate else self.relative_degree)
 
     @property
     def n_x(self) -> int:
-        """Number of block states: ``r m + 1`` (observer + start flag) or 0 (measured)."""
+        """Number of states: ``r m + 1`` (observer + start flag) or 0 (measured)."""
         return self.relative_degree * self.m + 1 if self._estimate else 0
 
-    @property
-    def n_w(self) -> int:
-        """Exogenous entries per sample: ``[y_ref, ..., y_ref^(r-1)] (r m); psi``."""
-        return self.relative_degree * self.m + 1
+    def log_fields(self) -> tuple[tuple[str, int], ...]:
+        """The paper's fields, then ``w_norm`` (r), the law's fields, ``e_d1 .. e_d(r-1)``."""
+        m, r = self.m, self.relative_degree
+        base = (("y_ref", m), ("e", m), ("psi", 1), ("gain", 1), ("outside", 1),
+                ("u_fb", m), ("u", m))  # fmt: skip
+        derivs = tuple((f"e_d{j}", m) for j in range(1, r))
+        return (*base, ("w_norm", r), *self.law_log_fields, *derivs)
+
+    def signals(self):
+        """``y_ref, y_ref_d1 .. y_ref_d(r-1)`` (m each) and ``psi``."""
+        return funnel_signals(self.reference, self.funnel, self.relative_degree - 1)
 
     def _observer(self, dt: float) -> DerivativeObserver:
         return DerivativeObserver(self.relative_degree, dt, self.bandwidth)
 
-    def _params(self, dt: float) -> np.ndarray:
-        obs = self._observer(dt).params() if self._estimate else np.zeros(0)
-        return np.concatenate([[self.max_gain, float(self.sign)], self._law_params(), obs])
-
-    def _body(self, dt: float):
-        r, m = self.relative_degree, self.m
-        n_law = len(self._law_param_names)
-        obs = self._observer(dt) if self._estimate else None
-
-        def body(t, x, inp, w, p):
-            refs = [w[j * m : (j + 1) * m] for j in range(r)]
-            psi = w[r * m]
-            max_gain, sign = p[0], p[1]
-            p_law = p[2 : 2 + n_law]
-            if self._estimate:
-                e = inp - refs[0]
-                xi_next = obs.update(
-                    x[: r * m], x[r * m], e, [-rj for rj in refs[1:]], p[2 + n_law :]
-                )
-                derivs = [e] + [xi_next[j * m : (j + 1) * m] for j in range(1, r)]
-                x_next = ca.vertcat(xi_next, 1.0)
-            else:
-                derivs = [inp[j * m : (j + 1) * m] - refs[j] for j in range(r)]
-                x_next = ca.SX(0, 1)
-            ws, outside = error_variables(derivs, psi, max_gain)
-            u_raw, gain, law_log = self._law(ws[-1], p_law, max_gain)
-            u = sign * u_raw
-            norms = [ca.norm_2(wk) for wk in ws]
-            log = ca.vertcat(
-                refs[0], derivs[0], psi, gain, outside, u, u, *norms, *law_log, *derivs[1:]
-            )
-            return x_next, u, log
-
-        return body
-
-    # -- Python step path --------------------------------------------------------------
-
-    def _build(self, dt: float) -> None:
-        body = self._body(dt)
-        r, m = self.relative_degree, self.m
-        t = ca.SX.sym("t")
-        x = ca.SX.sym("x", self.n_x)
-        y = ca.SX.sym("y", self.n_in)
-        p_vals = self._params(dt)
-        p = ca.SX.sym("p", p_vals.size)
-        refs = [self.reference.symbolic(t, j) for j in range(r)]
-        psi = self.funnel.symbolic(t)
-        self._slow = any(rj is None for rj in refs) or psi is None
-        wsym = ca.SX.sym("w", self.n_w if self._slow else 0)
-        w_expr = wsym if self._slow else ca.vertcat(*[ca.reshape(rj, m, 1) for rj in refs], psi)
-        x_next, _u, log = body(t, x, y, w_expr, p)
-        fn = ca.Function(f"{self._block_name}_step", [t, x, y, wsym, p], [x_next, log])
-        kernel = compile_functions([fn]).kernel(fn.name())
-        kernel.inputs[4][0, :] = p_vals
-        self._kernel = kernel
-        self._kernel_dt = dt
-        self._t = kernel.inputs[0][0]
-        self._x = kernel.inputs[1][0]
-        self._y = kernel.inputs[2][0]
-        self._w = kernel.inputs[3][0]
-        self._x_next = kernel.outputs[0][0]
-        self._log = kernel.outputs[1][0]
-        offsets = np.cumsum([0] + [k for _, k in self._fields])
-        self._offsets = {
-            b: (int(offsets[i]), int(offsets[i + 1])) for i, (b, _) in enumerate(self._fields)
-        }
-        self._last = {name: self._log[i : i + 1] for i, name in enumerate(self.log_names)}
-        for b, k in self._fields:
-            if k > 1:
-                a, c = self._offsets[b]
-                self._last[b] = self._log[a:c]
-        a, c = self._offsets["u"]
-        self._u = self._log[a:c]
-        self._flag = self._offsets["outside"][0]
-        self._x0 = np.zeros(self.n_x)
-
-    def reset(self, t0: float = 0.0, dt: float | None = None) -> None:
-        """Prepare a run starting at ``t0`` with sampling period ``dt``.
-
-        Builds (or reuses) the compiled step kernel for ``dt``; the observer restarts.
-
-        Parameters
-        ----------
-        t0 : float
-            Start time in seconds.
-        dt : float
-            Sampling period in seconds (> 0); required (the observer depends on it).
-        """
-        dt = self._check_dt(dt, "reset")
-        if self._kernel is None or self._kernel_dt != dt:
-            self._build(dt)
-        self.dt = dt
-        self._x[:] = 0.0
-        self._log[:] = 0.0
-        self._first = True
-
-    def step(self, t: float, y: np.ndarray) -> np.ndarray:
-        """Return ``u_fb`` for the measurement ``y`` at ``t`` (a view, overwritten next step).
-
-        Parameters
-        ----------
-        t : float
-            Sample instant in s.
-        y : array_like
-            ``y`` (m entries) for ``derivatives="estimate"``, ``[y; y'; ...; y^(r-1)]``
-            (``r m`` entries) for ``"measured"``.
-
-        Returns
-        -------
-        numpy.ndarray
-            ``u_fb`` (m,), a view into the log buffer.
-
-        Raises
-        ------
-        ErrorVariableViolation
-            Under ``on_boundary="raise"`` when some ``||w_k|| >= 1`` (logged first).
-        RuntimeError
-            If :meth:`reset` was never called.
-        """
-        if self._kernel is None or self.dt is None:
-            raise RuntimeError(f"{self._owner}.step called before reset()")
-        self._t[0] = t
-        self._y[...] = y
-        if self._slow:
-            self._w[:] = self._exo_row(t)
-        self._kernel.run()
-        self._x[:] = self._x_next
-        if self._log[self._flag] != 0.0:
-            first = self._first
-            self._first = False
-            if self.on_boundary == "raise":
-                a, c = self._offsets["e"]
-                n0, n1 = self._offsets["w_norm"]
-                raise ErrorVariableViolation(
-                    t, self._log[a:c], self._log[self._offsets["psi"][0]], self._log[n0:n1], first
-                )
-        self._first = False
-        return self._u
-
-    def _exo_row(self, t: float) -> np.ndarray:
+    def parameters(self, dt):
+        """``p = [max_gain, sign, law parameters, observer A (row-major), L]``."""
         r = self.relative_degree
-        return np.concatenate([*(self.reference(t, j) for j in range(r)), [self.funnel(t)]])
+        if self._estimate:
+            obs = self._observer(dt).params() if dt is not None else np.zeros(r * r + r)
+        else:
+            obs = np.zeros(0)
+        return np.concatenate([[self.max_gain, float(self.sign)], self.law_parameters(), obs])
 
-    @property
-    def last(self) -> dict[str, np.ndarray]:
-        """Signals of the latest step (views); vector signals also under their base name."""
-        if self._kernel is None:
-            raise RuntimeError(f"{self._owner}.last: call reset(t0, dt) first")
-        return self._last
+    def law(self, t, x, y, w, p):
+        """Error variables from measured or observed derivatives, then :meth:`input_law`."""
+        r, m = self.relative_degree, self.m
+        n_law = len(self.law_parameter_names)
+        refs = [w["y_ref"]] + [w[f"y_ref_d{j}"] for j in range(1, r)]
+        psi = w["psi"]
+        max_gain, sign = p[0], p[1]
+        if self._estimate:
+            obs = DerivativeObserver(r, 1.0, self.bandwidth)  # structure only: A, L are in p
+            e = y - refs[0]
+            xi_next = obs.update(x[: r * m], x[r * m], e, [-rj for rj in refs[1:]], p[2 + n_law :])
+            derivs = [e] + [xi_next[j * m : (j + 1) * m] for j in range(1, r)]
+            x_next = ca.vertcat(xi_next, 1.0)
+        else:
+            derivs = [y[j * m : (j + 1) * m] - refs[j] for j in range(r)]
+            x_next = ca.SX(0, 1)
+        ws, outside = error_variables(derivs, psi, max_gain)
+        u_raw, gain, law_log = self.input_law(ws[-1], p[2 : 2 + n_law], max_gain)
+        u = sign * u_raw
+        norms = ca.vertcat(*[ca.norm_2(wk) for wk in ws])
+        return x_next, u, (refs[0], derivs[0], psi, gain, outside, u, u, norms, *law_log,
+                           *derivs[1:])  # fmt: skip
 
-    # -- symbolic block ----------------------------------------------------------------
-
-    def exogenous(self, t_grid: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
-        """Return ``w = [y_ref, y_ref', ..., y_ref^(r-1), psi]`` on ``t_grid``, ``(N, r m + 1)``.
-
-        Parameters
-        ----------
-        t_grid : numpy.ndarray
-            Sample instants, shape ``(N,)``.
-        rng : numpy.random.Generator, optional
-            Unused (deterministic data).
-        """
-        t_grid = np.asarray(t_grid, dtype=float).reshape(-1)
-        cols = [
-            np.asarray(self.reference(t_grid, j)).reshape(len(t_grid), self.m)
-            for j in range(self.relative_degree)
-        ]
-        return np.column_stack([*cols, self.funnel(t_grid)])
-
-    def sample_block(self, dt: float) -> SampleBlock:
-        """Return the controller's update as a block.
-
-        ``inp = y`` (m, ``"estimate"``) or ``[y; ...; y^(r-1)]`` (r m, ``"measured"``);
-        ``x`` = observer state and start flag (``"estimate"``) or empty; ``w`` from
-        :meth:`exogenous`; ``p = [max_gain, sign, law parameters, observer A, L]``;
-        ``out = u_fb``; ``log`` named :attr:`log_names`.
-
-        Parameters
-        ----------
-        dt : float
-            Sampling period in s (> 0).
-        """
-        dt = self._check_dt(dt, "sample_block")
-        p = self._params(dt)
-        return make_block(
-            self._block_name,
-            n_x=self.n_x,
-            n_in=self.n_in,
-            n_w=self.n_w,
-            n_p=p.size,
-            body=self._body(dt),
-            p=p,
-            log_names=self.log_names,
-            exogenous=self.exogenous,
-        )
+    def violation(self, t, initial=False, signals=None):
+        """An :class:`ErrorVariableViolation` naming the first ``||w_k||`` that reached 1."""
+        s = self.last if signals is None else signals
+        psi = float(np.asarray(s["psi"]).reshape(-1)[0])
+        return ErrorVariableViolation(t, s["e"], psi, s["w_norm"], initial)
 
 
-class FunnelControllerR(ErrorVariableController):
+class HigherOrderFunnelController(ErrorVariableController):
     """Funnel controller of relative degree ``r`` (SPEC A.1): ``u = -scale alpha(||w_r||^2) w_r``.
 
     Parameters
@@ -621,6 +466,8 @@ class FunnelControllerR(ErrorVariableController):
         ``r`` in ``[1, 8]``.
     derivatives : {"estimate", "measured"}
         Where ``y', ..., y^(r-1)`` come from (module docstring). Ignored for ``r = 1``.
+        With ``"measured"``, :meth:`step` takes ``[y; y'; ...; y^(r-1)]`` (``r m``
+        numbers) and refuses anything else.
     bandwidth : float
         Observer bandwidth in rad/s (> 0, ``inf``: backward differences), for
         ``"estimate"``. Default ``inf``.
@@ -648,8 +495,8 @@ class FunnelControllerR(ErrorVariableController):
         On an argument out of range (the message names it).
     """
 
-    _law_param_names = ("scale",)
-    _block_name = "funnel_r"
+    law_parameter_names = ("scale",)
+    block_name = "funnel_r"
 
     def __init__(
         self,
@@ -664,32 +511,49 @@ class FunnelControllerR(ErrorVariableController):
         max_gain: float = 1e3,
         sign: int = +1,
     ):
-        super().__init__(
-            reference,
-            funnel,
-            relative_degree=relative_degree,
-            derivatives=derivatives,
-            bandwidth=bandwidth,
-            on_boundary=on_boundary,
-            max_gain=max_gain,
-            sign=sign,
-            owner="FunnelControllerR",
-        )
-        sc = float(scale)
+        args = (relative_degree, derivatives, bandwidth, on_boundary, max_gain, sign)
+        super().__init__(reference, funnel, *args)
+        try:
+            sc = float(scale)
+        except (TypeError, ValueError):
+            sc = math.nan
         if not (np.isfinite(sc) and sc > 0):
-            raise FunnelError(f"FunnelControllerR.scale must be finite and > 0, got {scale!r}")
+            raise FunnelError(f"{self.owner}.scale must be finite and > 0, got {scale!r}")
         self.scale = sc
 
     def __repr__(self) -> str:
         return (
-            f"FunnelControllerR({self.reference!r}, {self.funnel!r}, relative_degree="
+            f"{self.owner}({self.reference!r}, {self.funnel!r}, relative_degree="
             f"{self.relative_degree}, derivatives={self.derivatives!r}, bandwidth="
             f"{self.bandwidth!r}, scale={self.scale!r})"
         )
 
-    def _law(self, w_r: ca.SX, p_law: ca.SX, max_gain: ca.SX) -> tuple[ca.SX, ca.SX, list[ca.SX]]:
+    def input_law(self, w_r, p_law, max_gain):
+        """``u = -scale alpha(||w_r||^2) w_r``; ``gain = alpha``."""
         gain = funnel_alpha(ca.sumsqr(w_r), max_gain)
         return -p_law[0] * gain * w_r, gain, []
 
-    def _law_params(self) -> np.ndarray:
+    def law_parameters(self) -> np.ndarray:
+        """``[scale]``."""
         return np.array([self.scale])
+
+
+class FunnelControllerR(HigherOrderFunnelController):
+    """Deprecated name of :class:`HigherOrderFunnelController` (same parameters).
+
+    Constructing it emits a :class:`DeprecationWarning`; it will be removed in a later
+    release.
+
+    Parameters
+    ----------
+    *args, **kwargs
+        Passed to :class:`HigherOrderFunnelController`.
+    """
+
+    def __init__(self, *args, **kwargs):
+        warnings.warn(
+            "FunnelControllerR is deprecated: use HigherOrderFunnelController (same parameters)",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        super().__init__(*args, **kwargs)

@@ -60,7 +60,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from servofunnel.core.feedback.funnel import Funnel, FunnelError
+from servofunnel.core.controller import FunnelError
+from servofunnel.core.feedback.funnel import Funnel
 from servofunnel.core.feedback.higher_order import ErrorVariableController
 from servofunnel.core.reference import Reference
 
@@ -296,9 +297,9 @@ class SampledFunnelController(ErrorVariableController):
         On an argument out of range.
     """
 
-    _law_param_names = ("beta", "lam")
-    _law_log_fields = (("active", 1),)
-    _block_name = "sampled_funnel"
+    law_parameter_names = ("beta", "lam")
+    law_log_fields = (("active", 1),)
+    block_name = "sampled_funnel"
 
     def __init__(
         self,
@@ -320,17 +321,8 @@ class SampledFunnelController(ErrorVariableController):
             raise FunnelError(
                 f"SampledFunnelController.relative_degree must be 1 or 2, got {relative_degree!r}"
             )
-        super().__init__(
-            reference,
-            funnel,
-            relative_degree=relative_degree,
-            derivatives=derivatives,
-            bandwidth=bandwidth,
-            on_boundary=on_boundary,
-            max_gain=max_gain,
-            sign=sign,
-            owner="SampledFunnelController",
-        )
+        args = (relative_degree, derivatives, bandwidth, on_boundary, max_gain, sign)
+        super().__init__(reference, funnel, *args)
         if design is not None and not isinstance(design, SampledFunnelDesign):
             raise TypeError(
                 f"SampledFunnelController.design must be a SampledFunnelDesign, got {design!r}"
@@ -363,41 +355,21 @@ class SampledFunnelController(ErrorVariableController):
         """The input bound ``beta / lambda``."""
         return self.beta / self.lam
 
-    def _law(self, w_r: ca.SX, p_law: ca.SX, max_gain: ca.SX) -> tuple[ca.SX, ca.SX, list[ca.SX]]:
+    def input_law(self, w_r, p_law, max_gain):
+        """``u = -beta w_r / ||w_r||^2`` while ``||w_r|| >= lambda``, else 0; logs ``active``."""
         beta, lam = p_law[0], p_law[1]
         n2 = ca.sumsqr(w_r)
         active = n2 >= lam * lam
         gain = ca.if_else(active, beta / ca.fmax(n2, 1e-300), 0.0)
         return -gain * w_r, gain, [ca.if_else(active, 1.0, 0.0)]
 
-    def _law_params(self) -> np.ndarray:
+    def law_parameters(self) -> np.ndarray:
+        """``[beta, lambda]``."""
         return np.array([self.beta, self.lam])
 
-    def _check_tau(self, dt: float) -> None:
-        if self.design is not None:
+    def _check_period(self, dt, where):
+        """Check ``dt`` like every controller, then against ``design.tau_max`` (if any)."""
+        dt = super()._check_period(dt, where)
+        if self.design is not None and dt is not None:
             self.design.check(dt, self.on_tau_violation)
-
-    def reset(self, t0: float = 0.0, dt: float | None = None) -> None:
-        """Prepare a run (see :meth:`ErrorVariableController.reset`); checks ``dt`` vs ``tau_max``.
-
-        Parameters
-        ----------
-        t0 : float
-            Start time in s.
-        dt : float
-            Sampling period in s (> 0).
-        """
-        super().reset(t0, dt)
-        self._check_tau(self.dt)
-
-    def sample_block(self, dt: float):
-        """Return the block (see :meth:`ErrorVariableController.sample_block`); checks ``dt``.
-
-        Parameters
-        ----------
-        dt : float
-            Sampling period in s (> 0).
-        """
-        block = super().sample_block(dt)
-        self._check_tau(float(dt))
-        return block
+        return dt
