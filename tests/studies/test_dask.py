@@ -132,9 +132,9 @@ def test_dask_cluster_gives_exactly_the_local_results(cluster, tmp_path):
 
 def test_unreachable_scheduler_is_a_user_error(tmp_path, monkeypatch):
     from servofunnel.errors import UserError
-    from servofunnel.studies import execute
+    from servofunnel.studies import backends
 
-    monkeypatch.setattr(execute, "DASK_CONNECT_TIMEOUT", "1s")
+    monkeypatch.setattr(backends, "DASK_CONNECT_TIMEOUT", "1s")
 
     with pytest.raises(UserError, match="cannot connect"):
         run_study(STUDY, tmp_path / "x", scheduler=f"tcp://127.0.0.1:{_free_port()}", progress=None)

@@ -369,7 +369,7 @@ def test_killed_study_resumes_without_loss_or_duplicates(tmp_path):
     assert s.skipped == len(done_before) and s.computed == len(plan) - len(done_before)
     rows = [
         rid
-        for p in sorted(parts.glob("part-*.parquet"))
+        for p in StudyStore(out).part_files()  # parts and merged parts
         for rid in pq.read_table(p, columns=["run_id"]).column("run_id").to_pylist()
     ]
     assert len(rows) == len(plan)  # nothing computed twice

@@ -27,15 +27,31 @@ def cmd_study(args: argparse.Namespace) -> int:
     Returns
     -------
     int
-        0 (failed runs are recorded in the results, not an exit status).
+        0 (failed runs are recorded in the results, not an exit status); 1 if the Dask
+        scheduler was lost (one line; finished batches are kept).
     """
     from servofunnel.errors import UserError
+    from servofunnel.studies.backends import ClusterError, check_scheduler_address
     from servofunnel.studies.execute import run_study
 
     if args.workers is not None and args.workers < 1:
         raise UserError(f"--workers: must be >= 1, got {args.workers}")
-    s = run_study(args.file, args.out, scheduler=args.scheduler, workers=args.workers,
-                  progress=None if args.quiet else sys.stderr, batch_size=args.batch_size)
+    if args.batch_size is not None and args.batch_size < 0:
+        raise UserError(f"--batch-size: must be >= 0 (0: automatic), got {args.batch_size}")
+    if args.scheduler is not None:
+        try:
+            check_scheduler_address(args.scheduler)
+        except UserError as exc:
+            raise UserError(f"--{exc}") from None
+    try:
+        s = run_study(args.file, args.out, scheduler=args.scheduler, workers=args.workers,
+                      progress=None if args.quiet else sys.stderr, batch_size=args.batch_size)
+    except ClusterError as exc:
+        print(f"servofunnel: error: {exc}", file=sys.stderr)
+        return 1
+    for part in s.damaged:
+        print(f"servofunnel: warning: {part}: damaged (unreadable), moved aside; its runs were "
+              "computed again", file=sys.stderr)
     overhead = ""
     if s.computed and s.wall_time > 0:
         overhead = f", {s.computed / s.wall_time:.1f} runs/s"

@@ -4,7 +4,8 @@ A *study file* (TOML) names a base experiment and axes (grids over any experimen
 random draws for model and bench uncertainty, repeats over noise seeds);
 :func:`run_study` expands it into runs, computes them in batches on local processes or on
 a Dask cluster, and writes a Parquet dataset that survives interruptions
-(:class:`StudyStore`); :func:`study_report` draws its figures.
+(:class:`StudyStore`); :func:`study_report` draws its figures. :func:`run_configs` runs a
+list of experiment configs built in Python the same way.
 ``servofunnel study FILE --out DIR`` and ``servofunnel study-report DIR`` are the
 command-line faces.
 """
@@ -22,6 +23,10 @@ _EXPORTS = {
     "load_study": "schema",
     "StudyStore": "store",
     "StudySummary": "execute",
+    "ClusterError": "backends",
+    "plan_configs": "plan",
+    "run_configs": "execute",
+    "run_plan": "execute",
     "run_batch": "execute",
     "run_study": "execute",
     "simulate_cached": "execute",

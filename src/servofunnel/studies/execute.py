@@ -1,10 +1,16 @@
-"""Running a study: batches on a local process pool or on a Dask cluster.
+"""Running a study: batches on this process, a local process pool or a Dask cluster.
 
 Workers receive batches of experiment documents and return one small record per run
-(status, metrics, the time the error left the funnel, error text, wall time); the client
-alone writes the results (:mod:`servofunnel.studies.store`), one Parquet part per
-finished batch. Nothing is shared between workers but the batches and their results, so
-the same code runs on a process pool or on any Dask cluster.
+(status, metrics over the experiment's own windows, the time the error left the funnel,
+error text, wall time); the client alone writes the results
+(:mod:`servofunnel.studies.store`), one Parquet part per finished batch, compacted as the
+study grows. Nothing is shared between workers but the batches and their results, so the
+same code runs on a process pool or on any Dask cluster
+(:mod:`servofunnel.studies.backends`).
+
+:func:`run_study` runs a study file; :func:`run_configs` runs a list of experiment
+configs built by the caller (e.g. a calibration); both resume: runs already in the
+directory are not computed again.
 
 Per-process simulator cache
 ---------------------------
@@ -28,30 +34,30 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import signal
 import socket
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 from servofunnel.errors import UserError
 from servofunnel.sim.metrics import PAPER_METRICS as METRICS
+from servofunnel.studies.backends import ClusterError, open_backend
+from servofunnel.studies.progress import Progress
 
 __all__ = [
+    "METRICS",
+    "ClusterError",
     "Progress",
     "StudySummary",
     "execute_batches",
     "run_batch",
+    "run_configs",
+    "run_plan",
     "run_study",
     "simulate_cached",
 ]
-
-"""The four metrics of every run (SPEC section 8)."""
-
-DASK_CONNECT_TIMEOUT = "10s"
-"""How long ``--scheduler`` waits for the scheduler to answer."""
 
 _local = threading.local()
 
@@ -205,119 +211,23 @@ def run_batch(batch: Sequence[tuple[str, dict, str]]) -> list[dict[str, Any]]:
     return out
 
 
-class Progress:
-    """A one-line progress bar with rate and ETA on stderr (no dependency).
-
-    Parameters
-    ----------
-    total : int
-        Runs to compute.
-    done : int
-        Runs already in the store (shown, not counted in the rate).
-    stream : file-like, optional
-        Where to write (default ``sys.stderr``); ``None`` disables output.
-    min_interval : float
-        Seconds between redraws.
-    """
-
-    def __init__(
-        self, total: int, done: int = 0, stream: Any = sys.stderr, min_interval: float = 0.2
-    ) -> None:
-        self.total = int(total)
-        self.skipped = int(done)
-        self.count = 0
-        self.failed = 0
-        self.stream = stream
-        self.min_interval = float(min_interval)
-        self.t0 = time.perf_counter()
-        self._last = 0.0
-        self._tty = bool(stream is not None and getattr(stream, "isatty", lambda: False)())
-
-    def update(self, n: int, failed: int = 0) -> None:
-        """Count ``n`` finished runs (``failed`` of them failed) and redraw.
-
-        Parameters
-        ----------
-        n : int
-            Runs finished.
-        failed : int
-            Of these, runs with status ``error`` or ``invalid``.
-        """
-        self.count += n
-        self.failed += failed
-        now = time.perf_counter()
-        if now - self._last >= self.min_interval or self.count >= self.total:
-            self._last = now
-            self._draw(final=False)
-
-    def line(self) -> str:
-        """The current progress line.
-
-        Returns
-        -------
-        str
-        """
-        el = time.perf_counter() - self.t0
-        rate = self.count / el if el > 0 else 0.0
-        left = self.total - self.count
-        eta = left / rate if rate > 0 else math.inf
-        width = 24
-        frac = self.count / self.total if self.total else 1.0
-        bar = "#" * int(frac * width) + "." * (width - int(frac * width))
-        extra = f", {self.skipped} already done" if self.skipped else ""
-        fail = f", {self.failed} failed" if self.failed else ""
-        return (
-            f"[{bar}] {self.count}/{self.total} runs{extra}{fail}  {rate:.1f} runs/s  "
-            f"ETA {_fmt_time(eta)}  elapsed {_fmt_time(el)}"
-        )
-
-    def _draw(self, final: bool) -> None:
-        if self.stream is None:
-            return
-        if self._tty:
-            self.stream.write("\r" + self.line() + ("\n" if final else ""))
-        elif final or self.count >= self.total:
-            self.stream.write(self.line() + "\n")
-        self.stream.flush()
-
-    def close(self) -> None:
-        """Draw the final line."""
-        if self.stream is not None and self._tty:
-            self._draw(final=True)
-        elif self.stream is not None and self.count < self.total:
-            self._draw(final=True)
-
-
-def _fmt_time(s: float) -> str:
-    if not math.isfinite(s):
-        return "--:--"
-    s = round(s)
-    h, rem = divmod(s, 3600)
-    m, sec = divmod(rem, 60)
-    return f"{h}:{m:02d}:{sec:02d}" if h else f"{m:02d}:{sec:02d}"
-
-
-def _init_worker() -> None:
-    # Ctrl-C goes to the whole process group; the client handles it and keeps every
-    # finished part, workers just stop with the pool.
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
 def execute_batches(
-    payloads: Sequence[list[tuple[str, dict, str]]],
-    on_result: Callable[[int, list[dict[str, Any]]], None],
+    payloads: Iterable[Any],
+    on_result: Callable[[int, Any], None],
     *,
     workers: int | None = None,
     scheduler: str | None = None,
+    fn: Callable[[Any], Any] = run_batch,
 ) -> None:
     """Compute batches in parallel and hand each finished batch to ``on_result``.
 
     Parameters
     ----------
-    payloads : sequence of batches
-        Arguments of :func:`run_batch`.
+    payloads : iterable of batches
+        Arguments of ``fn`` (consumed lazily: at most a few batches per worker are in
+        flight).
     on_result : callable
-        ``on_result(batch_index, records)``, called in the client process as batches
+        ``on_result(batch_index, result)``, called in the client process as batches
         finish (in completion order).
     workers : int, optional
         Local worker processes (default: all cores; 0 or 1 computes in this process).
@@ -325,66 +235,18 @@ def execute_batches(
     scheduler : str, optional
         Address of a running Dask scheduler (``tcp://host:port``): the batches run on
         its workers and their results come back to this process.
+    fn : callable
+        The function computed per batch (default :func:`run_batch`; picklable).
 
     Raises
     ------
     UserError
-        If the scheduler cannot be reached or dask.distributed is not installed.
+        If the scheduler address is malformed or cannot be reached.
+    ClusterError
+        If the scheduler is lost or a batch keeps killing its workers (one line).
     """
-    if not payloads:
-        return
-    if scheduler:
-        _run_dask(payloads, on_result, scheduler)
-        return
-    n = (os.cpu_count() or 1) if workers is None else int(workers)
-    if n <= 1 or len(payloads) == 1:
-        for i, p in enumerate(payloads):
-            on_result(i, run_batch(p))
-        return
-    _run_pool(payloads, on_result, min(n, len(payloads)))
-
-
-def _run_pool(payloads: Sequence[Any], on_result: Callable, n: int) -> None:
-    import multiprocessing as mp
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-
-    ctx = mp.get_context("fork") if sys.platform.startswith("linux") else mp.get_context()
-    ex = ProcessPoolExecutor(max_workers=n, mp_context=ctx, initializer=_init_worker)
-    try:
-        pending = {ex.submit(run_batch, p): i for i, p in enumerate(payloads)}
-        while pending:
-            done, _ = wait(pending, return_when=FIRST_COMPLETED)
-            for fut in done:
-                i = pending.pop(fut)
-                on_result(i, fut.result())
-    except BaseException:
-        ex.shutdown(wait=False, cancel_futures=True)
-        raise
-    ex.shutdown(wait=True)
-
-
-def _run_dask(payloads: Sequence[Any], on_result: Callable, address: str) -> None:
-    try:
-        from distributed import Client, as_completed
-    except ImportError:  # pragma: no cover - dask is an optional dependency
-        raise UserError(
-            "--scheduler needs dask.distributed (pip install 'dask[distributed]')"
-        ) from None
-    try:
-        client = Client(address, timeout=DASK_CONNECT_TIMEOUT)
-    except (OSError, TimeoutError) as exc:
-        raise UserError(f"--scheduler {address}: cannot connect ({exc})") from None
-    try:
-        futures = client.map(run_batch, list(payloads), pure=False, retries=2)
-        index = {f.key: i for i, f in enumerate(futures)}
-        try:
-            for fut in as_completed(futures):
-                on_result(index[fut.key], fut.result())
-        except BaseException:
-            client.cancel(futures)
-            raise
-    finally:
-        client.close()
+    with open_backend(workers, scheduler) as backend:
+        backend.run(payloads, on_result, fn)
 
 
 def as_payload(runs: Iterable[Any]) -> list[tuple[str, dict, str]]:
@@ -426,6 +288,11 @@ class StudySummary:
         Sum of the runs' wall times (for the scheduling overhead).
     cpu_time : float
         Sum of the runs' CPU times.
+    damaged : tuple of str
+        Part files found damaged (unreadable) and moved to ``DIR/damaged/``; their runs
+        were computed again.
+    slots : int
+        Batches the backend computed at once (local workers or the cluster's threads).
     """
 
     directory: str
@@ -437,6 +304,97 @@ class StudySummary:
     wall_time: float
     compute_time: float
     cpu_time: float = 0.0
+    damaged: tuple[str, ...] = ()
+    slots: int = 1
+
+
+def _check_batch_size(batch_size: int | None) -> None:
+    if batch_size is None:
+        return
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 0:
+        raise UserError(f"batch_size: must be an integer >= 0 (0: automatic), got {batch_size!r}")
+
+
+def run_plan(
+    plan: Any,
+    out: str | os.PathLike[str],
+    *,
+    scheduler: str | None = None,
+    workers: int | None = None,
+    progress: Any = sys.stderr,
+    batch_size: int = 0,
+) -> StudySummary:
+    """Compute the runs of ``plan`` that ``out`` does not hold yet.
+
+    Parameters
+    ----------
+    plan : Plan
+        From :func:`~servofunnel.studies.plan.expand` or
+        :func:`~servofunnel.studies.plan.plan_configs`.
+    out : str or os.PathLike
+        The study directory; one process at a time may write it (a second one gets a
+        :class:`UserError`).
+    scheduler, workers, progress, batch_size
+        As for :func:`run_study` (``batch_size`` 0: automatic).
+
+    Returns
+    -------
+    StudySummary
+    """
+    from servofunnel.studies.plan import batches
+    from servofunnel.studies.store import StudyStore
+
+    _check_batch_size(batch_size)
+    if workers is not None and (isinstance(workers, bool) or int(workers) < 0):
+        raise UserError(f"workers: must be >= 0, got {workers!r}")
+    store = StudyStore(out)
+    with store.lock():
+        store.start(plan)
+        done = store.done_ids(repair=True)
+        damaged = tuple(str(p) for p, _ in store.damaged)
+        todo = [r for r in plan.runs if r.run_id not in done]
+        bar = Progress(len(todo), len(plan) - len(todo), stream=progress)
+        by_id = {r.run_id: r for r in todo}
+        stats = {"failed": 0, "computed": 0, "compute": 0.0, "cpu": 0.0, "batches": 0}
+
+        def on_result(_i: int, records: list[dict[str, Any]]) -> None:
+            rows = []
+            for rec in records:
+                spec = by_id[rec["run_id"]]
+                rows.append({"run_id": spec.run_id, **spec.labels, **spec.values, **rec})
+            store.write_part(rows)
+            failed = sum(1 for r in records if r["status"] in ("error", "invalid"))
+            stats["failed"] += failed
+            stats["computed"] += len(records)
+            stats["compute"] += sum(r["wall_time"] for r in records)
+            stats["cpu"] += sum(r["cpu_time"] for r in records)
+            stats["batches"] += 1
+            bar.update(len(records), failed)
+
+        t0 = time.perf_counter()
+        slots = 0
+        try:
+            if todo:
+                with open_backend(workers, scheduler) as backend:
+                    slots = backend.slots
+                    groups = batches(todo, workers=slots, batch_size=batch_size)
+                    backend.run((as_payload(g) for g in groups), on_result, run_batch)
+        finally:
+            bar.close()
+        store.compact()
+    return StudySummary(
+        str(out),
+        len(plan),
+        len(plan) - len(todo),
+        stats["computed"],
+        stats["failed"],
+        stats["batches"],
+        time.perf_counter() - t0,
+        stats["compute"],
+        stats["cpu"],
+        damaged,
+        slots,
+    )
 
 
 def run_study(
@@ -458,8 +416,9 @@ def run_study(
         The study directory (see :mod:`servofunnel.studies.store`).
     scheduler : str, optional
         A Dask scheduler address (``tcp://host:port``); default: local processes.
+        Batches are sized for the cluster's worker threads.
     workers : int, optional
-        Local worker processes (default: all cores).
+        Local worker processes (default: all cores; 0 or 1: this process).
     progress : file-like or None
         Where the progress bar goes (default stderr; ``None``: silent).
     batch_size : int, optional
@@ -473,59 +432,76 @@ def run_study(
     ------
     ConfigError
         If the study file is invalid (one line).
+    UserError
+        If ``batch_size`` or ``workers`` is out of range, the scheduler address is bad
+        or unreachable, or another process is writing ``out``.
+    ClusterError
+        If the scheduler is lost mid-study (finished batches are kept).
     """
     from servofunnel.config.schema import ConfigError
-    from servofunnel.studies.plan import batches, expand
+    from servofunnel.studies.plan import expand
     from servofunnel.studies.schema import Study, load_study
-    from servofunnel.studies.store import StudyStore
 
+    _check_batch_size(batch_size)
     study = source if isinstance(source, Study) else load_study(source)
     try:
         plan = expand(study)
     except ConfigError as exc:
         raise (exc.with_file(study.source) if study.source else exc) from None
-    store = StudyStore(out)
-    store.start(plan)
-    done = store.done_ids()
-    todo = [r for r in plan.runs if r.run_id not in done]
-    n_workers = (os.cpu_count() or 1) if workers is None else max(1, int(workers))
-    if scheduler:
-        n_workers = max(n_workers, 2)
     size = study.batch_size if batch_size is None else batch_size
-    groups = batches(todo, workers=n_workers, batch_size=size)
-    bar = Progress(len(todo), len(plan) - len(todo), stream=progress)
-    by_id = {r.run_id: r for r in plan.runs}
-    stats = {"failed": 0, "computed": 0, "compute": 0.0, "cpu": 0.0, "batches": 0}
+    return run_plan(plan, out, scheduler=scheduler, workers=workers, progress=progress,
+                    batch_size=size)
 
-    def on_result(_i: int, records: list[dict[str, Any]]) -> None:
-        rows = []
-        for rec in records:
-            spec = by_id[rec["run_id"]]
-            rows.append({"run_id": spec.run_id, **spec.labels, **spec.values, **rec})
-        store.write_part(rows)
-        failed = sum(1 for r in records if r["status"] in ("error", "invalid"))
-        stats["failed"] += failed
-        stats["computed"] += len(records)
-        stats["compute"] += sum(r["wall_time"] for r in records)
-        stats["cpu"] += sum(r["cpu_time"] for r in records)
-        stats["batches"] += 1
-        bar.update(len(records), failed)
 
-    t0 = time.perf_counter()
-    try:
-        execute_batches(
-            [as_payload(g) for g in groups], on_result, workers=workers, scheduler=scheduler
-        )
-    finally:
-        bar.close()
-    return StudySummary(
-        str(out),
-        len(plan),
-        len(plan) - len(todo),
-        stats["computed"],
-        stats["failed"],
-        stats["batches"],
-        time.perf_counter() - t0,
-        stats["compute"],
-        stats["cpu"],
-    )
+def run_configs(
+    configs: Sequence[Mapping[str, Any]],
+    out: str | os.PathLike[str],
+    *,
+    values: Sequence[Mapping[str, Any]] | None = None,
+    ids: Sequence[str] | None = None,
+    name: str = "configs",
+    description: str = "",
+    scheduler: str | None = None,
+    workers: int | None = None,
+    progress: Any = sys.stderr,
+    batch_size: int = 0,
+) -> StudySummary:
+    """Run a list of experiment configs into a study directory (resumable).
+
+    The Python face for callers that build their runs themselves (e.g. a calibration:
+    candidate benches x runs x seeds): each config is one run, stored like a study's
+    (:class:`~servofunnel.studies.store.StudyStore`, readable with ``study-report``),
+    and computed only if ``out`` does not hold it yet.
+
+    Parameters
+    ----------
+    configs : sequence of mapping
+        Resolved experiment configs (``Experiment.config``) or experiment documents.
+        An invalid one is recorded as a run with status ``invalid`` and its error.
+    out : str or os.PathLike
+        The study directory.
+    values : sequence of mapping, optional
+        Per run, extra columns to store (``{"candidate": 12, "seed": 3}``).
+    ids : sequence of str, optional
+        Per run, its id (unique). Default: a hash of the config, so the same config is
+        the same run across calls.
+    name, description : str
+        Stored in the manifest.
+    scheduler, workers, progress, batch_size
+        As for :func:`run_study`.
+
+    Returns
+    -------
+    StudySummary
+
+    Raises
+    ------
+    UserError
+        If ``values`` or ``ids`` do not match ``configs``, ids repeat, or an option is
+        out of range.
+    """
+    from servofunnel.studies.plan import plan_configs
+
+    plan = plan_configs(configs, values=values, ids=ids, name=name, description=description)
+    return run_plan(plan, out, scheduler=scheduler, workers=workers, progress=progress,
+                    batch_size=batch_size)

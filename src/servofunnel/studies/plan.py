@@ -16,6 +16,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -27,7 +28,7 @@ from servofunnel.experiments.build import load_experiment
 from servofunnel.experiments.schema import EXPERIMENT
 from servofunnel.studies.schema import Study, overrides_for, unset_paths
 
-__all__ = ["Plan", "RunSpec", "config_value", "expand", "structure_key"]
+__all__ = ["Plan", "RunSpec", "batches", "config_value", "expand", "plan_configs", "structure_key"]
 
 
 @dataclass(frozen=True)
@@ -200,6 +201,48 @@ def estimate_cost(cfg: Mapping[str, Any]) -> float:
     return 0.01 + samples * per_sample
 
 
+def _literal_fast(v: Any) -> str:
+    """The override literal of a value, as :func:`~servofunnel.studies.schema.overrides_for`
+    writes it (floats and ints without the TOML writer; a test checks they agree)."""
+    if type(v) is float and math.isfinite(v):
+        return repr(v)
+    if type(v) is int:
+        return str(v)
+    return overrides_for({"v": v})[0][2:]
+
+
+def _set_path(doc: dict[str, Any], path: str, value: Any) -> dict[str, Any]:
+    """A copy of ``doc`` with ``path`` set; only the dicts along the path are copied."""
+    head, _, rest = path.partition(".")
+    out = dict(doc)
+    if rest:
+        sub = out.get(head)
+        out[head] = _set_path(sub if isinstance(sub, dict) else {}, rest, value)
+    else:
+        out[head] = value
+    return out
+
+
+_COST_PATHS = ("duration", "rate", "bench.substeps")
+
+
+def _key_parts(cfg: dict[str, Any], paths: Sequence[str]) -> list[tuple[str, str]]:
+    """For each drawn path: how a value enters the structure key (``""``: not at all,
+    ``"zero"``: only whether it is 0, ``"value"``: the value itself)."""
+    out = []
+    for p in paths:
+        k1, k2, k0 = (structure_key(_set_path(cfg, p, v)) for v in (1.25, 2.5, 0.0))
+        out.append((p, "value" if k1 != k2 else ("zero" if k0 != k1 else "")))
+    return out
+
+
+def _run_key(base_key: str, parts: list[tuple[str, str]], drawn: Mapping[str, Any]) -> str:
+    extra = [(p, drawn[p] if how == "value" else drawn[p] == 0) for p, how in parts if how]
+    if not extra:
+        return base_key
+    return hashlib.sha256(_canonical([base_key, extra]).encode()).hexdigest()[:12]
+
+
 def expand(study: Study, *, check: bool = True) -> Plan:
     """Expand a study into its runs.
 
@@ -208,9 +251,11 @@ def expand(study: Study, *, check: bool = True) -> Plan:
     study : Study
         A validated study.
     check : bool
-        Validate every run's config (default). A grid point whose config is invalid is a
-        :class:`ConfigError`; a run made invalid by a random draw is kept with its error
-        text (it is recorded as a failed run).
+        Validate the configs (default). A grid point whose config is invalid is a
+        :class:`ConfigError`. With random axes, each grid point is validated with its
+        first draw; a draw that makes a run invalid is recorded as a failed run with
+        its error text (by the planner if the grid point fails with its first draw too,
+        else by the worker, which validates every run in full).
 
     Returns
     -------
@@ -220,6 +265,13 @@ def expand(study: Study, *, check: bool = True) -> Plan:
     ------
     ConfigError
         One line naming the grid point and the field.
+
+    Notes
+    -----
+    A grid point's document and config are built once and shared by its draws and
+    seeds (each run's document copies only the dicts along its drawn paths), and run ids
+    are hashed from a precomputed prefix, so planning costs a few microseconds per run
+    (100k runs in about a second; see ``benchmarks/bench_studies.py``).
     """
     base = study.base
     fixed_ov = overrides_for(study.fixed)
@@ -234,15 +286,21 @@ def expand(study: Study, *, check: bool = True) -> Plan:
             for k in pt:
                 if k not in value_cols:
                     value_cols.append(k)
-    value_cols += [d.path for d in study.random]
-    if study.repeats > 1:
+    rand_paths = [d.path for d in study.random]
+    value_cols += rand_paths
+    seeded = study.repeats > 1
+    if seeded:
         value_cols.append("seed")
     label_cols = [ax.name for ax in study.grid if ax.labels]
-    draws: dict[int, list[float]] = {}
+    draws: dict[Any, dict[str, Any]] = {None: {}}
     for j in samples:
         if j is not None:
-            draws[j] = [d.draw(np.random.default_rng([study.seed, i, j]))
-                        for i, d in enumerate(study.random)]
+            draws[j] = {d.path: d.draw(np.random.default_rng([study.seed, i, j]))
+                        for i, d in enumerate(study.random)}
+    draw_lits = {j: [f"{p}={_literal_fast(v)}" for p, v in d.items()] for j, d in draws.items()}
+    seeds = {r: int(base_cfg["seed"]) + r for r in repeats}
+    seed_lits = {r: [f"seed={seeds[r]}"] if seeded else [] for r in repeats}
+    prefix = '{"base":' + _canonical(base) + ',"set":'
     runs: list[RunSpec] = []
     for combo in itertools.product(*grid_points):
         unset: list[str] = []
@@ -258,36 +316,150 @@ def expand(study: Study, *, check: bool = True) -> Plan:
             shown = ax.labels[j] if ax.labels else (
                 next(iter(pt.values())) if len(pt) == 1 else f"#{j}")
             where.append(f"{ax.name}={shown}")
+        point_ov = overrides_for(assign)
+        head = fixed_ov + point_ov
+        tail = ',"unset":' + _canonical(list(unset)) + "}"
+        point_doc = apply_overrides(unset_paths(base_doc, unset), point_ov, EXPERIMENT)
+        tmpl = point_doc
+        if study.random:
+            tmpl = apply_overrides(point_doc, draw_lits[samples[0]], EXPERIMENT)
+        cfg: dict[str, Any] | None = None
+        if check:
+            try:
+                cfg = load_experiment(_set_path(tmpl, "seed", seeds[0]) if seeded
+                                      else tmpl).config
+            except ConfigError as exc:
+                if not study.random:
+                    raise ConfigError(f"grid point {', '.join(where)}", str(exc)) from None
+                runs += _expand_point_slowly(study, base, base_doc, unset, assign, labels,
+                                             fixed_ov, samples, draws, seeds, value_cols,
+                                             len(runs))
+                continue
+        key, cost, parts = "", 0.0, []
+        point_vals = {k: (config_value(cfg, k) if cfg is not None else assign.get(k))
+                      for k in value_cols}
+        if cfg is not None:
+            key, cost = structure_key(cfg), estimate_cost(cfg)
+            parts = _key_parts(cfg, rand_paths)
+        vary_cost = cfg is not None and any(p in _COST_PATHS for p in rand_paths)
         for j in samples:
-            a2 = dict(assign)
-            if j is not None:
-                a2.update({d.path: v for d, v in zip(study.random, draws[j], strict=True)})
+            drawn = draws[j]
+            doc_j = tmpl
+            for p, v in drawn.items():
+                doc_j = _set_path(doc_j, p, v)
+            key_j = _run_key(key, parts, drawn) if cfg is not None else ""
+            cost_j = cost
+            if vary_cost:
+                c = cfg
+                for p in _COST_PATHS:
+                    if p in drawn:
+                        c = _set_path(c, p, drawn[p])
+                cost_j = estimate_cost(c)
             for r in repeats:
-                a3 = dict(a2)
-                if study.repeats > 1:
-                    a3["seed"] = int(base_cfg["seed"]) + r
-                ov = overrides_for(a3)
-                doc = apply_overrides(unset_paths(base_doc, unset), ov, EXPERIMENT)
-                rid = run_id(base, unset, fixed_ov + ov)
-                error, key, cost = "", "", 0.0
-                values = {k: a3.get(k) for k in value_cols}
-                if check:
-                    try:
-                        cfg = load_experiment(doc).config
-                    except ConfigError as exc:
-                        if j is None:
-                            raise ConfigError(f"grid point {', '.join(where)}", str(exc)) from None
-                        error = f"invalid config: {exc}"
-                    else:
-                        values = {k: config_value(cfg, k) for k in value_cols}
-                        key, cost = structure_key(cfg), estimate_cost(cfg)
-                runs.append(RunSpec(rid, len(runs), doc, values, labels, error, key, cost))
+                doc = _set_path(doc_j, "seed", seeds[r]) if seeded else doc_j
+                text = prefix + json.dumps(head + draw_lits[j] + seed_lits[r],
+                                           separators=(",", ":")) + tail
+                rid = hashlib.sha256(text.encode()).hexdigest()[:16]
+                values = dict(point_vals)
+                values.update(drawn)
+                if seeded:
+                    values["seed"] = seeds[r]
+                runs.append(RunSpec(rid, len(runs), doc, values, labels, "", key_j, cost_j))
     ids = [r.run_id for r in runs]
     if len(set(ids)) != len(ids):
         dup = next(i for i in ids if ids.count(i) > 1)
         raise ConfigError("grid", f"two runs are identical (run id {dup}); remove repeated "
                                   "grid values")
     return Plan(study, tuple(runs), tuple(value_cols), tuple(label_cols))
+
+
+def _expand_point_slowly(study: Study, base: dict, base_doc: dict, unset: list[str],
+                         assign: dict[str, Any], labels: dict[str, str], fixed_ov: list[str],
+                         samples: list, draws: dict, seeds: dict[int, int],
+                         value_cols: list[str], start: int) -> list[RunSpec]:
+    """Every run of one grid point validated on its own (a point invalid with its first
+    draw: which of its draws are valid is decided run by run)."""
+    out = []
+    for j in samples:
+        for r in range(study.repeats):
+            a3 = {**assign, **draws[j]}
+            if study.repeats > 1:
+                a3["seed"] = seeds[r]
+            ov = overrides_for(a3)
+            doc = apply_overrides(unset_paths(base_doc, unset), ov, EXPERIMENT)
+            rid = run_id(base, unset, fixed_ov + ov)
+            values = {k: a3.get(k) for k in value_cols}
+            error, key, cost = "", "", 0.0
+            try:
+                cfg = load_experiment(doc).config
+            except ConfigError as exc:
+                error = f"invalid config: {exc}"
+            else:
+                values = {k: config_value(cfg, k) for k in value_cols}
+                key, cost = structure_key(cfg), estimate_cost(cfg)
+            out.append(RunSpec(rid, start + len(out), doc, values, labels, error, key, cost))
+    return out
+
+
+def plan_configs(configs: Sequence[Mapping[str, Any]], *,
+                 values: Sequence[Mapping[str, Any]] | None = None,
+                 ids: Sequence[str] | None = None, name: str = "configs",
+                 description: str = "") -> Plan:
+    """A plan of one run per experiment config (for :func:`.execute.run_configs`).
+
+    Parameters
+    ----------
+    configs : sequence of mapping
+        Resolved experiment configs or experiment documents (validated here; an invalid
+        one becomes a run recorded with status ``invalid``).
+    values : sequence of mapping, optional
+        Per run, extra result columns.
+    ids : sequence of str, optional
+        Per run, a unique id (default: a hash of the config).
+    name, description : str
+        The plan's name and description (stored in the manifest).
+
+    Returns
+    -------
+    Plan
+
+    Raises
+    ------
+    UserError
+        If ``values``/``ids`` do not have one entry per config, or ids repeat.
+    """
+    from servofunnel.errors import UserError
+
+    n = len(configs)
+    for what, seq in (("values", values), ("ids", ids)):
+        if seq is not None and len(seq) != n:
+            raise UserError(f"{what}: expected one entry per config ({n}), got {len(seq)}")
+    cols: list[str] = []
+    for v in values or ():
+        cols += [k for k in v if k not in cols]
+    runs = []
+    for i, c in enumerate(configs):
+        doc = json.loads(json.dumps(dict(c)))
+        rid = str(ids[i]) if ids is not None else hashlib.sha256(
+            _canonical(doc).encode()).hexdigest()[:16]
+        error, key, cost = "", "", 0.0
+        try:
+            cfg = load_experiment(doc).config
+        except ConfigError as exc:
+            error = f"invalid config: {exc}"
+        else:
+            key, cost = structure_key(cfg), estimate_cost(cfg)
+        vals = {k: (values[i].get(k) if values is not None else None) for k in cols}
+        runs.append(RunSpec(rid, i, doc, vals, {}, error, key, cost))
+    seen: set[str] = set()
+    for r in runs:
+        if r.run_id in seen:
+            what = "ids" if ids is not None else "configs"
+            raise UserError(f"{what}: run {r.run_id} appears twice (each run must be unique)")
+        seen.add(r.run_id)
+    study = Study(name=name, description=description, base={}, base_label="<configs>",
+                  fixed={}, grid=(), random=(), samples=0, repeats=1, seed=0, batch_size=0)
+    return Plan(study, tuple(runs), tuple(cols), ())
 
 
 def batches(runs: Sequence[RunSpec], *, workers: int, batch_size: int = 0,

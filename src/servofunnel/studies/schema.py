@@ -493,6 +493,10 @@ def _parse(data: dict, label: str, stem: str, sdir: Path | None) -> Study:
         raise ConfigError("grid", "expected an array of tables ([[grid]])")
     if not isinstance(random_raw, list):
         raise ConfigError("random", "expected an array of tables ([[random]])")
+    for key, items in (("grid", grid_raw), ("random", random_raw)):
+        if key in data and not items:
+            raise ConfigError(key, f"must not be empty: give at least one [[{key}]] table, or "
+                                   f"leave {key} out")
     grid = tuple(_parse_grid(i, g) for i, g in enumerate(grid_raw))
     random = tuple(_parse_random(i, r) for i, r in enumerate(random_raw))
     if random and cfg["samples"] < 1:
