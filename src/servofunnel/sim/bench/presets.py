@@ -23,12 +23,13 @@ from servofunnel.core.blocks import SampleBlock
 from servofunnel.core.model import MultibodyModel
 from servofunnel.core.systems import torsional_oscillator
 from servofunnel.sim.bench.actuator import Actuator
+from servofunnel.sim.bench.drivetrain import coupling_frequencies, drive_train_model, hub_parameters
 from servofunnel.sim.bench.friction import CoulombFriction
 from servofunnel.sim.bench.integrators import BenchError
 from servofunnel.sim.bench.plant import Plant
 from servofunnel.sim.bench.sensors import EncoderVelocitySensor, IdealSensor, LowPassFilter
 
-__all__ = ["TORSIONAL_DEFAULTS", "Bench", "torsional_bench"]
+__all__ = ["DRIVE_TRAIN_DEFAULTS", "TORSIONAL_DEFAULTS", "Bench", "torsional_bench"]
 
 
 @dataclass(frozen=True)
@@ -47,6 +48,9 @@ class Bench:
         The measurement chain.
     description : dict
         ``{name: {"value": ..., "unit": ..., "source": ...}}`` for every value used.
+    fastest_mode_hz : float or None
+        Highest natural frequency of the true plant if it is far above the torsional
+        mode (a stiff hub); :meth:`blocks` refuses a substep too long for it.
     """
 
     model: MultibodyModel
@@ -54,6 +58,7 @@ class Bench:
     actuator: Actuator
     sensor: IdealSensor | EncoderVelocitySensor
     description: dict[str, dict[str, Any]] = field(default_factory=dict)
+    fastest_mode_hz: float | None = None
 
     def blocks(
         self, dt: float, substeps: int | None = None
@@ -69,6 +74,15 @@ class Bench:
             one torque per substep.
         """
         ns = self.plant.substeps if substeps is None else substeps
+        if self.fastest_mode_hz is not None:
+            wh = 2.0 * math.pi * self.fastest_mode_hz * dt / ns
+            if wh > MAX_OMEGA_H:
+                need = math.ceil(2.0 * math.pi * self.fastest_mode_hz * dt / MAX_OMEGA_H)
+                raise BenchError(
+                    f"substeps: {ns} per {dt:g} s sample is too coarse for the "
+                    f"{self.fastest_mode_hz:.0f} Hz hub mode (w h = {wh:.2f} > {MAX_OMEGA_H}); "
+                    f"need >= {need}"
+                )
         return (
             self.sensor.sample_block(dt, self.model, self.plant.p),
             self.actuator.sample_block(dt, ns, self.model.m),
@@ -77,6 +91,10 @@ class Bench:
 
 
 _CURRENT_LOOP_HZ = 1000.0
+
+MAX_OMEGA_H = 0.6
+"""Largest ``w h`` (fastest plant mode times rk4 substep) a bench accepts: the rk4 phase
+error per substep is then below ``(w h)^5 / 120 = 6e-4`` rad."""
 
 #: name -> (default value, unit, source) of every value of :func:`torsional_bench`.
 TORSIONAL_DEFAULTS: dict[str, tuple[Any, str, str]] = {
@@ -167,6 +185,61 @@ TORSIONAL_DEFAULTS: dict[str, tuple[Any, str, str]] = {
 }
 
 
+#: name -> (value, unit, reason) of the drive-train elements beyond the paper's model
+#: (:mod:`servofunnel.sim.bench.drivetrain`) and the second-order current loop; all off by
+#: default, so :func:`torsional_bench` without them is the documented twin. Each is a
+#: hypothesis a direct-drive bench plausibly has; its reason is in the third entry.
+DRIVE_TRAIN_DEFAULTS: dict[str, tuple[Any, str, str]] = {
+    "rotor_fraction": (
+        0.0,
+        "I_r / I1",
+        "hypothesis: the motor rotor is a separate inertia on a compliant hub (off: 0); a "
+        "direct-drive rotor is typically 10-50 % of a small test bench's driven inertia",
+    ),
+    "hub_hz": (
+        300.0,
+        "Hz",
+        "hypothesis: natural frequency of rotor against flywheel 1 through a clamping hub or "
+        "shaft coupling (couplings of this size: 10^3..10^5 N m/rad, some 100 Hz here)",
+    ),
+    "hub_zeta": (
+        0.05,
+        "-",
+        "hypothesis: damping ratio of a steel hub or coupling (metal couplings 0.01-0.1)",
+    ),
+    "encoder": (
+        "flywheel",
+        "-",
+        "hypothesis: the velocity is measured on flywheel 1 ('flywheel') or by the motor's "
+        "built-in encoder on the rotor ('rotor'); matters only with a rotor",
+    ),
+    "cog_amplitude": (
+        0.0,
+        "N m",
+        "hypothesis: cogging torque -A sin(N phi) of a slotted permanent-magnet direct drive "
+        "(off: 0), typically 0.5-2 % of the rated torque",
+    ),
+    "cog_periods": (
+        96.0,
+        "per rev",
+        "hypothesis: cogging periods per revolution = lcm(slots, poles), a few hundred for "
+        "a direct drive (96: e.g. 48 slots, 32 poles)",
+    ),
+    "current_loop_hz": (
+        None,
+        "Hz",
+        "hypothesis: the current loop as a second-order system (bandwidth, resonance) "
+        "instead of the first-order lag (off: None); PI current loops of servo amplifiers "
+        "have 0.5-3 kHz bandwidth",
+    ),
+    "current_loop_zeta": (
+        0.7,
+        "-",
+        "hypothesis: damping ratio of the second-order current loop (< 0.707: resonance)",
+    ),
+}
+
+
 def torsional_bench(**overrides: Any) -> Bench:
     """The paper's torsional oscillator with a documented actuator, friction and sensor chain.
 
@@ -179,25 +252,30 @@ def torsional_bench(**overrides: Any) -> Bench:
         frictionless, no friction element); sensor ``sensor`` (``"encoder"`` or
         ``"ideal"``), ``counts_per_rev``, ``filter`` (``"first_order"``, ``"butter2"``,
         ``"none"``), ``cutoff_hz``, ``noise_std``; plant ``method``, ``substeps``.
-        ``Fs`` defaults to the (possibly overridden) ``Fc`` unless given.
+        ``Fs`` defaults to the (possibly overridden) ``Fc`` unless given. Beyond the
+        paper's model, any key of :data:`DRIVE_TRAIN_DEFAULTS`: a motor rotor on a
+        compliant hub (``rotor_fraction > 0``, ``hub_hz``, ``hub_zeta``, ``encoder``;
+        friction then acts on the rotor ``phi_m``), cogging (``cog_amplitude > 0``,
+        ``cog_periods``), a second-order current loop (``current_loop_hz``,
+        ``current_loop_zeta``, replacing ``lag``).
 
     Returns
     -------
     Bench
-        With ``description[name] = {"value", "unit", "source"}`` for every key;
-        overridden values have source ``"override"``.
+        With ``description[name] = {"value", "unit", "source"}`` for every key of
+        :data:`TORSIONAL_DEFAULTS` and every active drive-train element; overridden
+        values have source ``"override"``.
 
     Raises
     ------
     BenchError
         For an unknown key or a value out of its component's range.
     """
-    unknown = sorted(set(overrides) - set(TORSIONAL_DEFAULTS))
+    known = {**TORSIONAL_DEFAULTS, **DRIVE_TRAIN_DEFAULTS}
+    unknown = sorted(set(overrides) - set(known))
     if unknown:
-        raise BenchError(
-            f"torsional_bench: unknown key(s) {unknown}; known: {sorted(TORSIONAL_DEFAULTS)}"
-        )
-    values = {k: v[0] for k, v in TORSIONAL_DEFAULTS.items()}
+        raise BenchError(f"torsional_bench: unknown key(s) {unknown}; known: {sorted(known)}")
+    values = {k: v[0] for k, v in known.items()}
     values.update(overrides)
     if "Fc" in overrides and "Fs" not in overrides:
         values["Fs"] = values["Fc"]
@@ -209,29 +287,73 @@ def torsional_bench(**overrides: Any) -> Bench:
         elif k == "Fs" and "Fc" in overrides:
             src = "override (follows Fc)"
         description[k] = {"value": values[k], "unit": unit, "source": src}
+    rotor = float(values["rotor_fraction"]) > 0
+    cl = values["current_loop_hz"] is not None
+    active = {
+        "rotor_fraction": rotor,
+        "hub_hz": rotor,
+        "hub_zeta": rotor,
+        "encoder": rotor,
+        "cog_amplitude": values["cog_amplitude"] != 0,
+        "cog_periods": values["cog_amplitude"] != 0,
+        "current_loop_hz": cl,
+        "current_loop_zeta": cl,
+    }
+    for k, (_, unit, source) in DRIVE_TRAIN_DEFAULTS.items():
+        if active[k]:
+            src = "override" if k in overrides else source
+            description[k] = {"value": values[k], "unit": unit, "source": src}
+    if cl:
+        description.pop("lag")
 
+    fastest = None
     try:
-        model = torsional_oscillator(values["I1"], values["I2"], values["k"], values["d"])
+        if rotor or active["cog_amplitude"]:
+            kc = dc = 0.0
+            if rotor:
+                kc, dc = hub_parameters(
+                    values["I1"], values["rotor_fraction"], values["hub_hz"], values["hub_zeta"]
+                )
+                r = float(values["rotor_fraction"])
+                fastest = coupling_frequencies(
+                    r * values["I1"], (1 - r) * values["I1"], values["I2"], kc, values["k"]
+                )[1]
+            model = drive_train_model(
+                values["I1"],
+                values["I2"],
+                values["k"],
+                values["d"],
+                rotor_fraction=values["rotor_fraction"],
+                hub_stiffness=kc,
+                hub_damping=dc,
+                cog_amplitude=values["cog_amplitude"],
+                cog_periods=values["cog_periods"],
+                encoder=values["encoder"] if rotor else "flywheel",
+            )
+        else:
+            model = torsional_oscillator(values["I1"], values["I2"], values["k"], values["d"])
     except ValueError as exc:
         raise BenchError(f"torsional_bench: {exc}") from exc
+    driven = model.coordinate_names[0]  # phi_m with a rotor, else phi1
     friction = ()
     if values["Fc"] != 0 or values["Fs"] != 0:
         friction = (
             CoulombFriction(
-                "phi1", Fc=values["Fc"], Fs=values["Fs"], vs=values["vs"], viscous=values["viscous"]
+                driven, Fc=values["Fc"], Fs=values["Fs"], vs=values["vs"], viscous=values["viscous"]
             ),
         )
     plant = Plant(model, friction=friction, method=values["method"], substeps=values["substeps"])
     actuator = Actuator(
         gain=values["gain"],
         saturation=values["saturation"],
-        lag=values["lag"],
+        lag=None if cl else values["lag"],
         delay=values["delay"],
+        current_loop=(values["current_loop_hz"], values["current_loop_zeta"]) if cl else None,
     )
     kind = values["sensor"]
     if kind == "encoder":
         sensor: IdealSensor | EncoderVelocitySensor = EncoderVelocitySensor(
-            coordinate="phi1",
+            coordinate="phi_m" if rotor and values["encoder"] == "rotor" else "phi1",
             counts_per_rev=values["counts_per_rev"],
             filter=LowPassFilter(values["filter"], values["cutoff_hz"]),
             noise_std=values["noise_std"],
@@ -243,5 +365,10 @@ def torsional_bench(**overrides: Any) -> Bench:
     else:
         raise BenchError(f"torsional_bench: sensor must be 'encoder' or 'ideal', got {kind!r}")
     return Bench(
-        model=model, plant=plant, actuator=actuator, sensor=sensor, description=description
+        model=model,
+        plant=plant,
+        actuator=actuator,
+        sensor=sensor,
+        description=description,
+        fastest_mode_hz=fastest,
     )
