@@ -40,7 +40,8 @@ from servofunnel.core.feedforward import (
     NewtonFailure,
     ServoConstraintFeedforward,
 )
-from servofunnel.core.model import LinearSystem, ModelError, MultibodyModel
+from servofunnel.core.linear import LinearSystem
+from servofunnel.core.model import ModelError, MultibodyModel
 from servofunnel.core.normal_form import byrnes_isidori
 from servofunnel.core.protocols import Controller
 from servofunnel.core.reference import (

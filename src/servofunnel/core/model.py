@@ -26,11 +26,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from servofunnel.core.linear import LinearSystem
 from servofunnel.errors import ModelError
 
 __all__ = ["LinearSystem", "ModelError", "MultibodyModel"]
-
-
 
 
 def _as_sx(x, name: str) -> ca.SX:
@@ -54,174 +53,6 @@ class _Sym:
     v: ca.SX
     u: ca.SX
     p: ca.SX
-
-
-def _names(names: Sequence[str] | None, k: int, prefix: str, label: str) -> tuple[str, ...]:
-    if names is None:
-        return tuple(f"{prefix}{i}" for i in range(k))
-    out = tuple(str(s) for s in names)
-    if len(out) != k:
-        raise ModelError(f"{label} must have {k} entries, got {len(out)}")
-    return out
-
-
-@dataclass(frozen=True, eq=False)
-class LinearSystem:
-    """A linear time-invariant system ``x' = A x + B u``, ``y = C x + D u``.
-
-    Parameters
-    ----------
-    A : array_like, shape (n, n)
-        System matrix.
-    B : array_like, shape (n, m)
-        Input matrix.
-    C : array_like, shape (p, n)
-        Output matrix.
-    D : array_like, shape (p, m), optional
-        Feedthrough (default zeros).
-    state_names, input_names, output_names : sequence of str, optional
-        Signal names (default ``x0, x1, ...``, ``u0, ...``, ``y0, ...``).
-
-    Raises
-    ------
-    ModelError
-        If a matrix has the wrong shape or non-finite entries, or a name list has the
-        wrong length.
-    """
-
-    A: np.ndarray
-    B: np.ndarray
-    C: np.ndarray
-    D: np.ndarray | None = None
-    state_names: tuple[str, ...] | None = None
-    input_names: tuple[str, ...] | None = None
-    output_names: tuple[str, ...] | None = None
-
-    def __post_init__(self) -> None:
-        A = np.atleast_2d(np.asarray(self.A, dtype=float))
-        n = A.shape[0]
-        if A.shape != (n, n):
-            raise ModelError(f"A must be square, got shape {A.shape}")
-        B = np.asarray(self.B, dtype=float)
-        B = B.reshape(n, -1) if B.ndim < 2 else B
-        C = np.asarray(self.C, dtype=float)
-        C = C.reshape(-1, n) if C.ndim < 2 else C
-        if B.shape[0] != n:
-            raise ModelError(f"B must have {n} rows (the number of states), got shape {B.shape}")
-        if C.shape[1] != n:
-            raise ModelError(f"C must have {n} columns (the number of states), got shape {C.shape}")
-        m, p = B.shape[1], C.shape[0]
-        D = np.zeros((p, m)) if self.D is None else np.asarray(self.D, dtype=float).reshape(p, m)
-        for label, X in (("A", A), ("B", B), ("C", C), ("D", D)):
-            if not np.all(np.isfinite(X)):
-                raise ModelError(f"{label} must have finite entries")
-            X.setflags(write=False)
-        object.__setattr__(self, "A", A)
-        object.__setattr__(self, "B", B)
-        object.__setattr__(self, "C", C)
-        object.__setattr__(self, "D", D)
-        object.__setattr__(self, "state_names", _names(self.state_names, n, "x", "state_names"))
-        object.__setattr__(self, "input_names", _names(self.input_names, m, "u", "input_names"))
-        object.__setattr__(self, "output_names", _names(self.output_names, p, "y", "output_names"))
-
-    @property
-    def n(self) -> int:
-        """Number of states."""
-        return self.A.shape[0]
-
-    @property
-    def m(self) -> int:
-        """Number of inputs."""
-        return self.B.shape[1]
-
-    @property
-    def n_out(self) -> int:
-        """Number of outputs."""
-        return self.C.shape[0]
-
-    def eigenvalues(self) -> np.ndarray:
-        """Eigenvalues of ``A``, sorted by real part, then imaginary part."""
-        ev = np.linalg.eigvals(self.A)
-        return ev[np.lexsort((ev.imag, ev.real))]
-
-    def to_statespace(self) -> Any:
-        """Return the system as a :class:`control.StateSpace` (python-control).
-
-        Raises
-        ------
-        ImportError
-            If python-control is not installed.
-        """
-        try:
-            import control
-        except ImportError as exc:
-            raise ImportError(
-                "LinearSystem.to_statespace() needs python-control; install it with "
-                "`pip install control` (or the extra `servofunnel[control]`)"
-            ) from exc
-        return control.ss(
-            self.A,
-            self.B,
-            self.C,
-            self.D,
-            states=list(self.state_names),
-            inputs=list(self.input_names),
-            outputs=list(self.output_names),
-        )
-
-    def reduce(
-        self, W, state_names: Sequence[str] | None = None, tol: float = 1e-9
-    ) -> LinearSystem:
-        """Restrict the system to the coordinates ``z = W x``.
-
-        Exact when the kernel of ``W`` is invariant under ``A`` and lies in the kernel of
-        ``C`` (e.g. a rigid-body mode of a free chain that the output does not see):
-        then ``z' = W A V z + W B u``, ``y = C V z + D u`` for any right inverse ``V`` of
-        ``W``; the Moore-Penrose inverse is used.
-
-        Parameters
-        ----------
-        W : array_like, shape (k, n)
-            Full-row-rank map from the states to the reduced coordinates.
-        state_names : sequence of str, optional
-            Names of the reduced coordinates.
-        tol : float
-            Relative tolerance of the invariance checks.
-
-        Raises
-        ------
-        ModelError
-            If ``W`` has the wrong shape or rank, or its kernel is not ``A``-invariant or
-            not in the kernel of ``C``.
-        """
-        W = np.atleast_2d(np.asarray(W, dtype=float))
-        if W.ndim != 2 or W.shape[1] != self.n or W.shape[0] > self.n:
-            raise ModelError(f"W must have shape (k, {self.n}) with k <= {self.n}, got {W.shape}")
-        if np.linalg.matrix_rank(W) != W.shape[0]:
-            raise ModelError("W must have full row rank")
-        V = np.linalg.pinv(W)
-        K = np.eye(self.n) - V @ W  # projector onto ker W
-        scale = max(1.0, float(np.max(np.abs(self.A))))
-        if np.max(np.abs(W @ self.A @ K), initial=0.0) > tol * scale:
-            raise ModelError(
-                "reduce: the kernel of W is not invariant under A (reduction not exact)"
-            )
-        cscale = max(1.0, float(np.max(np.abs(self.C), initial=0.0)))
-        if np.max(np.abs(self.C @ K), initial=0.0) > tol * cscale:
-            raise ModelError("reduce: the output C sees the kernel of W (reduction not exact)")
-        A = W @ self.A @ V
-        A[np.abs(A) < 1e-14 * scale] = 0.0
-        C = self.C @ V
-        C[np.abs(C) < 1e-14 * cscale] = 0.0
-        return LinearSystem(
-            A,
-            W @ self.B,
-            C,
-            self.D,
-            state_names=state_names,
-            input_names=self.input_names,
-            output_names=self.output_names,
-        )
 
 
 class MultibodyModel:
@@ -490,8 +321,12 @@ class MultibodyModel:
         return ca.Function(
             "linearization",
             [x, s.u, s.p],
-            [ca.jacobian(xdot, x), ca.jacobian(xdot, s.u), ca.jacobian(self.h, x),
-             ca.jacobian(self.h, s.u)],
+            [
+                ca.jacobian(xdot, x),
+                ca.jacobian(xdot, s.u),
+                ca.jacobian(self.h, x),
+                ca.jacobian(self.h, s.u),
+            ],
             ["x", "u", "p"],
             ["A", "B", "C", "D"],
         )
@@ -616,28 +451,19 @@ class MultibodyModel:
         params: Mapping[Any, float] | Sequence[tuple[Any, float]] | None = None,
         **kw: Any,
     ) -> MultibodyModel:
-        """Build a model from sympy expressions.
-
-        The expressions are translated to CasADi ``SX`` by
-        :func:`servofunnel.core.sympy_input.sympy_to_casadi` (``+ * / **``, trigonometric,
-        hyperbolic, ``exp``, ``log``, ``sqrt``, ``Abs``, ``sign``, ``atan2``, ``Min``,
-        ``Max``, ``Heaviside``, ``Piecewise``).
+        """Build a model from sympy expressions (:func:`servofunnel.core.sympy_input.from_sympy`).
 
         Parameters
         ----------
         q, v, u : sequence of sympy symbols
-            Coordinates, velocities and inputs: plain ``Symbol`` s or
-            ``sympy.physics.mechanics.dynamicsymbols`` (``q(t)``); a velocity may be given
-            as ``q(t).diff(t)``. Wherever ``q_i(t).diff(t)`` appears in an expression it is
-            read as ``v_i``.
+            Coordinates, velocities and inputs (``Symbol`` or dynamicsymbols; a velocity
+            may be given as ``q(t).diff(t)``).
         M, f, B, h : sympy Matrix, expression or nested list
             Mass matrix (n, n), forces (n,), input matrix (n, m), outputs (p,).
         params : mapping or sequence of pairs, optional
-            Parameter symbols with their default values.
+            Parameter symbols (or their names, as strings) with their default values.
         **kw
-            Passed on to :class:`MultibodyModel` (``q0``, ``v0``, ``name``,
-            ``input_names``, ``output_names``, ``coordinate_names``). Coordinate and
-            input names default to the sympy names.
+            Passed on to :class:`MultibodyModel`.
 
         Returns
         -------
@@ -646,53 +472,11 @@ class MultibodyModel:
         Raises
         ------
         ModelError
-            On a symbol or function that is neither coordinate, velocity, input nor
-            parameter (the error names it), on an unsupported sympy function, and on
-            every inconsistency the constructor detects.
+            As :func:`servofunnel.core.sympy_input.from_sympy`.
         """
-        import sympy
+        from servofunnel.core.sympy_input import from_sympy
 
-        from servofunnel.core.sympy_input import casadi_symbols, symbol_name, sympy_to_casadi
-
-        q, v, u = list(q), list(v), list(u)
-        if len(v) != len(q):
-            raise _shape_error("v", (len(v), 1), (len(q), 1))
-        if isinstance(params, Mapping):
-            pairs = list(params.items())
-        else:
-            pairs = list(params or [])
-        for i, item in enumerate(pairs):
-            if not (isinstance(item, tuple) and len(item) == 2):
-                raise ModelError(f"params[{i}] must be a pair (sympy symbol, value)")
-        p_sym = [s for s, _ in pairs]
-        sx, table = casadi_symbols([*q, *v, *u, *p_sym])
-        n, m = len(q), len(u)
-        q_sx = ca.vertcat(*sx[:n]) if n else ca.SX(0, 1)
-        v_sx = ca.vertcat(*sx[n : 2 * n]) if n else ca.SX(0, 1)
-        u_sx = ca.vertcat(*sx[2 * n : 2 * n + m]) if m else ca.SX(0, 1)
-        p_sx = sx[2 * n + m :]
-        # q_i(t)' means v_i wherever it appears
-        for qi, vi in zip(q, sx[n : 2 * n]):
-            if isinstance(qi, sympy.core.function.AppliedUndef) and len(qi.args) == 1:
-                d = sympy.Derivative(qi, qi.args[0])
-                table.setdefault(d, vi)
-        conv = {
-            label: sympy_to_casadi(expr, table, label=label)
-            for label, expr in (("M", M), ("f", f), ("B", B), ("h", h))
-        }
-        kw.setdefault("coordinate_names", [symbol_name(s) for s in q])
-        kw.setdefault("input_names", [symbol_name(s) for s in u])
-        return cls(
-            q_sx,
-            v_sx,
-            u_sx,
-            conv["M"],
-            conv["f"],
-            conv["B"],
-            conv["h"],
-            params=[(ps, float(val)) for ps, (_, val) in zip(p_sx, pairs)],
-            **kw,
-        )
+        return from_sympy(cls, q, v, u, M, f, B, h, params=params, **kw)
 
     @classmethod
     def from_kane(
@@ -705,21 +489,18 @@ class MultibodyModel:
     ) -> MultibodyModel:
         """Build a model from ``sympy.physics.mechanics`` equations of motion.
 
-        ``M = kane.mass_matrix``, ``B = d(kane.forcing)/d(inputs)`` and
-        ``f = kane.forcing`` with the inputs set to zero; the generalised speeds are the
-        velocities, so the kinematic differential equations must be ``q' = u``.
+        See :func:`servofunnel.core.sympy_input.from_kane`.
 
         Parameters
         ----------
         kane : sympy.physics.mechanics.KanesMethod or System
-            With the equations formed (``kanes_equations`` / ``form_eoms`` called).
+            With the equations formed.
         inputs : sequence of sympy symbols
-            Input symbols (``Symbol`` or dynamicsymbols) appearing linearly in the
-            forcing.
+            Input symbols appearing linearly in the forcing.
         outputs : sequence of sympy expressions
-            Outputs in terms of ``q``, the speeds ``u`` (or ``q'``) and parameters.
+            Outputs in terms of ``q``, the speeds and parameters.
         params : mapping or sequence of pairs, optional
-            Parameter symbols with their default values.
+            Parameter symbols (or names) with their default values.
         **kw
             Passed on to :class:`MultibodyModel`.
 
@@ -730,48 +511,11 @@ class MultibodyModel:
         Raises
         ------
         ModelError
-            If the equations are not formed, the kinematic differential equations are not
-            ``q' = u``, the forcing is not affine in the inputs, or the translation or
-            the constructor fails.
+            As :func:`servofunnel.core.sympy_input.from_kane`.
         """
-        import sympy
+        from servofunnel.core.sympy_input import from_kane
 
-        km = kane
-        if not hasattr(kane, "kindiffdict") and hasattr(kane, "eom_method"):
-            km = kane.eom_method
-            if km is None:
-                raise ModelError("from_kane: call System.form_eoms() first")
-        if not hasattr(km, "kindiffdict") or not hasattr(km, "forcing"):
-            raise ModelError(
-                "from_kane: kane must be a sympy.physics.mechanics KanesMethod or a System "
-                "formed with KanesMethod"
-            )
-        q = list(km.q)
-        speeds = list(km.u)
-        if len(q) != len(speeds):
-            raise ModelError(
-                f"from_kane: need as many speeds as coordinates, got {len(speeds)} and {len(q)}"
-            )
-        try:
-            M = km.mass_matrix
-            forcing = km.forcing
-        except (AttributeError, ValueError) as exc:
-            raise ModelError(f"from_kane: equations of motion are not formed ({exc})") from exc
-        kdd = km.kindiffdict()
-        for qi, ui in zip(q, speeds):
-            qd = qi.diff(*qi.args) if qi.args else None
-            if qd is None or qd not in kdd or sympy.simplify(kdd[qd] - ui) != 0:
-                raise ModelError(
-                    f"from_kane: the kinematic differential equations must be q' = u; "
-                    f"got {qi}' = {kdd.get(qd)} instead of {ui}"
-                )
-        inputs = list(inputs)
-        forcing = sympy.Matrix(forcing)
-        B = forcing.jacobian(inputs) if inputs else sympy.zeros(len(q), 0)
-        if inputs and any(e.has(*inputs) for e in B):
-            raise ModelError("from_kane: the forcing must be affine in the inputs")
-        f = forcing.subs(dict.fromkeys(inputs, 0))
-        return cls.from_sympy(q, speeds, inputs, M, f, B, list(outputs), params=params, **kw)
+        return from_kane(cls, kane, inputs, outputs, params=params, **kw)
 
     def __repr__(self) -> str:
         return (

@@ -32,7 +32,8 @@ import numpy as np
 import scipy.linalg
 from scipy.integrate import solve_ivp
 
-from servofunnel.core.model import LinearSystem, ModelError
+from servofunnel.core.linear import LinearSystem
+from servofunnel.errors import ModelError
 
 __all__ = [
     "ExactInverse",

@@ -108,8 +108,8 @@ def exact_chain(ref, t: np.ndarray, m1=1.0, m2=1.0, k=1.0) -> np.ndarray:
     return m1 * (ref(t, 2)[:, 0] + m2 / k * ref(t, 4)[:, 0]) + m2 * ref(t, 2)[:, 0]
 
 
-def max_input_error(model, ref, exact, dt, t_end, method) -> float:
-    ff = ServoConstraintFeedforward(model, ref, dt, method=method)
+def max_input_error(model, ref, exact, dt, t_end, method, formulation="auto") -> float:
+    ff = ServoConstraintFeedforward(model, ref, dt, method=method, formulation=formulation)
     tr = ff.solve(t_end)
     assert tr.converged.all()
     # u[k] is held over [t_k, t_{k+1}) and approximates the exact input at t_{k+1}
@@ -157,27 +157,28 @@ def test_discrete_states_match_exact_states():
 
 @pytest.mark.parametrize(("method", "bound"), [("euler", 7e-3), ("bdf2", 6e-5)])
 def test_angle_output_relative_degree_two(method, bound):
+    """The paper's direct scheme at r = 2 (differences y_ref twice): order 1 / 2."""
     ref = PolynomialTransition(0.0, 1.0, 0.0, 2.0)
     model = torsional("angle")
-    ff = ServoConstraintFeedforward(model, ref, 1e-3, method=method)
-    assert ff.relative_degree == (2,)
-    e1 = max_input_error(model, ref, exact_angle_output, 1e-3, 5.0, method)
-    e2 = max_input_error(model, ref, exact_angle_output, 5e-4, 5.0, method)
+    ff = ServoConstraintFeedforward(model, ref, 1e-3, method=method, formulation="direct")
+    assert ff.relative_degree == (2,) and ff.formulation == "direct"
+    e1 = max_input_error(model, ref, exact_angle_output, 1e-3, 5.0, method, "direct")
+    e2 = max_input_error(model, ref, exact_angle_output, 5e-4, 5.0, method, "direct")
     print(f"r=2 {method}: 1 kHz {e1:.3e}, 2 kHz {e2:.3e}")
     assert e1 < bound
     assert e1 / e2 == pytest.approx(2.0 if method == "euler" else 4.0, rel=0.05)
 
 
-def test_chain_relative_degree_four():
-    """r = 4: truncation O(dt) at 500 Hz -> 1 kHz, rounding ~ dt^-4 takes over above."""
+def test_chain_relative_degree_four_direct():
+    """Direct scheme, r = 4: truncation O(dt) at 500 Hz -> 1 kHz, rounding ~ dt^-4 above."""
     ref = PolynomialTransition(0.0, 1.0, 0.0, 2.0)
     model = chain()
     assert ServoConstraintFeedforward(model, ref, 1e-3).relative_degree == (4,)
     u_peak = np.abs(exact_chain(ref, np.linspace(0, 2, 2001))).max()
-    e500 = max_input_error(model, ref, exact_chain, 2e-3, 5.0, "euler")
-    e1k = max_input_error(model, ref, exact_chain, 1e-3, 5.0, "euler")
-    b500 = max_input_error(model, ref, exact_chain, 2e-3, 5.0, "bdf2")
-    b1k = max_input_error(model, ref, exact_chain, 1e-3, 5.0, "bdf2")
+    e500 = max_input_error(model, ref, exact_chain, 2e-3, 5.0, "euler", "direct")
+    e1k = max_input_error(model, ref, exact_chain, 1e-3, 5.0, "euler", "direct")
+    b500 = max_input_error(model, ref, exact_chain, 2e-3, 5.0, "bdf2", "direct")
+    b1k = max_input_error(model, ref, exact_chain, 1e-3, 5.0, "bdf2", "direct")
     print(f"r=4 (u_peak {u_peak:.1f}): euler {e500:.3e} / {e1k:.3e}, bdf2 {b500:.3e} / {b1k:.3e}")
     assert e1k < 0.02 * u_peak  # documented: 1.6 N of 106 N at 1 kHz
     assert e500 / e1k == pytest.approx(2.0, rel=0.1)

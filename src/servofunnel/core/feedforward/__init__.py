@@ -2,29 +2,31 @@
 
 :class:`ServoConstraintFeedforward` solves the servo-constraint DAE by implicit Euler or
 BDF2 with a compiled Newton driver, online (one step per control period) or offline
-(:meth:`~ServoConstraintFeedforward.solve` into a :class:`FeedforwardTrajectory`);
+(:meth:`~ServoConstraintFeedforward.solve` into a :class:`FeedforwardTrajectory`), and
+refuses outputs whose relative degree is not defined along the solution
+(:class:`IllPosedOutput`);
 :class:`FeedforwardTable` reads an offline solution as a lookup table;
 :class:`LearningFeedforward` learns the tuning factors ``f_act``, ``f_fric`` online (RLS),
 safeguarded by a funnel feedback.
 """
 
+from servofunnel.core.feedforward.initial_values import InconsistentInitialValues
 from servofunnel.core.feedforward.learning import (
     LEARNING_LOG_NAMES,
     LearningError,
     LearningFeedforward,
 )
-from servofunnel.core.feedforward.servo import (
-    FeedforwardTrajectory,
-    InconsistentInitialValues,
-    NewtonFailure,
-    ServoConstraintFeedforward,
-)
+from servofunnel.core.feedforward.newton import NewtonFailure
+from servofunnel.core.feedforward.residual import IllPosedOutput
+from servofunnel.core.feedforward.servo import ServoConstraintFeedforward
 from servofunnel.core.feedforward.table import FeedforwardTable
+from servofunnel.core.feedforward.trajectory import FeedforwardTrajectory
 
 __all__ = [
     "LEARNING_LOG_NAMES",
     "FeedforwardTable",
     "FeedforwardTrajectory",
+    "IllPosedOutput",
     "InconsistentInitialValues",
     "LearningError",
     "LearningFeedforward",

@@ -6,11 +6,12 @@
  *   sf_ffw_res(z, hist, coef, t, yr, dt, p) -> (F, S)   residual and per-row scale
  *   sf_ffw_jac(z, hist, coef, t, yr, dt, p) -> (J)      dense Jacobian dF/dz (column-major)
  *
- * and is preceded by a short block of #defines written by servo.py:
+ * and is preceded by a short block of #defines written by residual.py:
  *
  *   SF_NQ      n, number of coordinates
  *   SF_NU      m, number of inputs
- *   SF_NZ      2 n + m, number of unknowns z = (q_{n+1}, v_{n+1}, u_{n+1})
+ *   SF_NZ      number of unknowns z = (q_{n+1}, v_{n+1}, u_{n+1}[, mu]): 2 n + m for the
+ *              direct formulation, 2 n + m + sum(r) for the projected one
  *   SF_SZ_ARG, SF_SZ_RES, SF_SZ_IW, SF_SZ_W   CasADi work sizes (max over both functions)
  *
  * Everything lives on the stack: no allocation per call.
@@ -18,7 +19,7 @@
  * At least one Newton update is always made (the predictor is never accepted as it is:
  * a small residual of the output row can hide an input error amplified by dt^-r).
  * Convergence test: ||F||_S = max_i |F_i| / S_i <= tol, where S_i > 0 is the magnitude of
- * the terms of row i (see servo.py), so the test is relative and attainable in floating
+ * the terms of row i (see residual.py), so the test is relative and attainable in floating
  * point. The linear system J dz = -F is solved by LU with partial pivoting after the rows
  * are multiplied by the fixed, power-of-two row scaling `rs` (Ruiz equilibration at the
  * initial point), which decides the pivot order.
@@ -49,7 +50,7 @@ typedef struct {
     double *st;        /* state [q_n, v_n, q_{n-1}, v_{n-1}, u_n], 4 n + m */
     const double *p;   /* model parameters (at least one entry) */
     const double *rs;  /* row scaling, SF_NZ */
-    const double *yr;  /* y_ref(t_{n+1}) (m) for the online step; unused if symbolic */
+    const double *yr;  /* reference values at t_{n+1} for the online step; unused if compiled */
     double *z;         /* out: solution (q_{n+1}, v_{n+1}, u_{n+1}) */
 } sf_ctx;
 
@@ -179,6 +180,7 @@ static int sf_step_core(sf_ctx *c, const double *yr)
         z[n + i] = st[n + i];
     }
     for (i = 0; i < SF_NU; ++i) z[2 * n + i] = st[4 * n + i];
+    for (i = 2 * n + SF_NU; i < SF_NZ; ++i) z[i] = 0.0; /* multipliers (projected) */
     status = sf_ffw_newton(z, st, coef, t1, yr, c->dt, c->p, c->rs, c->max_iter, c->tol,
                            &c->iters, &c->rnorm);
     c->status = status;

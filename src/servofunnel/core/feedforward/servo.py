@@ -1,98 +1,44 @@
-"""Feedforward from servo-constraints: the inverse-model DAE, one Newton solve per step.
+"""Feedforward from servo-constraints: the online/offline API of the inverse-model solve.
 
-The equations of motion are appended by the servo-constraints ``h(q, v) = y_ref(t)``
-(SPEC section 3). The resulting DAE in ``(q, v, u)`` is discretised on the grid
-``t_k = t0 + k dt`` and solved step by step for ``z = (q_{k+1}, v_{k+1}, u_{k+1})``:
+The servo-constraint DAE (equations of motion plus ``h(q, v) = y_ref(t)``) is discretised
+by implicit Euler or BDF2 (:mod:`servofunnel.core.feedforward.residual`, where the two
+formulations are defined) and solved one Newton step per control period
+(:mod:`servofunnel.core.feedforward.newton`), from consistent initial values
+(:mod:`servofunnel.core.feedforward.initial_values`).
 
-.. code-block:: text
+:class:`ServoConstraintFeedforward` is the user-facing solver: online,
+:meth:`~ServoConstraintFeedforward.step` per sample (a single ctypes call into the C
+Newton driver); offline, :meth:`~ServoConstraintFeedforward.solve` over a grid into a
+:class:`~servofunnel.core.feedforward.trajectory.FeedforwardTrajectory` (the same C
+function in a C loop, so that the two agree bit for bit), with a step-doubling estimate of
+the input error.
 
-    implicit Euler (a0, a1, a2) = (1, -1, 0); BDF2 (a0, a1, a2) = (3/2, -2, 1/2)
+Which formulation
+-----------------
+``formulation="auto"`` takes the paper's ``"direct"`` scheme when every output has
+relative degree 1 (bit-identical to the paper's implicit Euler) and the index-reduced
+``"projected"`` scheme otherwise. The direct scheme differences ``y_ref`` ``r`` times:
+its input error is ``O(dt^p)`` truncation plus rounding amplified by about ``c_r delta /
+dt^r`` (``c_r = 2^r`` for implicit Euler, ``4^r`` for BDF2; ``delta`` the rounding of
+``y_ref``), so that at ``r = 4`` refining the step beyond ~1 ms makes the input worse. The
+projected scheme uses the reference's exact derivatives ``y_ref^{(j)}``, ``j <= r``: no
+differencing, an ``O(1)``-conditioned Newton matrix, the method's order in the internal
+dynamics, and an input exact to rounding for a flat output (no internal dynamics). It
+needs a reference with derivatives up to order ``r``. The table of
+``benchmarks/accuracy_feedforward.py`` (reproduced in the README) gives measured errors.
 
-    R1 = a0 q_{k+1} + a1 q_k + a2 q_{k-1} - dt v_{k+1}                      (n rows)
-    R2 = M(q_{k+1}) (a0 v_{k+1} + a1 v_k + a2 v_{k-1})
-         - dt (f(q_{k+1}, v_{k+1}) + B(q_{k+1}) u_{k+1})                     (n rows)
-    R3 = h(q_{k+1}, v_{k+1}) - y_ref(t_{k+1})                                (m rows)
-
-The dynamics are written multiplied by ``M`` (no inverse). BDF2 takes its first step by
-implicit Euler (there is no ``x_{-1}``), so its global error is ``O(dt^2)`` after an
-initial layer.
-
-Implementation
+Well-posedness
 --------------
-``R`` and its exact Jacobian (CasADi algorithmic differentiation) are generated as C
-(:func:`servofunnel.core.kernels.compile_functions`) together with the hand-written Newton
-driver ``newton.c`` (dense LU with partial pivoting, early exit, at most ``max_iter``
-Newton updates) and a C loop over many steps for the offline solve. One online step is a
-single ctypes call into the same C function the offline loop uses, so the two agree bit
-for bit. Without a C compiler (``SERVOFUNNEL_BACKEND=casadi``) or with
-``backend="python"`` the same Newton loop runs in numpy on the same residual/Jacobian
-functions (agreement with the C path to rounding, ~1e-13).
-
-Newton iteration
-----------------
-Predictor ``(q_k + dt v_k, v_k, u_k)``. Convergence test on the *relatively scaled*
-residual ``||F||_S = max_i |F_i| / S_i <= tol`` with ``S_i = 1 + (sum of the magnitudes
-of the terms of row i)``: ``S = 1 + |a0 q_{k+1}| + |a1 q_k| + |a2 q_{k-1}| + dt |v_{k+1}|``
-for R1, ``1 + |M| (|a0 v_{k+1}| + |a1 v_k| + |a2 v_{k-1}|) + dt (|f| + |B| |u_{k+1}|)`` for
-R2 and ``1 + |y_ref(t_{k+1})|`` for R3. This makes the test dimensionally sensible per
-block and attainable in floating point: the rounding floor of ``||F||_S`` is a few
-``eps`` however large the angles grow, whereas an absolute test on ``R1`` (units of
-position, terms of size ``|q|``) would stall once ``eps |q| > tol``.
-
-Linear-system scaling: the rows of ``J dz = -F`` are multiplied by a fixed power-of-two
-row scaling ``D_r``, obtained by Ruiz equilibration of the Jacobian at the initial point
-(together with a column scaling ``D_c``). LU with partial pivoting is invariant to column
-scaling (with powers of two: bit for bit), so ``D_r`` fixes the pivot order and the
-accuracy of the Newton correction is governed by ``cond(D_r J D_c)``. For the systems in
-the tests at ``dt = 1 ms`` (see :meth:`ServoConstraintFeedforward.condition_numbers`):
-torsional oscillator with ``y = phi1'`` (r = 1) ``cond(J) = 1.0e3 -> cond(D_r J D_c) =
-3.3``; ``y = phi1`` (r = 2) ``2.7e5 -> 1.6e3``; two-mass chain with unit masses and
-spring, far position (r = 4) ``2.0e12 -> 2.8e9``. The remaining ``~dt^-r`` is intrinsic
-(it is the sensitivity of ``u`` to the output row, see below), not an artefact of
-scaling. Newton still converges: each update reduces the error by about
-``cond * eps`` and the residual is evaluated accurately, so a model linear in ``z``
-converges in one update (residual ~1e-16) at every relative degree tested. At least one
-Newton update is always made: the predictor is never accepted as it is, because a tiny
-output-row residual can hide an input error amplified by ``dt^-r``.
-
-Accuracy (measured, tests/core/test_feedforward.py; exact inverses)
--------------------------------------------------------------------
-``u[k]`` (the scheme's ``u_{k+1}``) is compared with the exact inverse input at
-``t_{k+1}``. Maximum errors: r = 1 torsional, ``y = phi1'``, paper reference
-(0 -> 4 pi rad/s in 10 s), 15 s, peak ``|u| = 1.0`` N m; r = 2 torsional, ``y = phi1``,
-0 -> 1 rad in 2 s (degree-15 polynomial), 5 s, peak 1.0 N m; r = 4 two-mass chain
-(``m1 = m2 = k = 1``), far position 0 -> 1 m in 2 s, peak 106 N.
-
-======  ======  ========  ========  ========  ========  ======================
-r       method  500 Hz    1 kHz     2 kHz     4 kHz     ratio per halving
-======  ======  ========  ========  ========  ========  ======================
-1       Euler   4.9e-4    2.4e-4    1.2e-4    6.1e-5    2.00
-1       BDF2    7.6e-7    1.9e-7    4.8e-8    1.2e-8    4.00
-2       Euler   1.2e-2    5.8e-3    2.9e-3    1.5e-3    2.01
-2       BDF2    2.0e-4    4.9e-5    1.2e-5    3.1e-6    4.00
-4       Euler   3.1       1.6       1.8       23        1.9, then rounding
-4       BDF2    7.0e-2    1.2       18        330       rounding (x16)
-======  ======  ========  ========  ========  ========  ======================
-
-Why: after an initial layer the truncation error of the inverse input is ``O(dt)`` for
-implicit Euler and ``O(dt^2)`` for BDF2 (the output is enforced exactly at the grid
-points; the error sits in the state of the internal dynamics and in ``u``). The servo-
-constraint turns the scheme into an ``r``-th backward difference of ``y_ref``: ``u``
-depends on ``y_ref(t_{k+1}), ..., y_ref(t_{k+1-r})`` through ``nabla^r y_ref / dt^r``.
-Rounding in ``y_ref`` and in the positions (``delta`` each) is therefore amplified to
-about ``c_r delta / dt^r`` in the ``r``-th derivative, times the inverse high-frequency
-gain (``I1`` for r = 1, ``m1 m2 / k`` for the chain), where ``c_r`` is the sum of the
-absolute coefficients of the ``r``-fold difference operator: ``2^r`` for implicit Euler,
-``4^r`` for BDF2. ``delta`` is not ``eps |y|``: the degree-15 transition polynomial
-evaluated by Horner's scheme has a measured rounding error of up to ``8.7e-15`` for
-``|y| <= 1`` (about 40 eps), its fourth difference up to ``7.9e-14``. At 1 kHz: r = 1:
-``2 * 1.1e-13 / 1e-3 * 0.136 ~ 3e-11`` N m (``|y| = 12.6``; irrelevant); r = 2:
-``4 * 8.7e-15 / 1e-6 * 0.136 ~ 5e-9`` N m (irrelevant); r = 4: Euler ``16 * 8.7e-15 /
-1e-12 ~ 0.14`` N (below its 1.6 N truncation error), BDF2 ``256 * 8.7e-15 / 1e-12 ~ 2.2``
-N worst case (measured 1.2 N: rounding-dominated). The rounding term grows like
-``dt^-4`` (x16 per halving), so for r = 4 refining dt beyond ~1 ms (Euler) or ~2 ms
-(BDF2) makes ``u`` worse, not better: at high relative degree the step is bounded below
-by rounding, not only above by truncation.
+The relative degree is determined at the initial point and checked in a neighbourhood of
+it (a lower-order input coefficient that vanishes at the point only, as for the
+single-input crane's load position at zero swing angle, is refused with
+:class:`~servofunnel.core.feedforward.residual.IllPosedOutput`), and along the solution:
+where a lower-order coefficient becomes non-zero or the decoupling matrix becomes
+near-singular (smallest singular value below ``singular_tol`` times its initial value),
+the solve stops (``on_ill_posed="raise"``) or records it (``"flag"``) with the time, the
+state and both relative degrees. When the decoupling matrix and the coefficients do not
+depend on the state (constant-coefficient outputs), the check at the initial point covers
+the whole trajectory and costs nothing per step.
 """
 
 from __future__ import annotations
@@ -100,170 +46,41 @@ from __future__ import annotations
 import ctypes
 import math
 import os
-from dataclasses import dataclass
-from pathlib import Path
 
-import casadi as ca
 import numpy as np
 
-from servofunnel.core.kernels import KernelLibrary, compile_functions
-from servofunnel.core.model import MultibodyModel
+from servofunnel.core.feedforward.initial_values import (
+    InconsistentInitialValues,
+    InitialValueProblem,
+)
+from servofunnel.core.feedforward.newton import (
+    COEF,
+    D_PTR,
+    STATUS,
+    Ctx,
+    NewtonFailure,
+    c_source,
+    py_newton,
+    ruiz,
+)
+from servofunnel.core.feedforward.residual import (
+    IllPosedOutput,
+    build_residual,
+    compile_residual,
+    lie_structure,
+)
+from servofunnel.core.feedforward.trajectory import FeedforwardTrajectory
+from servofunnel.core.model import ModelError, MultibodyModel
 
 __all__ = [
     "FeedforwardTrajectory",
+    "IllPosedOutput",
     "InconsistentInitialValues",
     "NewtonFailure",
     "ServoConstraintFeedforward",
 ]
 
-_D = ctypes.POINTER(ctypes.c_double)
-_STATUS = {
-    0: "converged",
-    1: "maximum number of iterations reached",
-    2: "non-finite residual or Jacobian",
-    3: "singular Jacobian",
-}
-_COEF = {
-    "euler": np.array([1.0, -1.0, 0.0]),
-    "bdf2": np.array([1.5, -2.0, 0.5]),
-}
-
-
-class InconsistentInitialValues(ValueError):
-    """The initial state does not satisfy the servo-constraint and its derivatives."""
-
-
-class NewtonFailure(RuntimeError):
-    """A Newton solve did not reach the tolerance (or produced non-finite values).
-
-    Parameters
-    ----------
-    t : float
-        The target time ``t_{k+1}`` of the failed step, in seconds.
-    dt : float
-        The step (control period) in seconds; the step started at ``t - dt``.
-    iterations : int
-        Newton updates performed before giving up (``<= max_iter``).
-    residual : float
-        Final scaled residual norm ``||F||_S``.
-    tol : float
-        The solver's tolerance on ``||F||_S`` (reported in the message only).
-    max_iter : int
-        The solver's maximum number of Newton updates per step (message only).
-    reason : str
-        Why the solve failed; one of the strings listed under ``reason`` below.
-
-    Attributes
-    ----------
-    t : float
-        The target time ``t_{k+1}`` of the failed step.
-    iterations : int
-        Newton updates performed.
-    residual : float
-        Final scaled residual norm ``||F||_S``.
-    reason : str
-        ``"maximum number of iterations reached"``, ``"non-finite residual or
-        Jacobian"`` or ``"singular Jacobian"``.
-    """
-
-    def __init__(
-        self,
-        t: float,
-        dt: float,
-        iterations: int,
-        residual: float,
-        tol: float,
-        max_iter: int,
-        reason: str,
-    ):
-        self.t = float(t)
-        self.iterations = int(iterations)
-        self.residual = float(residual)
-        self.reason = reason
-        super().__init__(
-            f"servo-constraint Newton step {t - dt:.9g} s -> t = {t:.9g} s failed ({reason}): "
-            f"scaled residual {residual:.3e} (tol = {tol:.1e}) after {iterations} iterations "
-            f"(max_iter = {max_iter})"
-        )
-
-
-class _Ctx(ctypes.Structure):
-    _fields_ = (
-        ("t0", ctypes.c_double),
-        ("dt", ctypes.c_double),
-        ("tol", ctypes.c_double),
-        ("rnorm", ctypes.c_double),
-        ("n", ctypes.c_longlong),
-        ("method", ctypes.c_int),
-        ("max_iter", ctypes.c_int),
-        ("commit_failed", ctypes.c_int),
-        ("iters", ctypes.c_int),
-        ("status", ctypes.c_int),
-        ("pad", ctypes.c_int),
-        ("st", _D),
-        ("p", _D),
-        ("rs", _D),
-        ("yr", _D),
-        ("z", _D),
-    )
-
-
-@dataclass(frozen=True)
-class FeedforwardTrajectory:
-    """Offline solution of the servo-constraint DAE on the grid ``t_k = t0 + k dt``.
-
-    Attributes
-    ----------
-    t : numpy.ndarray, shape (N+1,)
-        Grid ``t_0 .. t_N``.
-    u : numpy.ndarray, shape (N+1, m)
-        ``u[k]`` is the input held over ``[t_k, t_{k+1})``: the scheme's ``u_{k+1}``,
-        which brings the nominal model onto ``y_ref(t_{k+1})``. It is what
-        :meth:`ServoConstraintFeedforward.step` returns at ``t_k``.
-    q, v : numpy.ndarray, shape (N+1, n)
-        Discrete states of the nominal model at the grid points.
-    iterations : numpy.ndarray of int, shape (N+1,)
-        Newton updates used for ``u[k]``.
-    residual : numpy.ndarray, shape (N+1,)
-        Final scaled residual norm for ``u[k]``.
-    converged : numpy.ndarray of bool, shape (N+1,)
-        Whether the solve for ``u[k]`` reached the tolerance (always true unless
-        ``on_failure="flag"``).
-    method : str
-        ``"euler"`` or ``"bdf2"``.
-    dt : float
-        Step.
-    """
-
-    t: np.ndarray
-    u: np.ndarray
-    q: np.ndarray
-    v: np.ndarray
-    iterations: np.ndarray
-    residual: np.ndarray
-    converged: np.ndarray
-    method: str
-    dt: float
-
-
-def _c_source() -> str:
-    return Path(__file__).with_name("newton.c").read_text()
-
-
-def _ruiz(J: np.ndarray, sweeps: int = 30) -> tuple[np.ndarray, np.ndarray]:
-    """Power-of-two row and column scalings equilibrating ``|J|`` (Ruiz iteration)."""
-    r = np.ones(J.shape[0])
-    c = np.ones(J.shape[1])
-    A = np.abs(J)
-    for _ in range(sweeps):
-        S = A * r[:, None] * c[None, :]
-        rmax = S.max(axis=1)
-        cmax = S.max(axis=0)
-        rmax[rmax == 0] = 1.0
-        cmax[cmax == 0] = 1.0
-        r /= np.sqrt(rmax)
-        c /= np.sqrt(cmax)
-    return 2.0 ** np.round(np.log2(r)), 2.0 ** np.round(np.log2(c))
+_ORDER = {"euler": 1, "bdf2": 2}
 
 
 class ServoConstraintFeedforward:
@@ -275,37 +92,54 @@ class ServoConstraintFeedforward:
         The nominal model; ``model.n_out`` must equal ``model.m``.
     reference : servofunnel.core.reference.Reference
         ``y_ref`` with ``m`` components. With a symbolic form it is compiled into the
-        residual; otherwise ``y_ref(t_{k+1})`` is evaluated in numpy each step.
+        residual; otherwise it is evaluated in numpy each step.
     dt : float
         Step (the control period), ``> 0``.
     method : {"euler", "bdf2"}
         Implicit Euler (the paper's scheme) or BDF2 (first step implicit Euler).
     p : array_like, optional
-        Model parameter vector (default ``model.p_default``).
+        Model parameter vector (default ``model.p_default``), validated like the model's
+        own values: finite entries, and ``M(q0)`` symmetric positive definite (a negative
+        inertia is named).
     max_iter : int
         Maximum Newton updates per step, ``>= 1`` (the paper uses 10).
     tol : float
-        Tolerance on the relatively scaled residual ``||F||_S`` (module docstring), > 0.
+        Tolerance on the relatively scaled residual ``||F||_S``, > 0.
     on_failure : {"raise", "flag"}
         A step that misses the tolerance raises :class:`NewtonFailure`, or (``"flag"``)
         keeps the last iterate, continues, and records the failure
         (:attr:`last_converged`, :attr:`FeedforwardTrajectory.converged`).
     x0 : tuple (q0, v0) of array_like, optional
         Initial state at ``t0``, checked for consistency with ``y_ref`` and its first
-        ``r_i - 1`` derivatives. ``None``: the rest state consistent with ``y_ref(t0)``
-        (least-norm solution, from ``model.q0``, ``model.v0``, of ``y^{(j)} =
-        y_ref^{(j)}(t0)`` for ``j < r_i`` together with vanishing accelerations
-        ``f(q, v) + B(q) u = 0``).
+        ``r_i - 1`` derivatives. ``None``: the rest state consistent with ``y_ref(t0)``.
     t0 : float
         Start time.
     backend : {None, "c", "python"}
         ``None``: the C Newton driver when a compiled library is available, else the
         numpy loop; ``"c"`` requires the C driver; ``"python"`` forces the numpy loop.
+    formulation : {"auto", "direct", "projected"}
+        The discretised servo-constraints (module docstring): ``"auto"`` is ``"direct"``
+        when every relative degree is 1, else ``"projected"``.
+    on_ill_posed : {"raise", "flag"}
+        What a change of relative degree or a near-singular decoupling matrix along the
+        solution does: raise :class:`IllPosedOutput`, or record it
+        (:attr:`FeedforwardTrajectory.well_posed`, :attr:`last_well_posed`) and continue.
+    singular_tol : float
+        Near-singular: smallest singular value of the decoupling matrix below
+        ``singular_tol`` times its value at the initial point, in ``(0, 1)``.
+    error_tol : float, optional
+        Flag a solve whose step-doubling error estimate exceeds this (input units),
+        ``> 0``; ``None``: never flagged.
 
     Raises
     ------
     ValueError
         On an invalid argument (the message names it and the accepted range).
+    ModelError
+        On an invalid parameter vector (the message names the parameter).
+    IllPosedOutput
+        If the relative degree is not defined at the initial point or changes in its
+        neighbourhood.
     InconsistentInitialValues
         If ``x0`` violates the servo-constraint or its derivative conditions, or no rest
         state exists for ``x0=None``.
@@ -325,6 +159,10 @@ class ServoConstraintFeedforward:
         x0=None,
         t0: float = 0.0,
         backend: str | None = None,
+        formulation: str = "auto",
+        on_ill_posed: str = "raise",
+        singular_tol: float = 1e-6,
+        error_tol: float | None = None,
     ):
         if model.n_out != model.m:
             raise ValueError(
@@ -336,20 +174,27 @@ class ServoConstraintFeedforward:
                 f"reference must have m = {model.m} components (model {model.name}), "
                 f"got {getattr(reference, 'm', None)}"
             )
-        dt = float(dt)
-        if not (math.isfinite(dt) and dt > 0):
-            raise ValueError(f"dt must be a finite number > 0, got {dt}")
-        if method not in _COEF:
+        dt = _positive(dt, "dt")
+        if method not in COEF:
             raise ValueError(f"method must be 'euler' or 'bdf2', got {method!r}")
         if isinstance(max_iter, bool) or not isinstance(max_iter, int | np.integer) or max_iter < 1:
             raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
-        tol = float(tol)
-        if not (math.isfinite(tol) and tol > 0):
-            raise ValueError(f"tol must be a finite number > 0, got {tol}")
+        tol = _positive(tol, "tol")
         if on_failure not in ("raise", "flag"):
             raise ValueError(f"on_failure must be 'raise' or 'flag', got {on_failure!r}")
         if backend not in (None, "c", "python"):
             raise ValueError(f"backend must be None, 'c' or 'python', got {backend!r}")
+        if formulation not in ("auto", "direct", "projected"):
+            raise ValueError(
+                f"formulation must be 'auto', 'direct' or 'projected', got {formulation!r}"
+            )
+        if on_ill_posed not in ("raise", "flag"):
+            raise ValueError(f"on_ill_posed must be 'raise' or 'flag', got {on_ill_posed!r}")
+        singular_tol = _positive(singular_tol, "singular_tol")
+        if singular_tol >= 1:
+            raise ValueError(f"singular_tol must be in (0, 1), got {singular_tol}")
+        if error_tol is not None:
+            error_tol = _positive(error_tol, "error_tol")
         t0 = float(t0)
         if not math.isfinite(t0):
             raise ValueError(f"t0 must be finite, got {t0}")
@@ -361,13 +206,58 @@ class ServoConstraintFeedforward:
         self.max_iter = int(max_iter)
         self.tol = tol
         self.on_failure = on_failure
+        self.on_ill_posed = on_ill_posed
+        self.singular_tol = singular_tol
+        self.error_tol = error_tol
         self.t0 = t0
-        self.p = model._p(p).copy()
+        self.p = _check_parameters(model, p)
         n, m = model.n, model.m
-        self.n, self.m, self.nz = n, m, 2 * n + m
+        self.n, self.m = n, m
 
-        self._build_symbolics()
-        self._library = self._compile()
+        # relative degree at the evaluation point, then at the consistent initial point
+        qe, ve = model.q0, model.v0
+        if x0 is not None:
+            try:
+                qe, ve = (np.asarray(a, dtype=float).reshape(-1) for a in x0)
+            except (TypeError, ValueError):
+                raise ValueError("x0 must be a pair (q0, v0) or None") from None
+            if qe.shape != (n,) or ve.shape != (n,):
+                raise ValueError(
+                    f"x0 = (q0, v0) must have {n} entries each, got {qe.size} and {ve.size}"
+                )
+        self.lie = lie_structure(model, qe, ve, self.p)
+        self.relative_degree = self.lie.relative_degree
+        self._x0 = x0
+        self._ivp = InitialValueProblem(model, reference, self.lie, self.p)
+        self.q0, self.v0, self.u0 = self._ivp.solve(x0, t0)
+        if not (np.array_equal(self.q0, qe) and np.array_equal(self.v0, ve)):
+            here = lie_structure(model, self.q0, self.v0, self.p).relative_degree
+            if here != self.relative_degree:
+                raise IllPosedOutput(
+                    f"model {model.name}: relative degree {self.relative_degree} at "
+                    f"(model.q0, model.v0) but {here} at the consistent initial state q0 = "
+                    f"{self.q0.tolist()}, v0 = {self.v0.tolist()}",
+                    t=t0,
+                    q=self.q0,
+                    v=self.v0,
+                    degree=self.relative_degree,
+                    degree_here=here,
+                )
+        if formulation == "auto":
+            formulation = "direct" if max(self.relative_degree) == 1 else "projected"
+        self.formulation = formulation
+        if formulation == "projected" and max(self.relative_degree) > reference.max_order:
+            raise ValueError(
+                f"formulation 'projected' needs reference derivatives up to order "
+                f"{max(self.relative_degree)} (the relative degree), the reference provides "
+                f"{reference.max_order}; use formulation='direct'"
+            )
+
+        self._residual = build_residual(model, reference, self.lie, formulation)
+        self.nz = self._residual.nz
+        self.reference_compiled = self._residual.reference_compiled
+        self._orders = self._residual.orders
+        self._library = compile_residual(self._residual, n, m, c_source())
         self._res_k = self._library.kernel("sf_ffw_res")
         self._jac_k = self._library.kernel("sf_ffw_jac")
         use_c = self._library.lib is not None and backend != "python"
@@ -378,21 +268,21 @@ class ServoConstraintFeedforward:
             )
         self.backend = "c" if use_c else "python"
 
-        # initial values
-        self._x0 = x0
-        self.q0, self.v0, self.u0 = self._initial_values(x0)
+        # decoupling matrix at the initial point (the scale of the singularity test)
+        D0, _ = self.lie.check(self.q0, self.v0, self.p)
+        self._sigma0 = float(np.linalg.svd(np.atleast_2d(np.asarray(D0)), compute_uv=False)[-1])
 
         # buffers (shared by both paths)
         self._pbuf = np.zeros(max(1, self.p.size))
         self._pbuf[: self.p.size] = self.p
         self._st = np.zeros(4 * n + m)
         self._z = np.zeros(self.nz)
-        self._yr = np.zeros(m)
-        self._u = self._z[2 * n :]
-        self.row_scale, self.col_scale = self._scaling()
+        self._yr = np.zeros(self._residual.n_yr)
+        self._u = self._z[2 * n : 2 * n + m]
+        self.row_scale, self.col_scale = ruiz(self._jacobian_at(self.q0, self.v0, self.u0))
         self._ctx = None
         if use_c:
-            self._ctx = self._new_ctx(self._st, self._z, self._yr)
+            self._ctx = self._new_ctx(self._st, self._z, self._yr, self.dt)
             self._ctx_ref = ctypes.byref(self._ctx)
             fn = self._library.symbol("sf_ffw_step")
             fn.restype = ctypes.c_int
@@ -403,11 +293,11 @@ class ServoConstraintFeedforward:
             sol.argtypes = [
                 ctypes.c_void_p,
                 ctypes.c_int,
-                _D,
+                D_PTR,
                 ctypes.c_int,
-                _D,
+                D_PTR,
                 ctypes.POINTER(ctypes.c_int),
-                _D,
+                D_PTR,
                 ctypes.POINTER(ctypes.c_int),
             ]
             self._c_solve = sol
@@ -416,203 +306,32 @@ class ServoConstraintFeedforward:
         self._py_rnorm = 0.0
         self._py_status = 0
         self.any_failed = False
+        self.any_ill_posed = False
+        self.last_well_posed = True
         self._traj_cache: FeedforwardTrajectory | None = None
         self.reset()
 
-    # ------------------------------------------------------------------ symbolics
-    def _build_symbolics(self) -> None:
-        model, n, m = self.model, self.n, self.m
-        s = model.sym
-        z = ca.SX.sym("z", self.nz)
-        hist = ca.SX.sym("hist", 4 * n)
-        coef = ca.SX.sym("coef", 3)
-        t = ca.SX.sym("t")
-        yr = ca.SX.sym("yr", m)
-        dt = ca.SX.sym("dt")
-        p = ca.SX.sym("p", s.p.numel())
-        q1, v1, u1 = z[:n], z[n : 2 * n], z[2 * n :]
-        qn, vn, qm, vm = hist[:n], hist[n : 2 * n], hist[2 * n : 3 * n], hist[3 * n :]
-        fns = model.functions
-        Mq = fns["M"](q1, p)
-        fq = fns["f"](q1, v1, p)
-        Bq = fns["B"](q1, p)
-        hq = fns["h"](q1, v1, p)
-        sym_ref = self.reference.symbolic(t, 0)
-        self.reference_compiled = sym_ref is not None
-        yref = ca.reshape(sym_ref, m, 1) if sym_ref is not None else yr
-        a0, a1, a2 = coef[0], coef[1], coef[2]
-        dq = a0 * q1 + a1 * qn + a2 * qm
-        dv = a0 * v1 + a1 * vn + a2 * vm
-        F = ca.vertcat(dq - dt * v1, ca.mtimes(Mq, dv) - dt * (fq + ca.mtimes(Bq, u1)), hq - yref)
-        S = ca.vertcat(
-            1 + ca.fabs(a0 * q1) + ca.fabs(a1 * qn) + ca.fabs(a2 * qm) + dt * ca.fabs(v1),
-            1
-            + ca.mtimes(ca.fabs(Mq), ca.fabs(a0 * v1) + ca.fabs(a1 * vn) + ca.fabs(a2 * vm))
-            + dt * (ca.fabs(fq) + ca.mtimes(ca.fabs(Bq), ca.fabs(u1))),
-            1 + ca.fabs(yref),
-        )
-        J = ca.densify(ca.jacobian(F, z))
-        args = [z, hist, coef, t, yr, dt, p]
-        names = ["z", "hist", "coef", "t", "yr", "dt", "p"]
-        self._res_fn = ca.Function(
-            "sf_ffw_res", args, [ca.densify(F), ca.densify(S)], names, ["F", "S"]
-        )
-        self._jac_fn = ca.Function("sf_ffw_jac", args, [J], names, ["J"])
-
-        # Lie derivatives of the outputs (relative degree, consistency conditions)
-        x_q, x_v, x_u = s.q, s.v, s.u
-        acc = model.acceleration
-        q_ref, v_ref = (model.q0, model.v0)
-        conds, labels, rdeg, top = [], [], [], []
-        for i in range(m):
-            phi = model.h[i]
-            for k in range(1, 2 * n + 2):
-                conds.append(phi)
-                labels.append((i, k - 1))
-                dphi = ca.mtimes(ca.jacobian(phi, x_q), x_v) + ca.mtimes(ca.jacobian(phi, x_v), acc)
-                g = ca.Function("g", [x_q, x_v, x_u, s.p], [ca.jacobian(dphi, x_u)])
-                gval = np.asarray(g(q_ref, v_ref, np.zeros(m), self.p), dtype=float)
-                if np.max(np.abs(gval), initial=0.0) > 1e-9:
-                    rdeg.append(k)
-                    top.append(dphi)
-                    break
-                phi = ca.substitute(dphi, x_u, ca.DM.zeros(m, 1))
-            else:
-                raise ValueError(
-                    f"output {model.output_names[i]!r} of model {model.name} has no relative "
-                    f"degree at (model.q0, model.v0): none of its first {2 * n + 1} time "
-                    "derivatives depends on the input"
+    # ------------------------------------------------------------ helpers
+    def _ref_values(self, t) -> np.ndarray:
+        """The reference input ``yr`` at times ``t`` (shape ``(len(t), n_yr)``)."""
+        ta = np.atleast_1d(np.asarray(t, dtype=float))
+        cols = []
+        cache: dict[int, np.ndarray] = {}
+        for i, j in self._orders:
+            if j not in cache:
+                cache[j] = np.asarray(self.reference(ta, order=j), dtype=float).reshape(
+                    ta.size, self.m
                 )
-        self.relative_degree = tuple(rdeg)
-        self._cond_labels = labels
-        self._cond_fn = ca.Function("conds", [x_q, x_v, s.p], [ca.vertcat(*conds)])
-        topv = ca.vertcat(*top)
-        self._top_fn = ca.Function("top", [x_q, x_v, x_u, s.p], [topv, ca.jacobian(topv, x_u)])
-        rest = ca.vertcat(ca.vertcat(*conds), model.f + ca.mtimes(model.B, x_u))
-        zz = ca.vertcat(x_q, x_v, x_u)
-        self._rest_fn = ca.Function("rest", [zz, s.p], [rest, ca.jacobian(rest, zz)])
-
-    def _compile(self) -> KernelLibrary:
-        fns = [self._res_fn, self._jac_fn]
-        sz = {
-            "SF_SZ_ARG": max(f.sz_arg() for f in fns),
-            "SF_SZ_RES": max(f.sz_res() for f in fns),
-            "SF_SZ_IW": max(1, *(f.sz_iw() for f in fns)),
-            "SF_SZ_W": max(1, *(f.sz_w() for f in fns)),
-        }
-        head = "\n".join(
-            [
-                "/* servofunnel feedforward driver configuration */",
-                f"#define SF_NQ {self.n}",
-                f"#define SF_NU {self.m}",
-                f"#define SF_NZ {self.nz}",
-                *(f"#define {k} {v}" for k, v in sz.items()),
-            ]
-        )
-        return compile_functions(fns, extra_c=head + "\n" + _c_source())
-
-    # ------------------------------------------------------------ initial values
-    def _expected_conditions(self) -> np.ndarray:
-        vals = []
-        for i, j in self._cond_labels:
-            if j > self.reference.max_order:
-                raise ValueError(
-                    f"reference provides derivatives up to order {self.reference.max_order}, "
-                    f"but output {self.model.output_names[i]!r} has relative degree "
-                    f"{self.relative_degree[i]} and needs order {j} for consistent initial values"
-                )
-            vals.append(float(np.asarray(self.reference(self.t0, order=j)).reshape(-1)[i]))
-        return np.array(vals)
-
-    def _input_estimate(self, q0: np.ndarray, v0: np.ndarray) -> np.ndarray:
-        """u0 from the r-th output derivative, y^{(r)} = a + b u = y_ref^{(r)}(t0)."""
-        r = self.relative_degree
-        if max(r) > self.reference.max_order:
-            return np.zeros(self.m)
-        a, b = self._top_fn(q0, v0, np.zeros(self.m), self.p)
-        a = np.asarray(a, dtype=float).reshape(-1)
-        b = np.asarray(b, dtype=float).reshape(self.m, self.m)
-        want = np.array(
-            [
-                float(np.asarray(self.reference(self.t0, order=r[i])).reshape(-1)[i])
-                for i in range(self.m)
-            ]
-        )
-        return np.linalg.lstsq(b, want - a, rcond=None)[0]
-
-    def _initial_values(self, x0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        n, m = self.n, self.m
-        expected = self._expected_conditions()
-        if x0 is None:
-            target = np.concatenate([expected, np.zeros(n)])
-            zz = np.concatenate([self.model.q0, np.zeros(n), np.zeros(m)])
-            # first at rest (v = 0 fixed), else a least-norm state with zero accelerations
-            for free in (
-                np.r_[np.ones(n), np.zeros(n), np.ones(m)].astype(bool),
-                np.ones(2 * n + m, dtype=bool),
-            ):
-                zz, G = self._gauss_newton(zz, target, free)
-                if np.all(np.abs(G) <= 1e-12 * (1.0 + np.abs(target))):
-                    return zz[:n].copy(), zz[n : 2 * n].copy(), zz[2 * n :].copy()
-                zz = np.concatenate([self.model.q0, self.model.v0, np.zeros(m)])
-            raise InconsistentInitialValues(
-                f"no rest state of model {self.model.name} is consistent with y_ref and its "
-                f"derivatives at t0 = {self.t0:g} (Gauss-Newton residual "
-                f"{np.max(np.abs(G)):.3e}); pass consistent x0=(q0, v0)"
-            )
-        try:
-            q0, v0 = x0
-        except (TypeError, ValueError):
-            raise ValueError("x0 must be a pair (q0, v0) or None") from None
-        q0 = np.asarray(q0, dtype=float).reshape(-1)
-        v0 = np.asarray(v0, dtype=float).reshape(-1)
-        if q0.shape != (n,) or v0.shape != (n,):
-            raise ValueError(
-                f"x0 = (q0, v0) must have {n} entries each, got {q0.size} and {v0.size}"
-            )
-        if not (np.all(np.isfinite(q0)) and np.all(np.isfinite(v0))):
-            raise ValueError("x0 must be finite")
-        got = np.asarray(self._cond_fn(q0, v0, self.p), dtype=float).reshape(-1)
-        for (i, j), g, e in zip(self._cond_labels, got, expected, strict=True):
-            if abs(g - e) > 1e-8 * (1.0 + abs(e)):
-                name = self.model.output_names[i]
-                what = (
-                    f"servo-constraint h(q0, v0) = y_ref(t0) for output {name!r}"
-                    if j == 0
-                    else f"derivative condition d^{j}/dt^{j} {name} = y_ref^({j})(t0) "
-                    f"(relative degree {self.relative_degree[i]})"
-                )
-                raise InconsistentInitialValues(
-                    f"x0 is inconsistent at t0 = {self.t0:g}: {what} violated: value {g:.9g}, "
-                    f"expected {e:.9g}"
-                )
-        return q0.copy(), v0.copy(), self._input_estimate(q0, v0)
-
-    def _gauss_newton(
-        self, zz: np.ndarray, target: np.ndarray, free: np.ndarray, iters: int = 50
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Least-norm Gauss-Newton on ``rest(z) = target`` over the entries ``free``."""
-        zz = zz.copy()
-        scale = 1.0 + np.abs(target)
-        G = np.full(target.shape, np.inf)
-        for _ in range(iters):
-            G, JG = self._rest_fn(zz, self.p)
-            G = np.asarray(G, dtype=float).reshape(-1) - target
-            if not np.all(np.isfinite(G)) or np.all(np.abs(G) <= 1e-12 * scale):
-                break
-            JG = np.asarray(JG, dtype=float)[:, free]
-            zz[free] -= np.linalg.lstsq(JG, G, rcond=None)[0]
-        return zz, G
-
-    def _scaling(self) -> tuple[np.ndarray, np.ndarray]:
-        J = self._jacobian_at(self.q0, self.v0, self.u0)
-        return _ruiz(J)
+            cols.append(cache[j][:, i])
+        return np.ascontiguousarray(np.column_stack(cols))
 
     def _jacobian_at(self, q, v, u) -> np.ndarray:
-        z = np.concatenate([q, v, u])
+        z = np.zeros(self.nz)
+        z[: 2 * self.n + self.m] = np.concatenate([q, v, u])
         hist = np.concatenate([q, v, q, v])
-        yr = np.asarray(self.reference(self.t0 + self.dt), dtype=float).reshape(-1)
-        (J,) = self._jac_k(z, hist, _COEF["euler"], self.t0 + self.dt, yr, self.dt, self.p)
+        t1 = self.t0 + self.dt
+        yr = self._ref_values(t1)[0]
+        (J,) = self._jac_k(z, hist, COEF["euler"], t1, yr, self.dt, self.p)
         return J.T.copy()
 
     def condition_numbers(self) -> tuple[float, float]:
@@ -621,20 +340,57 @@ class ServoConstraintFeedforward:
         Js = self.row_scale[:, None] * J * self.col_scale[None, :]
         return float(np.linalg.cond(J)), float(np.linalg.cond(Js))
 
+    def _ill_posed(self, q: np.ndarray, v: np.ndarray) -> str | None:
+        """Why the relative degree does not hold at ``(q, v)``, or ``None``."""
+        D, low = self.lie.check(q, v, self.p)
+        D = np.atleast_2d(np.asarray(D, dtype=float))
+        low = np.asarray(low, dtype=float).reshape(-1)
+        if not (np.all(np.isfinite(D)) and np.all(np.isfinite(low))):
+            return "the decoupling matrix is not finite"
+        scale = max(1.0, float(np.max(np.abs(D), initial=0.0)))
+        if low.size and np.max(np.abs(low)) > 1e-9 * scale:
+            return (
+                f"a lower-order input coefficient is non-zero ({np.max(np.abs(low)):.3g}): "
+                "the relative degree dropped"
+            )
+        smin = float(np.linalg.svd(D, compute_uv=False)[-1])
+        if not smin > self.singular_tol * self._sigma0:
+            return (
+                f"the decoupling matrix is near-singular (smallest singular value {smin:.3g}, "
+                f"{self._sigma0:.3g} at t0; singular_tol = {self.singular_tol:g})"
+            )
+        return None
+
+    def _ill_posed_error(self, t: float, q: np.ndarray, v: np.ndarray, why: str):
+        try:
+            here = self.model.relative_degree(q, v, self.p)
+        except ModelError:
+            here = ()
+        return IllPosedOutput(
+            f"servo-constraint problem of model {self.model.name} is ill-posed at t = {t:.9g} s "
+            f"(q = {np.asarray(q).tolist()}, v = {np.asarray(v).tolist()}): {why}; relative "
+            f"degree {self.relative_degree} at t0 = {self.t0:g}, {here or 'undefined'} here",
+            t=t,
+            q=q,
+            v=v,
+            degree=self.relative_degree,
+            degree_here=here,
+        )
+
     # ------------------------------------------------------------------- C glue
-    def _new_ctx(self, st: np.ndarray, z: np.ndarray, yr: np.ndarray) -> _Ctx:
-        ctx = _Ctx()
+    def _new_ctx(self, st: np.ndarray, z: np.ndarray, yr: np.ndarray, dt: float) -> Ctx:
+        ctx = Ctx()
         ctx.t0 = self.t0
-        ctx.dt = self.dt
+        ctx.dt = dt
         ctx.tol = self.tol
         ctx.method = 1 if self.method == "bdf2" else 0
         ctx.max_iter = self.max_iter
         ctx.commit_failed = 1 if self.on_failure == "flag" else 0
-        ctx.st = st.ctypes.data_as(_D)
-        ctx.p = self._pbuf.ctypes.data_as(_D)
-        ctx.rs = self.row_scale.ctypes.data_as(_D)
-        ctx.yr = yr.ctypes.data_as(_D)
-        ctx.z = z.ctypes.data_as(_D)
+        ctx.st = st.ctypes.data_as(D_PTR)
+        ctx.p = self._pbuf.ctypes.data_as(D_PTR)
+        ctx.rs = self.row_scale.ctypes.data_as(D_PTR)
+        ctx.yr = yr.ctypes.data_as(D_PTR)
+        ctx.z = z.ctypes.data_as(D_PTR)
         return ctx
 
     def _init_state(self, st: np.ndarray) -> None:
@@ -646,55 +402,25 @@ class ServoConstraintFeedforward:
         st[4 * n :] = self.u0
 
     # -------------------------------------------------------------- numpy path
-    def _py_newton(
-        self, z: np.ndarray, hist: np.ndarray, coef: np.ndarray, t: float, yr: np.ndarray
-    ) -> tuple[int, int, float]:
-        rk, jk = self._res_k, self._jac_k
-        for buf, val in zip(rk.inputs, (z, hist, coef, t, yr, self.dt, self.p), strict=True):
-            buf.reshape(-1)[...] = val
-        it = 0
-        while True:
-            rk.inputs[0].reshape(-1)[...] = z
-            rk.run()
-            F = rk.outputs[0].reshape(-1)
-            S = rk.outputs[1].reshape(-1)
-            with np.errstate(invalid="ignore"):
-                norm = float(np.max(np.abs(F) / S))
-            if not math.isfinite(norm):
-                return 2, it, norm
-            if norm <= self.tol and it >= 1:
-                return 0, it, norm
-            if it >= self.max_iter:
-                return 1, it, norm
-            for dst, src in zip(jk.inputs, rk.inputs, strict=True):
-                dst[...] = src
-            jk.run()
-            J = jk.outputs[0].T
-            if not np.all(np.isfinite(J)):
-                return 2, it, norm
-            A = self.row_scale[:, None] * J
-            try:
-                dz = np.linalg.solve(A, -self.row_scale * F)
-            except np.linalg.LinAlgError:
-                return 3, it, norm
-            z += dz
-            it += 1
-
     def _py_step(
-        self, st: np.ndarray, z: np.ndarray, k: int, yr: np.ndarray
+        self, st: np.ndarray, z: np.ndarray, k: int, yr: np.ndarray, dt: float
     ) -> tuple[int, int, float]:
         """One step from state ``st`` (k steps done); mirrors ``sf_step_core`` in newton.c."""
-        n = self.n
-        coef = _COEF["bdf2"] if (self.method == "bdf2" and k >= 1) else _COEF["euler"]
-        t1 = self.t0 + float(k + 1) * self.dt
-        z[:n] = st[:n] + self.dt * st[n : 2 * n]
+        n, m = self.n, self.m
+        coef = COEF["bdf2"] if (self.method == "bdf2" and k >= 1) else COEF["euler"]
+        t1 = self.t0 + float(k + 1) * dt
+        z[:n] = st[:n] + dt * st[n : 2 * n]
         z[n : 2 * n] = st[n : 2 * n]
-        z[2 * n :] = st[4 * n :]
-        status, it, norm = self._py_newton(z, st[: 4 * n].copy(), coef, t1, yr)
+        z[2 * n : 2 * n + m] = st[4 * n :]
+        z[2 * n + m :] = 0.0
+        args = (st[: 4 * n].copy(), coef, t1, yr, dt, self.p)
+        status, it, norm = py_newton(
+            self._res_k, self._jac_k, args, z, self.row_scale, self.tol, self.max_iter
+        )
         if status == 0 or self.on_failure == "flag":
             st[2 * n : 4 * n] = st[: 2 * n]
             st[: 2 * n] = z[: 2 * n]
-            st[4 * n :] = z[2 * n :]
+            st[4 * n :] = z[2 * n : 2 * n + m]
         return status, it, norm
 
     # ----------------------------------------------------------------- online
@@ -708,15 +434,21 @@ class ServoConstraintFeedforward:
             recomputed (and rechecked) for the new start time.
         """
         if t0 is not None and float(t0) != self.t0:
-            self.t0 = float(t0)
-            self.q0, self.v0, self.u0 = self._initial_values(self._x0)
+            t0 = float(t0)
+            if not math.isfinite(t0):
+                raise ValueError(f"t0 must be finite, got {t0}")
+            self.t0 = t0
+            self.q0, self.v0, self.u0 = self._ivp.solve(self._x0, self.t0)
             if self._ctx is not None:
                 self._ctx.t0 = self.t0
         self._init_state(self._st)
+        self._z[:] = 0.0
         self._z[: 2 * self.n] = self._st[: 2 * self.n]
-        self._z[2 * self.n :] = self.u0
+        self._z[2 * self.n : 2 * self.n + self.m] = self.u0
         self.any_failed = False
+        self.any_ill_posed = False
         self.last_converged = True
+        self.last_well_posed = True
         if self._ctx is not None:
             self._ctx.n = 0
             self._ctx.iters = 0
@@ -763,8 +495,9 @@ class ServoConstraintFeedforward:
         Parameters
         ----------
         t : float, optional
-            The current sample time ``t_n``; if given it must equal :attr:`t` (to
-            ``1e-9 dt``), which catches a caller and solver running out of step.
+            The current sample time ``t_n``; if given it must be finite and equal
+            :attr:`t` (to ``1e-9 dt``), which catches a caller and solver running out of
+            step.
 
         Returns
         -------
@@ -775,26 +508,31 @@ class ServoConstraintFeedforward:
 
         Raises
         ------
+        ValueError
+            If ``t`` is not finite or not the solver's time.
         NewtonFailure
             If the step misses the tolerance and ``on_failure="raise"`` (the state is
             then not advanced).
+        IllPosedOutput
+            If the relative degree does not hold at the new state and
+            ``on_ill_posed="raise"`` (the state is advanced).
         """
         ctx = self._ctx
         k = int(ctx.n) if ctx is not None else self._py_n
         if t is not None:
             tn = self.t0 + k * self.dt
-            if abs(float(t) - tn) > 1e-9 * self.dt:
+            if not abs(float(t) - tn) <= 1e-9 * self.dt:
                 raise ValueError(
                     f"step(t): t = {t!r} does not match the solver's time t_n = {tn!r} "
                     f"(step {k} with dt = {self.dt}); call reset() to restart"
                 )
         if not self.reference_compiled:
-            self._yr[:] = self.reference(self.t0 + float(k + 1) * self.dt)
+            self._yr[:] = self._ref_values(self.t0 + float(k + 1) * self.dt)[0]
         if ctx is not None:
             status = self._c_step(self._ctx_ref)
             it, norm = int(ctx.iters), float(ctx.rnorm)
         else:
-            status, it, norm = self._py_step(self._st, self._z, k, self._yr)
+            status, it, norm = self._py_step(self._st, self._z, k, self._yr, self.dt)
             self._py_iters, self._py_rnorm, self._py_status = it, norm, status
             if status == 0 or self.on_failure == "flag":
                 self._py_n += 1
@@ -809,14 +547,24 @@ class ServoConstraintFeedforward:
                     norm,
                     self.tol,
                     self.max_iter,
-                    _STATUS[status],
+                    STATUS[status],
                 )
+        if self.lie.state_dependent:
+            n = self.n
+            why = self._ill_posed(self._st[:n], self._st[n : 2 * n])
+            self.last_well_posed = why is None
+            if why is not None:
+                self.any_ill_posed = True
+                if self.on_ill_posed == "raise":
+                    raise self._ill_posed_error(
+                        self.t0 + (k + 1) * self.dt, self._st[:n], self._st[n : 2 * n], why
+                    )
         return self._u
 
     # ----------------------------------------------------------------- offline
     def _grid_steps(self, t_end: float) -> int:
         t_end = float(t_end)
-        N = round((t_end - self.t0) / self.dt)
+        N = round((t_end - self.t0) / self.dt) if math.isfinite(t_end) else -1
         if N < 0 or abs(self.t0 + N * self.dt - t_end) > 1e-9 * max(1.0, abs(t_end)):
             raise ValueError(
                 f"t_end must be a grid point t0 + N dt >= t0 (t0 = {self.t0}, dt = {self.dt}), "
@@ -824,13 +572,93 @@ class ServoConstraintFeedforward:
             )
         return N
 
-    def solve(self, t_end: float) -> FeedforwardTrajectory:
+    def _integrate(self, steps: int, dt: float):
+        """Run ``steps`` steps of size ``dt`` from the initial state (C or numpy loop)."""
+        n, m = self.n, self.m
+        Z = np.zeros((steps, self.nz))
+        iters = np.zeros(steps, dtype=np.intc)
+        rn = np.zeros(steps)
+        status = np.zeros(steps, dtype=np.intc)
+        if self.reference_compiled:
+            yr_tab, stride = np.zeros((1, max(1, self._residual.n_yr))), 0
+        else:
+            yr_tab = self._ref_values(self.t0 + np.arange(1, steps + 1) * dt)
+            stride = self._residual.n_yr
+        st = np.zeros(4 * n + m)
+        self._init_state(st)
+        z = np.zeros(self.nz)
+        if self._ctx is not None:
+            yr = np.zeros(max(1, self._residual.n_yr))
+            ctx = self._new_ctx(st, z, yr, dt)
+            done = self._c_solve(
+                ctypes.byref(ctx),
+                steps,
+                yr_tab.ctypes.data_as(D_PTR),
+                stride,
+                Z.ctypes.data_as(D_PTR),
+                iters.ctypes.data_as(ctypes.POINTER(ctypes.c_int)),
+                rn.ctypes.data_as(D_PTR),
+                status.ctypes.data_as(ctypes.POINTER(ctypes.c_int)),
+            )
+        else:
+            done = steps
+            for k in range(steps):
+                s, it, norm = self._py_step(st, z, k, yr_tab[k] if stride else yr_tab[0], dt)
+                Z[k] = z
+                iters[k], rn[k], status[k] = it, norm, s
+                if s and self.on_failure == "raise":
+                    done = k + 1
+                    break
+        return Z, iters, rn, status, int(done)
+
+    def _check_trajectory(self, Z: np.ndarray, done: int, dt: float) -> np.ndarray:
+        """Well-posedness at the states ``Z[:done]``; raises at the first bad one."""
+        ok = np.ones(Z.shape[0], dtype=bool)
+        if not self.lie.state_dependent:
+            return ok
+        n = self.n
+        fn = self.lie.check.map(done)
+        D, low = fn(Z[:done, :n].T, Z[:done, n : 2 * n].T, np.tile(self.p[:, None], done))
+        D = np.asarray(D, dtype=float).reshape(self.m, self.m, done, order="F")
+        low = np.asarray(low, dtype=float).reshape(-1, done, order="F")
+        for k in range(done):
+            Dk = D[:, :, k]
+            scale = max(1.0, float(np.max(np.abs(Dk))) if np.all(np.isfinite(Dk)) else 1.0)
+            bad = not np.all(np.isfinite(Dk)) or (
+                low.shape[0] and not np.max(np.abs(low[:, k])) <= 1e-9 * scale
+            )
+            if not bad:
+                bad = not np.linalg.svd(Dk, compute_uv=False)[-1] > self.singular_tol * self._sigma0
+            if bad:
+                ok[k] = False
+                if self.on_ill_posed == "raise":
+                    q, v = Z[k, :n], Z[k, n : 2 * n]
+                    raise self._ill_posed_error(
+                        self.t0 + (k + 1) * dt, q, v, self._ill_posed(q, v) or "ill-posed"
+                    )
+        return ok
+
+    def _newton_error(self, k: int, dt: float, iters, rn, status) -> NewtonFailure:
+        return NewtonFailure(
+            self.t0 + (k + 1) * dt,
+            dt,
+            int(iters[k]),
+            float(rn[k]),
+            self.tol,
+            self.max_iter,
+            STATUS[int(status[k])],
+        )
+
+    def solve(self, t_end: float, estimate_error: bool = True) -> FeedforwardTrajectory:
         """Solve offline on ``t_0 .. t_N = t_end`` (independent of the online state).
 
         Parameters
         ----------
         t_end : float
             Last grid point, ``t0 + N dt`` for an integer ``N >= 0``.
+        estimate_error : bool
+            Also solve with step ``2 dt`` for the step-doubling error estimate
+            (:attr:`FeedforwardTrajectory.error_estimate`; about 50 % more work).
 
         Returns
         -------
@@ -842,65 +670,28 @@ class ServoConstraintFeedforward:
         ------
         NewtonFailure
             At the first failed step when ``on_failure="raise"``.
+        IllPosedOutput
+            At the first state where the relative degree does not hold, when
+            ``on_ill_posed="raise"`` (reported before a Newton failure it causes).
         """
         N = self._grid_steps(t_end)
         steps = N + 1
         n, m = self.n, self.m
-        Z = np.zeros((steps, self.nz))
-        iters = np.zeros(steps, dtype=np.intc)
-        rn = np.zeros(steps)
-        status = np.zeros(steps, dtype=np.intc)
-        tgrid = self.t0 + np.arange(N + 1) * self.dt
-        if self.reference_compiled:
-            yr_tab, stride = np.zeros((1, m)), 0
-        else:
-            t1 = self.t0 + np.arange(1, steps + 1) * self.dt
-            yr_tab = np.ascontiguousarray(
-                np.asarray(self.reference(t1), dtype=float).reshape(steps, m)
-            )
-            stride = m
-        st = np.zeros(4 * n + m)
-        self._init_state(st)
-        if self._ctx is not None:
-            z = np.zeros(self.nz)
-            yr = np.zeros(m)
-            ctx = self._new_ctx(st, z, yr)
-            done = self._c_solve(
-                ctypes.byref(ctx),
-                steps,
-                yr_tab.ctypes.data_as(_D),
-                stride,
-                Z.ctypes.data_as(_D),
-                iters.ctypes.data_as(ctypes.POINTER(ctypes.c_int)),
-                rn.ctypes.data_as(_D),
-                status.ctypes.data_as(ctypes.POINTER(ctypes.c_int)),
-            )
-        else:
-            z = np.zeros(self.nz)
-            done = steps
-            for k in range(steps):
-                s, it, norm = self._py_step(st, z, k, yr_tab[k] if stride else yr_tab[0])
-                Z[k] = z
-                iters[k], rn[k], status[k] = it, norm, s
-                if s and self.on_failure == "raise":
-                    done = k + 1
-                    break
-        if status[:done].any() and self.on_failure == "raise":
-            k = int(np.flatnonzero(status[:done])[0])
-            raise NewtonFailure(
-                self.t0 + (k + 1) * self.dt,
-                self.dt,
-                int(iters[k]),
-                float(rn[k]),
-                self.tol,
-                self.max_iter,
-                _STATUS[int(status[k])],
-            )
+        Z, iters, rn, status, done = self._integrate(steps, self.dt)
+        failed = np.flatnonzero(status[:done])
+        upto = int(failed[0]) if failed.size and self.on_failure == "raise" else done
+        well = self._check_trajectory(Z, upto, self.dt)
+        if failed.size and self.on_failure == "raise":
+            raise self._newton_error(int(failed[0]), self.dt, iters, rn, status)
+        u = Z[:, 2 * n : 2 * n + m].copy()
+        est, est_max = None, float("nan")
+        if estimate_error and steps >= 2:
+            est, est_max = self._step_doubling(u, steps)
         q = np.vstack([self.q0[None, :], Z[:N, :n]])
         v = np.vstack([self.v0[None, :], Z[:N, n : 2 * n]])
         return FeedforwardTrajectory(
-            t=tgrid,
-            u=Z[:, 2 * n :].copy(),
+            t=self.t0 + np.arange(N + 1) * self.dt,
+            u=u,
             q=q,
             v=v,
             iterations=iters.astype(int),
@@ -908,7 +699,27 @@ class ServoConstraintFeedforward:
             converged=status == 0,
             method=self.method,
             dt=self.dt,
+            formulation=self.formulation,
+            error_estimate=est,
+            error_estimate_max=est_max,
+            estimate_exceeds=bool(self.error_tol is not None and est_max > self.error_tol),
+            well_posed=well,
         )
+
+    def _step_doubling(self, u: np.ndarray, steps: int) -> tuple[np.ndarray, float]:
+        """Richardson estimate of the input error from a solve with step ``2 dt``."""
+        coarse = steps // 2
+        Zc, _, _, status, done = self._integrate(coarse, 2.0 * self.dt)
+        uc = Zc[:done, 2 * self.n : 2 * self.n + self.m]
+        ok = status[:done] == 0
+        # coarse u[j] approximates u(t0 + (j + 1) 2 dt) = fine u[2 j + 1]
+        diff = np.abs(u[1 : 2 * done : 2] - uc) / (2.0 ** _ORDER[self.method] - 1.0)
+        diff[~ok] = np.nan
+        est = np.full(u.shape, np.nan)
+        est[0 : 2 * done : 2] = diff
+        est[1 : 2 * done : 2] = diff
+        est[2 * done :] = diff[-1] if done else np.nan
+        return est, float(np.nanmax(est)) if np.any(np.isfinite(est)) else float("nan")
 
     def table(self, t_grid) -> np.ndarray:
         """Feedforward inputs for a sampling grid with this ``dt``.
@@ -942,6 +753,54 @@ class ServoConstraintFeedforward:
         N_end = k0 + tg.size - 1
         traj = self._traj_cache
         if traj is None or traj.t.size < N_end + 1:
-            traj = self.solve(self.t0 + N_end * self.dt)
+            traj = self.solve(self.t0 + N_end * self.dt, estimate_error=False)
             self._traj_cache = traj
         return traj.u[k0 : k0 + tg.size].copy()
+
+
+def _positive(value, name: str) -> float:
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a finite number > 0, got {value!r}") from None
+    if not (math.isfinite(x) and x > 0):
+        raise ValueError(f"{name} must be a finite number > 0, got {x}")
+    return x
+
+
+def _check_parameters(model: MultibodyModel, p) -> np.ndarray:
+    """``p`` validated like the model's own values (finite; ``M(q0)`` positive definite).
+
+    A parameter that makes ``M(q0)`` indefinite is named: each parameter whose return to
+    its default value restores a positive definite ``M(q0)`` is reported.
+    """
+    if p is None:
+        return model.p_default.copy()
+    try:
+        pv = np.asarray(p, dtype=float).reshape(-1)
+    except (TypeError, ValueError):
+        raise ModelError(
+            f"parameter vector p of model {model.name} must hold {model.p_default.size} "
+            f"numbers ({list(model.param_names)}), got {p!r}"
+        ) from None
+    pv = model._p(pv).copy()
+    for name, val in zip(model.param_names, pv, strict=True):
+        if not math.isfinite(val):
+            raise ModelError(f"parameter {name} of model {model.name} must be finite, got {val}")
+    try:
+        model.check_mass_matrix(model.q0, pv)
+    except ModelError as exc:
+        culprits = []
+        for i, name in enumerate(model.param_names):
+            if pv[i] == model.p_default[i]:
+                continue
+            trial = pv.copy()
+            trial[i] = model.p_default[i]
+            try:
+                model.check_mass_matrix(model.q0, trial)
+            except ModelError:
+                continue
+            culprits.append(f"{name} = {pv[i]:g}")
+        who = f" (caused by {', '.join(culprits)})" if culprits else ""
+        raise ModelError(f"invalid parameter vector p{who}: {exc}") from None
+    return pv

@@ -1,6 +1,6 @@
 """Lookup table over an offline feedforward solution (how the paper ran at 2 kHz).
 
-A :class:`~servofunnel.core.feedforward.servo.FeedforwardTrajectory` stores ``u[k]``, the input
+A :class:`~servofunnel.core.feedforward.trajectory.FeedforwardTrajectory` stores ``u[k]``, the input
 held over ``[t_k, t_{k+1})``; the scheme computes it as ``u_{k+1}``, the approximation of
 the continuous inverse-model input at ``t_{k+1}``. :class:`FeedforwardTable` reads it at
 arbitrary times:
@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from servofunnel.core.feedforward.servo import FeedforwardTrajectory
+from servofunnel.core.feedforward.trajectory import FeedforwardTrajectory
 
 __all__ = ["FeedforwardTable", "feedforward_on_grid"]
 

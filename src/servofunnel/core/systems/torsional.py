@@ -22,7 +22,8 @@ from typing import Literal
 import casadi as ca
 import numpy as np
 
-from servofunnel.core.model import LinearSystem, ModelError, MultibodyModel
+from servofunnel.core.linear import LinearSystem
+from servofunnel.core.model import ModelError, MultibodyModel
 
 __all__ = ["TORSIONAL_NOMINAL", "torsional_oscillator", "torsional_reduced_linear"]
 
