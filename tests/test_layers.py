@@ -28,6 +28,7 @@ LAYERS = {
     "experiments": 4,
     "rt": 5,
     "studies": 5,
+    "export": 5,
     "paper": 6,
     "cli": 7,
 }
