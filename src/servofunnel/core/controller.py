@@ -75,9 +75,11 @@ __all__ = [
     "MeasurementError",
     "NonFiniteMeasurement",
     "NonFiniteOutput",
+    "RelativeDegreeWarning",
     "SampledController",
     "Signal",
     "check_measurement",
+    "relative_degree_mismatch",
 ]
 
 #: The accepted values of ``on_boundary`` (see the module docstring).
@@ -215,6 +217,52 @@ class FunnelViolation(RuntimeError):
         )
 
 
+class RelativeDegreeWarning(UserWarning):
+    """A controller's design relative degree differs from its output's (model known)."""
+
+
+def relative_degree_mismatch(controller: Any, model: Any) -> str | None:
+    """Return a one-line message if ``controller`` does not fit ``model``'s relative degree.
+
+    Parameters
+    ----------
+    controller : object
+        A controller with a ``relative_degree`` attribute (every
+        :class:`SampledController` has one).
+    model : MultibodyModel
+        The model whose outputs the controller tracks (``relative_degree()`` at its
+        initial point).
+
+    Returns
+    -------
+    str or None
+        The message naming the output, both degrees and what to use instead; ``None`` when
+        they match or a degree is unknown.
+    """
+    r = getattr(controller, "relative_degree", None)
+    if r is None or not hasattr(model, "relative_degree"):
+        return None
+    try:
+        degrees = tuple(model.relative_degree())
+    except (UserError, RuntimeError, ValueError):
+        return None
+    names = getattr(model, "output_names", None) or [f"y{i}" for i in range(len(degrees))]
+    for name, d in zip(names, degrees, strict=False):
+        if d != r:
+            owner = getattr(controller, "owner", type(controller).__name__)
+            hint = (
+                "FunnelController or SampledFunnelController"
+                if d == 1
+                else f"HigherOrderFunnelController(relative_degree={d})"
+            )
+            return (
+                f"{owner} is designed for relative degree {r}, but output {name!r} of model "
+                f"{getattr(model, 'name', '?')} has relative degree {d}: the funnel guarantee "
+                f"does not hold (use {hint})"
+            )
+    return None
+
+
 @dataclass(frozen=True)
 class Signal:
     """One named exogenous signal of a law (a slice of the block's ``w``).
@@ -252,7 +300,10 @@ class Signal:
             The sample instant in s.
         """
         if self.at is not None:
-            return np.asarray(self.at(t), dtype=float).reshape(self.size)
+            v = self.at(t)
+            if type(v) is np.ndarray and v.shape == (self.size,):
+                return v
+            return np.asarray(v, dtype=float).reshape(self.size)
         return np.asarray(self.grid(np.array([t])), dtype=float).reshape(self.size)
 
 
@@ -397,11 +448,22 @@ class SampledController(Controller):
         """Return the numeric parameter vector ``p`` for sampling period ``dt`` (default empty).
 
         Its size must not depend on ``dt``.
+
+        Parameters
+        ----------
+        dt : float or None
+            Sampling period in s (``None`` before a run for a law that does not need it).
         """
         return np.zeros(0)
 
     def initial_state(self, dt: float | None) -> np.ndarray:
-        """Return the state ``x`` at the start of a run (default zeros)."""
+        """Return the state ``x`` at the start of a run (default zeros).
+
+        Parameters
+        ----------
+        dt : float or None
+            Sampling period in s.
+        """
         return np.zeros(self.n_x)
 
     @abstractmethod
@@ -412,6 +474,19 @@ class SampledController(Controller):
 
         ``log`` is a sequence of expressions, one per :meth:`log_fields` entry (each of its
         size) in that order.
+
+        Parameters
+        ----------
+        t : casadi.SX
+            The sample instant.
+        x : casadi.SX
+            The state (:attr:`n_x`).
+        y : casadi.SX
+            The measurement (:attr:`n_in`).
+        w : dict of str to casadi.SX
+            The exogenous signals of :meth:`signals` by name.
+        p : casadi.SX
+            The parameters (:meth:`parameters`).
         """
 
     def violation(
@@ -638,13 +713,19 @@ class SampledController(Controller):
         if not self._ready:
             raise RuntimeError(f"{self.owner}.step called before reset()")
         ybuf = self._y
-        if type(y) is np.ndarray and y.shape == ybuf.shape and type(t) is float:
+        if (
+            not self._runtime
+            and type(y) is np.ndarray
+            and y.shape == ybuf.shape
+            and y.dtype.char == "d"
+            and type(t) is float
+        ):
             ybuf[...] = y  # the common case; finiteness is checked in the kernel
-        else:
+        else:  # checked before a stateful signal (an online feedforward) is advanced
             t, ya = check_measurement(f"{self.owner}.step", t, y, self.n_in)
             ybuf[...] = ya
-        if self._runtime:
-            self._fill_runtime(t)
+            if self._runtime:
+                self._fill_runtime(t)
         if self._fast is not None:
             flags = self._fast(t)
         else:

@@ -19,12 +19,13 @@ receives the measurement taken at ``t_k`` and returns the input that is held ove
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from servofunnel.core.blocks import SampleBlock
 
-__all__ = ["Controller"]
+__all__ = ["Controller", "Feedforward", "FeedforwardLookup", "expand_names", "is_online"]
 
 
 class Controller(ABC):
@@ -62,6 +63,76 @@ class Controller(ABC):
         ``u_k`` (m entries), its ``log`` the signals named ``log_names`` in that order.
         """
         return None
+
+
+@runtime_checkable
+class Feedforward(Protocol):
+    """An online feedforward: solved one step per sample, or offline on a whole grid.
+
+    :class:`~servofunnel.core.feedforward.ServoConstraintFeedforward` is one. The
+    two-degree-of-freedom controller and the real-time loop test for it with
+    ``isinstance(ffw, Feedforward)`` (or :func:`is_online`).
+
+    Attributes
+    ----------
+    m : int
+        Number of inputs.
+    dt : float
+        The sampling period the solver was built for, in s.
+    t : float
+        Time ``t_n`` of the online state (the next :meth:`step` takes ``t_n``).
+    last_iterations : int
+        Newton iterations of the latest step.
+    """
+
+    m: int
+    dt: float
+
+    @property
+    def t(self) -> float:  # pragma: no cover - protocol
+        """Time of the online state."""
+        ...
+
+    @property
+    def last_iterations(self) -> int:  # pragma: no cover - protocol
+        """Newton iterations of the latest step."""
+        ...
+
+    def reset(self, t0: float | None = None) -> None:
+        """Restart the online solve (at ``t0`` if given)."""
+
+    def step(self, t: float | None = None) -> np.ndarray:
+        """Solve ``t_n -> t_{n+1}``; ``t`` (if given) must equal :attr:`t`; return ``u_n``."""
+
+    def solve(self, t_end: float) -> Any:
+        """Solve offline on ``t0 .. t_end`` (a trajectory with ``t``, ``u``, ``iterations``)."""
+
+
+@runtime_checkable
+class FeedforwardLookup(Protocol):
+    """A feedforward read at any time, e.g. :class:`~servofunnel.core.feedforward.FeedforwardTable`.
+
+    Attributes
+    ----------
+    m : int
+        Number of inputs.
+    """
+
+    m: int
+
+    def __call__(self, t: Any) -> np.ndarray:
+        """Return the input at ``t`` (``(m,)``) or at each of ``t`` (``(N, m)``)."""
+
+
+def is_online(feedforward: Any) -> bool:
+    """Return whether ``feedforward`` is an online :class:`Feedforward` (not a lookup).
+
+    Parameters
+    ----------
+    feedforward : object
+        A feedforward or ``None``.
+    """
+    return feedforward is not None and isinstance(feedforward, Feedforward)
 
 
 def expand_names(base: str, k: int) -> list[str]:

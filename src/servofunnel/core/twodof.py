@@ -20,21 +20,37 @@ motion*, which ``friction_mode="reference"`` implements as
 is zero). Both tuning factors
 belong to the feedforward branch and are ignored when there is none.
 
-All signals are logged under fixed names (``LOG_NAMES``); a part that is absent logs
-zeros (``psi`` logs NaN without a funnel), so results of every controller share one
+All signals are logged under fixed names (:data:`LOG_FIELDS`); a part that is absent
+logs zeros (``psi`` logs NaN without a funnel), so results of every controller share one
 schema.
+
+The combination is a law of :class:`~servofunnel.core.controller.SampledController` that
+contains the feedback's law: :meth:`TwoDOFController.step` is one compiled call (feedback
+and combination) after the online feedforward's step, with the base's checks of every
+step. The online feedforward advances one grid point per :meth:`~TwoDOFController.step`,
+and ``step(t, y)`` checks that ``t`` is that grid point (an error otherwise: the solver
+would silently run out of step); after skipped samples, :meth:`~TwoDOFController.resync`
+advances it explicitly.
 """
 
 from __future__ import annotations
 
-from typing import Any
+import math
+import warnings
 
 import casadi as ca
 import numpy as np
 
-from servofunnel.core.blocks import SampleBlock, make_block
-from servofunnel.core.feedforward.table import feedforward_on_grid
-from servofunnel.core.protocols import Controller, expand_names
+from servofunnel.core.controller import (
+    MeasurementError,
+    RelativeDegreeWarning,
+    SampledController,
+    Signal,
+    relative_degree_mismatch,
+)
+from servofunnel.core.feedforward.learning import feedforward_signal, reset_feedforward
+from servofunnel.core.protocols import Feedforward, FeedforwardLookup, expand_names, is_online
+from servofunnel.core.reference import Reference
 
 __all__ = ["LOG_FIELDS", "TwoDOFController"]
 
@@ -60,15 +76,18 @@ def _log_names(m: int) -> tuple[str, ...]:
     return tuple(names)
 
 
-class TwoDOFController(Controller):
+class TwoDOFController(SampledController):
     """``u = f_act * u_ffw + f_fric + u_fb`` with either part optional.
 
     Parameters
     ----------
-    feedforward : ServoConstraintFeedforward or FeedforwardTable, optional
-        Online solver (``step`` solves one Newton step) or lookup table.
-    feedback : Controller, optional
-        Feedback controller with a ``reference`` attribute (e.g. ``FunnelController``).
+    feedforward : Feedforward or FeedforwardLookup, optional
+        Online solver (``step`` solves one Newton step, e.g.
+        :class:`~servofunnel.core.feedforward.ServoConstraintFeedforward`) or lookup table
+        (:class:`~servofunnel.core.feedforward.FeedforwardTable`).
+    feedback : SampledController, optional
+        Feedback controller with a ``reference`` attribute (e.g. ``FunnelController``);
+        its law becomes part of this controller's law, its ``on_boundary`` policy applies.
     f_act : float
         Actuator scale applied to ``u_ffw`` (SPEC §3, P_ffw sets). Default 1.
     f_fric : float
@@ -84,33 +103,46 @@ class TwoDOFController(Controller):
     ------
     ValueError
         If neither part is given, the parts disagree on ``m``, or a factor is not finite.
+    TypeError
+        If the feedback is not a :class:`~servofunnel.core.controller.SampledController`.
+
+    Warns
+    -----
+    RelativeDegreeWarning
+        When the feedforward's model gives the output a relative degree other than the
+        feedback's design (e.g. the first-order funnel law on an angle output).
     """
+
+    block_name = "twodof"
 
     def __init__(
         self,
-        feedforward: Any | None = None,
-        feedback: Controller | None = None,
+        feedforward: Feedforward | FeedforwardLookup | None = None,
+        feedback: SampledController | None = None,
         *,
         f_act: float = 1.0,
         f_fric: float = 0.0,
         friction_mode: str = "constant",
-        reference: Any | None = None,
+        reference: Reference | None = None,
     ):
         if feedforward is None and feedback is None:
             raise ValueError("TwoDOFController needs a feedforward, a feedback, or both")
-        if not np.isfinite(f_act):
-            raise ValueError(f"f_act must be finite, got {f_act}")
-        if not np.isfinite(f_fric):
-            raise ValueError(f"f_fric must be finite, got {f_fric}")
+        if feedback is not None and not isinstance(feedback, SampledController):
+            raise TypeError(
+                "TwoDOFController.feedback must be a SampledController (e.g. FunnelController), "
+                f"got {feedback!r}"
+            )
+        for name, value in (("f_act", f_act), ("f_fric", f_fric)):
+            try:
+                ok = math.isfinite(float(value))
+            except (TypeError, ValueError):
+                ok = False
+            if not ok:
+                raise ValueError(f"{name} must be finite, got {value}")
         if friction_mode not in ("constant", "reference"):
             raise ValueError(
                 f"friction_mode must be 'constant' or 'reference', got {friction_mode!r}"
             )
-        self.feedforward = feedforward
-        self.feedback = feedback
-        self.f_act = float(f_act)
-        self.f_fric = float(f_fric) if feedforward is not None else 0.0
-        self.friction_mode = friction_mode
         ref = reference
         if ref is None and feedback is not None:
             ref = getattr(feedback, "reference", None)
@@ -118,242 +150,209 @@ class TwoDOFController(Controller):
             ref = getattr(feedforward, "reference", None)
         if ref is None:
             raise ValueError("no reference: pass reference= or parts that carry one")
-        self.reference = ref
-        self.m = int(ref.m)
+        m = int(ref.m)
         for part, label in ((feedforward, "feedforward"), (feedback, "feedback")):
-            if part is not None and getattr(part, "m", self.m) != self.m:
-                raise ValueError(f"{label} has m = {part.m}, the reference has m = {self.m}")
+            if part is not None and getattr(part, "m", m) != m:
+                raise ValueError(f"{label} has m = {part.m}, the reference has m = {m}")
+        super().__init__(
+            m=m, on_boundary=feedback.on_boundary if feedback is not None else "saturate"
+        )
+        self.feedforward = feedforward
+        self.feedback = feedback
+        self.f_act = float(f_act)
+        self.f_fric = float(f_fric) if feedforward is not None else 0.0
+        self.friction_mode = friction_mode
+        self.reference = ref
+        if feedback is not None:
+            self.needs_dt = feedback.needs_dt
+            self.relative_degree = feedback.relative_degree
         fixed = {base for base, _ in LOG_FIELDS}
         # the feedback's own extra signals (e.g. ||w|| of a sampled-data funnel) are kept,
         # after the fixed fields
-        self._fb_extra = tuple(
-            n for n in (getattr(feedback, "log_names", ()) or ()) if n.split("[")[0] not in fixed
+        self._fb_fields = tuple(
+            f for f in (feedback.log_fields() if feedback is not None else ()) if f[0] not in fixed
         )
-        self.log_names = _log_names(self.m) + self._fb_extra
-        self._log = np.zeros(len(self.log_names))
-        self._views = self._make_views(self._log)
-        self._dt: float | None = None
-        self._step = None
-        self._ffw_cache: tuple | None = None
+        self._signals = self._make_signals()
+        model = getattr(feedforward, "model", None)
+        if feedback is not None and model is not None:
+            msg = relative_degree_mismatch(feedback, model)
+            if msg:
+                warnings.warn(msg, RelativeDegreeWarning, stacklevel=2)
 
-    # ---------------------------------------------------------------- python path
-    def _make_views(self, buf: np.ndarray) -> dict[str, np.ndarray]:
-        views: dict[str, np.ndarray] = {}
-        i = 0
-        for base, vec in LOG_FIELDS:
-            k = self.m if vec else 1
-            views[base] = buf[i : i + k]
-            i += k
-        return views
+    def _make_signals(self) -> tuple[Signal, ...]:
+        ref, m = self.reference, self.m
+        sig: list[Signal] = []
+        if self.feedforward is not None:
+            sig.append(feedforward_signal(self.feedforward, m, "twodof_ffw"))
+            if self.friction_mode == "reference":
+                sig.append(
+                    Signal(
+                        "twodof_sign",
+                        1,
+                        grid=lambda tg: np.sign(np.asarray(ref(tg)).reshape(len(tg), m)[:, 0]),
+                        symbolic=lambda t: _sign0(ref.symbolic(t)),
+                        at=lambda t: np.sign(ref(t)[0]),
+                    )
+                )
+        if self.feedback is not None:
+            sig += self.feedback.signals()
+        else:
+            sig.append(
+                Signal(
+                    "y_ref", m, grid=ref, symbolic=lambda t: ref.symbolic(t), at=lambda t: ref(t)
+                )
+            )
+        return tuple(sig)
 
+    # ------------------------------------------------------------------ the law
+    @property
+    def n_x(self) -> int:
+        """The feedback's state size (0 without feedback)."""
+        return self.feedback.n_x if self.feedback is not None else 0
+
+    @property
+    def n_in(self) -> int:
+        """The feedback's measurement size (``m`` without feedback)."""
+        return self.feedback.n_in if self.feedback is not None else self.m
+
+    def log_fields(self) -> tuple[tuple[str, int], ...]:
+        """:data:`LOG_FIELDS` (vectors of size m), then the feedback's extra fields."""
+        return (*((b, self.m if vec else 1) for b, vec in LOG_FIELDS), *self._fb_fields)
+
+    def signals(self):
+        """``twodof_ffw = [u_ffw (m), newton_iters]``, ``twodof_sign``, the feedback's."""
+        return self._signals
+
+    def parameters(self, dt):
+        """``[f_act, f_fric]`` and the feedback's parameters.
+
+        Parameters
+        ----------
+        dt : float or None
+            Sampling period in s.
+        """
+        fb = self.feedback.parameters(dt) if self.feedback is not None else np.zeros(0)
+        return np.concatenate([[self.f_act, self.f_fric], fb])
+
+    def initial_state(self, dt):
+        """The feedback's initial state.
+
+        Parameters
+        ----------
+        dt : float or None
+            Sampling period in s.
+        """
+        return self.feedback.initial_state(dt) if self.feedback is not None else np.zeros(0)
+
+    def law(self, t, x, y, w, p):
+        """The feedback's law (if any), plus ``f_act u_ffw + f_fric`` (if a feedforward).
+
+        Parameters
+        ----------
+        t, x, y, p : casadi.SX
+            Sample time, state, measurement and parameters (:meth:`SampledController.law`).
+        w : dict of str to casadi.SX
+            The exogenous signals by name (:meth:`signals`).
+        """
+        m, fb = self.m, self.feedback
+        if fb is not None:
+            x_next, u_fb, lfb = fb.law(t, x, y, w, p[2:])
+            named = {f[0]: v for f, v in zip(fb.log_fields(), lfb, strict=True)}
+            y_ref, e = named["y_ref"], named["e"]
+            psi, gain, outside = named["psi"], named["gain"], named["outside"]
+            extra = [named[f[0]] for f in self._fb_fields]
+        else:
+            x_next = ca.SX(0, 1)
+            u_fb = ca.SX.zeros(m)
+            y_ref = w["y_ref"]
+            e = y - y_ref
+            psi, gain, outside = ca.SX(np.nan), ca.SX(0.0), ca.SX(0.0)
+            extra = []
+        u = u_fb
+        if self.feedforward is not None:
+            ffw = w["twodof_ffw"]
+            u_ffw, iters = ffw[:m], ffw[m]
+            fric = w["twodof_sign"][0] if self.friction_mode == "reference" else 1.0
+            u = u + p[0] * u_ffw + p[1] * fric
+        else:
+            u_ffw, iters = ca.SX.zeros(m), ca.SX(0.0)
+        return x_next, u, (y_ref, e, psi, gain, outside, u_ffw, u_fb, u, iters, *extra)
+
+    def violation(self, t, initial=False, signals=None):
+        """The feedback's violation, read from this controller's log.
+
+        Parameters
+        ----------
+        t : float
+            The sample time.
+        initial : bool
+            Whether it is the first sample of a run.
+        signals : dict, optional
+            Logged signals by base name (default :attr:`last`).
+        """
+        if self.feedback is None:
+            return super().violation(t, initial, signals)
+        return self.feedback.violation(t, initial, self.last if signals is None else signals)
+
+    # ------------------------------------------------------------------ runs
     def reset(self, t0: float = 0.0, dt: float | None = None) -> None:
         """Reset both parts for a run starting at ``t0`` with period ``dt``.
 
         Parameters
         ----------
         t0 : float
-            Start time of the run in seconds (default 0); passed to the feedforward's
-            ``reset`` (when it takes a time) and to the feedback's.
+            Start time of the run in seconds (default 0); the online feedforward restarts
+            at ``t0``.
         dt : float or None
-            Sampling (control) period in seconds, ``> 0``, passed to the feedback's
-            ``reset``; ``None`` (default) leaves it unset.
+            Sampling (control) period in seconds, ``> 0`` (required when the feedback
+            needs it); ``None`` (default) leaves it unset.
         """
-        self._dt = dt
-        self._log[:] = 0.0
-        if self.feedforward is not None and hasattr(self.feedforward, "reset"):
-            try:
-                self.feedforward.reset(t0)
-            except TypeError:
-                self.feedforward.reset()
-        if self.feedback is not None:
-            self.feedback.reset(t0, dt)
-        self._step = self._bind()
+        super().reset(t0, dt)
+        reset_feedforward(self.feedforward, self.t0)
 
-    def _bind(self):
-        """Build the per-sample function for this configuration (no lookups per step).
+    def resync(self, t: float) -> int:
+        """Advance the online feedforward to the grid point ``t`` (after skipped samples).
 
-        The feedback's logged signals are not copied: :attr:`last` refers to the
-        feedback's own buffers, so a step costs the two compiled calls plus a few
-        scalar operations.
-        """
-        views = self._make_views(self._log)
-        fb, ffw, ref = self.feedback, self.feedforward, self.reference
-        if fb is not None:
-            last = fb.last
-            for key in ("y_ref", "e", "psi", "gain", "outside", "u_fb"):
-                views[key] = last[key]
-            for name in self._fb_extra:
-                views[name] = last[name]
-        else:
-            views["psi"][0] = np.nan
-        self._views = views
-        u, u_ffw, u_fb, iters = views["u"], views["u_ffw"], views["u_fb"], views["newton_iters"]
-        y_ref, e = views["y_ref"], views["e"]
-        online = ffw is not None and hasattr(ffw, "solve")
-        ffw_step = ffw.step if online else None
-        fb_step = fb.step if fb is not None else None
-        f_act, f_fric = self.f_act, self.f_fric
-        const = self.friction_mode == "constant"
-        scalar = self.m == 1
-        has_ffw = ffw is not None
-
-        def step(t: float, y: np.ndarray) -> np.ndarray:
-            if online:
-                r = ffw_step()
-                if scalar:
-                    u_ffw[0] = r[0]
-                else:
-                    u_ffw[:] = r
-                iters[0] = ffw.last_iterations
-            elif has_ffw:
-                u_ffw[:] = ffw(t)
-            if fb_step is not None:
-                fb_step(t, y)
-            else:
-                y_ref[:] = ref(t)
-                np.subtract(y, y_ref, out=e)
-            if not has_ffw:
-                u[:] = u_fb
-                return u
-            off = f_fric if const else f_fric * float(np.sign(ref(t)[0]))
-            if scalar:
-                u[0] = u_fb[0] + f_act * u_ffw[0] + off
-            else:
-                np.multiply(u_ffw, f_act, out=u)
-                np.add(u, u_fb, out=u)
-                np.add(u, off, out=u)
-            return u
-
-        return step
-
-    def step(self, t: float, y: np.ndarray) -> np.ndarray:
-        """Return ``u`` for ``[t, t + dt)`` from the measurement ``y`` at ``t``.
-
-        The returned array is a view of the log buffer, overwritten by the next step.
+        The next :meth:`step` must then be at ``t``. Without an online feedforward this
+        does nothing.
 
         Parameters
         ----------
         t : float
-            Sampling time in seconds (the online feedforward advances one step per
-            call, so calls must follow its grid ``t0, t0 + dt, ...``).
-        y : numpy.ndarray, shape (m,)
-            Measured output at ``t``.
+            A grid point ``t0 + k dt`` at or after the feedforward's current time.
 
         Returns
         -------
-        numpy.ndarray, shape (m,)
-            The input ``u = f_act * u_ffw + f_fric + u_fb`` held on ``[t, t + dt)``.
+        int
+            The number of feedforward steps taken.
 
         Raises
         ------
-        RuntimeError
-            If :meth:`reset` was never called.
+        MeasurementError
+            If ``t`` is not finite, lies before the feedforward's time, or is not on its
+            grid (to ``1e-9 dt``).
+        NewtonFailure
+            From a feedforward step (the feedforward is then at the failing step).
         """
-        if self._step is None:
-            raise RuntimeError("TwoDOFController.step called before reset()")
-        return self._step(t, y)
+        ffw = self.feedforward
+        if not is_online(ffw):
+            return 0
+        try:
+            tf = float(t)
+        except (TypeError, ValueError):
+            tf = math.nan
+        k = (tf - ffw.t) / ffw.dt if math.isfinite(tf) else math.nan
+        n = round(k) if math.isfinite(k) else -1
+        if n < 0 or abs(k - n) > 1e-9 * max(1.0, abs(k)):
+            raise MeasurementError(
+                f"TwoDOFController.resync: t = {t!r} must be a grid point t0 + k dt at or "
+                f"after the feedforward's time {ffw.t!r} (dt = {ffw.dt!r})",
+                tf if math.isfinite(tf) else None,
+            )
+        for _ in range(n):
+            ffw.step()
+        return n
 
-    @property
-    def last(self) -> dict[str, np.ndarray]:
-        return self._views
 
-    # -------------------------------------------------------------- compiled path
-    def _feedforward_values(self, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The feedforward on the run's grid, solved once per grid and reused.
-
-        The feedforward does not depend on measurements, so repeated runs on the same grid
-        (noise-seed repeats, benchmarks) read the same table instead of solving again.
-        """
-        n = len(t_grid)
-        if self.feedforward is None:
-            return np.zeros((n, self.m)), np.zeros(n)
-        key = (n, float(t_grid[0]), float(t_grid[-1]))
-        if self._ffw_cache is None or self._ffw_cache[0] != key:
-            u, iters = feedforward_on_grid(self.feedforward, t_grid, self.m)
-            u.setflags(write=False)
-            iters.setflags(write=False)
-            self._ffw_cache = (key, u, iters)
-        return self._ffw_cache[1], self._ffw_cache[2]
-
-    def sample_block(self, dt: float) -> SampleBlock | None:
-        """Return the combined update as a symbolic block (``None`` if the feedback has none).
-
-        The feedforward enters as exogenous per-sample data: it does not depend on the
-        measurements, so solving it before the run gives exactly the inputs the online
-        solver computes step by step (same kernel, same grid).
-
-        Parameters
-        ----------
-        dt : float
-            Sampling period in seconds, ``> 0``, passed to the feedback's
-            ``sample_block``.
-        """
-        m = self.m
-        fb_block = self.feedback.sample_block(dt) if self.feedback is not None else None
-        if self.feedback is not None and fb_block is None:
-            return None
-        fb_names = fb_block.log_names if fb_block is not None else ()
-        n_wfb = fb_block.n_w if fb_block is not None else 0
-        n_xfb = fb_block.n_x if fb_block is not None else 0
-        n_pfb = fb_block.fn.numel_in(4) if fb_block is not None else 0
-        idx = {name: i for i, name in enumerate(fb_names)}
-        has_ffw = self.feedforward is not None
-        const_fric = self.friction_mode == "constant"
-
-        def body(t, x, y, w, p):
-            u_ffw = w[0:m]
-            iters = w[m]
-            fric_sign = w[m + 1]
-            f_act, f_fric = p[0], p[1]
-            pfb = p[2 : 2 + n_pfb] if n_pfb else ca.SX(0, 1)
-            if fb_block is not None:
-                wfb = w[m + 2 : m + 2 + n_wfb] if n_wfb else ca.SX(0, 1)
-                x_next, u_fb, lfb = fb_block.fn(t, x, y, wfb, pfb)
-
-                def pick(name, k):
-                    names = expand_names(name, k)
-                    return ca.vertcat(*[lfb[idx[nm]] for nm in names])
-
-                y_ref, e = pick("y_ref", m), pick("e", m)
-                psi, gain, outside = pick("psi", 1), pick("gain", 1), pick("outside", 1)
-            else:
-                x_next = ca.SX(0, 1)
-                u_fb = ca.SX.zeros(m)
-                y_ref = w[m + 2 : m + 2 + m]
-                e = y - y_ref
-                psi, gain, outside = ca.SX(np.nan), ca.SX(0.0), ca.SX(0.0)
-            u = u_fb
-            if has_ffw:
-                u = u + f_act * u_ffw + f_fric * (1.0 if const_fric else fric_sign)
-            extra = [lfb[idx[nm]] for nm in self._fb_extra] if fb_block is not None else []
-            log = ca.vertcat(y_ref, e, psi, gain, outside, u_ffw, u_fb, u, iters, *extra)
-            return x_next, u, log
-
-        def exogenous(t_grid: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-            u_ffw, iters = self._feedforward_values(t_grid)
-            n = len(t_grid)
-            if const_fric:
-                sgn = np.ones(n)
-            else:
-                sgn = np.sign(np.asarray(self.reference(t_grid)).reshape(n, m)[:, 0])
-            parts = [u_ffw, iters[:, None], sgn[:, None]]
-            if fb_block is not None:
-                parts.append(fb_block.exo(t_grid, rng))
-            else:
-                parts.append(np.asarray(self.reference(t_grid)).reshape(n, m))
-            return np.hstack(parts)
-
-        n_w = m + 2 + (n_wfb if fb_block is not None else m)
-        p_fb = fb_block.p if fb_block is not None else np.zeros(0)
-        return make_block(
-            "twodof",
-            n_x=n_xfb,
-            n_in=m,
-            n_w=n_w,
-            n_p=2 + n_pfb,
-            body=body,
-            x0=fb_block.x0 if fb_block is not None else None,
-            p=np.concatenate([[self.f_act, self.f_fric], p_fb]),
-            log_names=self.log_names,
-            exogenous=exogenous,
-        )
+def _sign0(expr):
+    return None if expr is None else ca.sign(ca.reshape(expr, -1, 1)[0])

@@ -228,10 +228,24 @@ class FunnelController(SampledController):
         return funnel_signals(self.reference, self.funnel)
 
     def parameters(self, dt):
-        """``p = [max_gain, sign]`` (the law is static: ``dt`` is not used)."""
+        """``p = [max_gain, sign]`` (the law is static: ``dt`` is not used).
+
+        Parameters
+        ----------
+        dt : float or None
+            Sampling period in s.
+        """
         return np.array([self.max_gain, float(self.sign)])
 
     def law(self, t, x, y, w, p):
-        """:func:`funnel_law` on ``e = y - y_ref``; ``u = u_fb``."""
+        """:func:`funnel_law` on ``e = y - y_ref``; ``u = u_fb``.
+
+        Parameters
+        ----------
+        t, x, y, p : casadi.SX
+            Sample time, state, measurement and parameters (:meth:`SampledController.law`).
+        w : dict of str to casadi.SX
+            The exogenous signals by name (:meth:`signals`).
+        """
         e, gain, outside, u_fb = funnel_law(self.m)(y, w["y_ref"], w["psi"], p[0], p[1])
         return ca.SX(0, 1), u_fb, (w["y_ref"], e, w["psi"], gain, outside, u_fb, u_fb)

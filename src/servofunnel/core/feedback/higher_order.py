@@ -382,6 +382,15 @@ class ErrorVariableController(SampledController):
         """Return ``(u_fb, gain, extra logs)`` for the last error variable ``w_r``.
 
         ``u_fb`` before the ``sign``; the extra logs match :attr:`law_log_fields`.
+
+        Parameters
+        ----------
+        w_r : casadi.SX
+            The last error variable (m).
+        p_law : casadi.SX
+            The law parameters (:attr:`law_parameter_names`).
+        max_gain : casadi.SX
+            The gain clamp.
         """
 
     @abstractmethod
@@ -415,7 +424,13 @@ class ErrorVariableController(SampledController):
         return DerivativeObserver(self.relative_degree, dt, self.bandwidth)
 
     def parameters(self, dt):
-        """``p = [max_gain, sign, law parameters, observer A (row-major), L]``."""
+        """``p = [max_gain, sign, law parameters, observer A (row-major), L]``.
+
+        Parameters
+        ----------
+        dt : float or None
+            Sampling period in s.
+        """
         r = self.relative_degree
         if self._estimate:
             obs = self._observer(dt).params() if dt is not None else np.zeros(r * r + r)
@@ -424,7 +439,15 @@ class ErrorVariableController(SampledController):
         return np.concatenate([[self.max_gain, float(self.sign)], self.law_parameters(), obs])
 
     def law(self, t, x, y, w, p):
-        """Error variables from measured or observed derivatives, then :meth:`input_law`."""
+        """Error variables from measured or observed derivatives, then :meth:`input_law`.
+
+        Parameters
+        ----------
+        t, x, y, p : casadi.SX
+            Sample time, state, measurement and parameters (:meth:`SampledController.law`).
+        w : dict of str to casadi.SX
+            The exogenous signals by name (:meth:`signals`).
+        """
         r, m = self.relative_degree, self.m
         n_law = len(self.law_parameter_names)
         refs = [w["y_ref"]] + [w[f"y_ref_d{j}"] for j in range(1, r)]
@@ -447,7 +470,17 @@ class ErrorVariableController(SampledController):
                            *derivs[1:])  # fmt: skip
 
     def violation(self, t, initial=False, signals=None):
-        """An :class:`ErrorVariableViolation` naming the first ``||w_k||`` that reached 1."""
+        """An :class:`ErrorVariableViolation` naming the first ``||w_k||`` that reached 1.
+
+        Parameters
+        ----------
+        t : float
+            The sample time.
+        initial : bool
+            Whether it is the first sample of a run.
+        signals : dict, optional
+            Logged signals by base name (default :attr:`last`).
+        """
         s = self.last if signals is None else signals
         psi = float(np.asarray(s["psi"]).reshape(-1)[0])
         return ErrorVariableViolation(t, s["e"], psi, s["w_norm"], initial)
@@ -529,7 +562,17 @@ class HigherOrderFunnelController(ErrorVariableController):
         )
 
     def input_law(self, w_r, p_law, max_gain):
-        """``u = -scale alpha(||w_r||^2) w_r``; ``gain = alpha``."""
+        """``u = -scale alpha(||w_r||^2) w_r``; ``gain = alpha``.
+
+        Parameters
+        ----------
+        w_r : casadi.SX
+            The last error variable (m).
+        p_law : casadi.SX
+            The law parameters (:attr:`law_parameter_names`).
+        max_gain : casadi.SX
+            The gain clamp.
+        """
         gain = funnel_alpha(ca.sumsqr(w_r), max_gain)
         return -p_law[0] * gain * w_r, gain, []
 

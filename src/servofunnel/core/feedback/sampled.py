@@ -356,7 +356,17 @@ class SampledFunnelController(ErrorVariableController):
         return self.beta / self.lam
 
     def input_law(self, w_r, p_law, max_gain):
-        """``u = -beta w_r / ||w_r||^2`` while ``||w_r|| >= lambda``, else 0; logs ``active``."""
+        """``u = -beta w_r / ||w_r||^2`` while ``||w_r|| >= lambda``, else 0; logs ``active``.
+
+        Parameters
+        ----------
+        w_r : casadi.SX
+            The last error variable (m).
+        p_law : casadi.SX
+            The law parameters (:attr:`law_parameter_names`).
+        max_gain : casadi.SX
+            The gain clamp.
+        """
         beta, lam = p_law[0], p_law[1]
         n2 = ca.sumsqr(w_r)
         active = n2 >= lam * lam

@@ -34,9 +34,13 @@ informed). The projection onto
 the scheme is safe as long as the feedback keeps ``||e|| < psi`` for a bounded
 feedforward, which is the funnel controller's property.
 
-The whole update (RLS with the 2x2 covariance, the projection, the combined input) is one
-CasADi expression: the sample block runs in the simulator's compiled loop, and
-:meth:`LearningFeedforward.step` calls the same expression compiled as a kernel.
+The whole update (the feedback's law, RLS with the 2x2 covariance, the projection, the
+combined input) is one law of :class:`~servofunnel.core.controller.SampledController`: the
+sample block runs in the simulator's compiled loop, and :meth:`LearningFeedforward.step`
+calls the same expression compiled as one kernel (the feedback's law included, so the
+feedback object itself is not stepped); the online feedforward is solved one step per
+sample in Python and passed in. The feedback's raise policy applies (``on_boundary``), and
+every step refuses non-finite measurements (see :mod:`servofunnel.core.controller`).
 
 Run by run: :attr:`theta` after a run (or ``result.signals["f_act_hat"][-1]``) is the
 starting point of the next (``theta0=``), giving an iteration across repeated runs of the
@@ -70,12 +74,11 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from servofunnel.core.blocks import SampleBlock, make_block
+from servofunnel.core.controller import SampledController, Signal
 from servofunnel.core.feedforward.table import feedforward_on_grid
-from servofunnel.core.kernels import compile_functions
-from servofunnel.core.protocols import Controller
+from servofunnel.core.protocols import Feedforward, FeedforwardLookup, is_online
 
-__all__ = ["LEARNING_LOG_NAMES", "LearningError", "LearningFeedforward"]
+__all__ = ["LEARNING_LOG_NAMES", "LearningError", "LearningFeedforward", "feedforward_signal"]
 
 #: Log signals, in order: the two-degree-of-freedom controller's, then the estimates.
 LEARNING_LOG_NAMES: tuple[str, ...] = (
@@ -93,6 +96,67 @@ LEARNING_LOG_NAMES: tuple[str, ...] = (
     "direction",
     "rls_trace",
 )
+
+
+def feedforward_signal(feedforward: Feedforward | FeedforwardLookup, m: int, name: str) -> Signal:
+    """The feedforward as an exogenous signal ``[u_ffw (m), newton_iters]``.
+
+    On a run's grid it is solved once (:func:`feedforward_on_grid`) and cached for repeated
+    runs on the same grid; in a Python step it is the online solver's next step (which
+    checks that ``t`` is its next grid point) or the table read at ``t``.
+
+    Parameters
+    ----------
+    feedforward : Feedforward or FeedforwardLookup
+        An online solver or a lookup table.
+    m : int
+        Number of inputs.
+    name : str
+        Name of the signal in the law's ``w``.
+    """
+    cache: list = [None]
+
+    def grid(t_grid: np.ndarray) -> np.ndarray:
+        n = len(t_grid)
+        key = (n, float(t_grid[0]), float(t_grid[-1])) if n else (0,)
+        if cache[0] is None or cache[0][0] != key:
+            u, iters = feedforward_on_grid(feedforward, t_grid, m)
+            table = np.column_stack([u, iters])
+            table.setflags(write=False)
+            cache[0] = (key, table)
+        return cache[0][1]
+
+    out = np.zeros(m + 1)
+    if is_online(feedforward):
+
+        def at(t: float) -> np.ndarray:
+            out[:m] = feedforward.step(t)
+            out[m] = feedforward.last_iterations
+            return out
+    else:
+
+        def at(t: float) -> np.ndarray:
+            out[:m] = np.asarray(feedforward(t), dtype=float).reshape(m)
+            return out
+
+    return Signal(name, m + 1, grid=grid, at=at)
+
+
+def reset_feedforward(feedforward: Any, t0: float) -> None:
+    """Restart an online feedforward at ``t0`` (a lookup table has no state).
+
+    Parameters
+    ----------
+    feedforward : Feedforward, FeedforwardLookup or None
+        The feedforward.
+    t0 : float
+        Start time in s.
+    """
+    if feedforward is not None and hasattr(feedforward, "reset"):
+        try:
+            feedforward.reset(t0)
+        except TypeError:
+            feedforward.reset()
 
 
 class LearningError(ValueError):
@@ -136,16 +200,17 @@ def _rls_update(th: ca.SX, P: ca.SX, phi: ca.SX, eps: ca.SX, p: ca.SX) -> tuple[
     return th_new, P_new
 
 
-class LearningFeedforward(Controller):
+class LearningFeedforward(SampledController):
     """``u = f_act_hat u_ffw + f_fric_hat s + u_fb`` with the factors learnt online by RLS.
 
     Parameters
     ----------
     feedforward : ServoConstraintFeedforward or FeedforwardTable
         The nominal inverse model (online solver or lookup table with ``reference``/``m``).
-    feedback : Controller
+    feedback : SampledController
         The funnel feedback (``FunnelController``, ``SampledFunnelController``, ...), with
-        a ``reference`` and a symbolic block; its ``u_fb`` is the learning signal.
+        a ``reference``; its law is part of this controller's law, its ``u_fb`` is the
+        learning signal and its ``on_boundary`` policy applies.
     theta0 : pair of float
         Initial ``(f_act, f_fric)``, e.g. the paper's ``P_ffw1 = (0.3, 0.0)``.
     forgetting : float
@@ -179,7 +244,8 @@ class LearningFeedforward(Controller):
     log_names : tuple of str
         :data:`LEARNING_LOG_NAMES`: the two-degree-of-freedom controller's signals plus
         ``f_act_hat``, ``f_fric_hat`` (the estimates used at ``t_k``), ``direction``
-        (``s_k``) and ``rls_trace`` (``trace P``).
+        (``s_k``) and ``rls_trace`` (``trace P``); then the feedback's own extra signals
+        (e.g. ``w_norm``).
     theta : numpy.ndarray
         The current estimate (after the latest :meth:`step`).
 
@@ -191,8 +257,8 @@ class LearningFeedforward(Controller):
 
     def __init__(
         self,
-        feedforward: Any,
-        feedback: Controller,
+        feedforward: Feedforward | FeedforwardLookup,
+        feedback: SampledController,
         *,
         theta0: Sequence[float] = (0.3, 0.0),
         forgetting: float = 0.9995,
@@ -206,10 +272,11 @@ class LearningFeedforward(Controller):
     ):
         if feedforward is None:
             raise LearningError("LearningFeedforward.feedforward is required (the nominal model)")
-        if feedback is None or not isinstance(feedback, Controller):
+        if feedback is None or not isinstance(feedback, SampledController):
             raise LearningError(
-                "LearningFeedforward.feedback must be a Controller (the funnel feedback is the "
-                f"safeguard and the learning signal), got {feedback!r}"
+                "LearningFeedforward.feedback must be a SampledController such as "
+                "FunnelController (the funnel feedback is the safeguard and the learning "
+                f"signal), got {feedback!r}"
             )
         ref = (
             reference
@@ -256,6 +323,7 @@ class LearningFeedforward(Controller):
             raise LearningError(f"LearningFeedforward.v_eps must be > 0, got {ve}")
         if getattr(feedforward, "m", 1) != 1:
             raise LearningError(f"feedforward has m = {feedforward.m}, expected 1")
+        super().__init__(m=1, on_boundary=feedback.on_boundary)
         self.feedforward = feedforward
         self.feedback = feedback
         self.reference = ref
@@ -263,21 +331,40 @@ class LearningFeedforward(Controller):
         self.p_max = pm
         self.direction_order = int(direction_order)
         self.v_eps = ve
-        self.m = 1
-        self.log_names = LEARNING_LOG_NAMES
+        self.needs_dt = feedback.needs_dt
+        self.relative_degree = feedback.relative_degree
         self._p_rls = np.array(
             [rho, pm, self.lower[0], self.upper[0], self.lower[1], self.upper[1]]
         )
-        self._log = np.zeros(len(self.log_names))
-        self._views = {n: self._log[i : i + 1] for i, n in enumerate(self.log_names)}
-        self._kernel = None
-        self.theta = self.theta0.copy()
+        fixed = set(LEARNING_LOG_NAMES)
+        self._fb_fields = tuple(f for f in feedback.log_fields() if f[0] not in fixed)
+        clash = {s.name for s in feedback.signals()} & {"learn_ffw", "learn_v"}
+        if clash:
+            raise LearningError(f"feedback signal names {sorted(clash)} are reserved")
+        self._signals = (
+            feedforward_signal(feedforward, 1, "learn_ffw"),
+            Signal(
+                "learn_v",
+                1,
+                grid=lambda tg: ref(tg, self.direction_order),
+                symbolic=lambda t: ref.symbolic(t, self.direction_order),
+                at=lambda t: ref(t, self.direction_order),
+            ),
+            *feedback.signals(),
+        )
 
     def __repr__(self) -> str:
         return (
             f"LearningFeedforward(theta0={tuple(self.theta0)}, forgetting={self.forgetting}, "
             f"p0={tuple(self.p0)}, direction_order={self.direction_order})"
         )
+
+    @property
+    def theta(self) -> np.ndarray:
+        """The current estimate ``(f_act, f_fric)`` (a view of the state after a step)."""
+        if self._kernel is None or not self._ready:
+            return self.theta0.copy()
+        return self._x[0:2]
 
     # ------------------------------------------------------------------ symbolic core
     def _x0(self) -> np.ndarray:
@@ -298,150 +385,88 @@ class LearningFeedforward(Controller):
         P_new = ca.if_else(learn, P_new, P)
         return ca.vertcat(th_new, ca.reshape(P_new, 4, 1)), u, s, ca.trace(P)
 
-    def _params(self) -> np.ndarray:
-        return np.concatenate([[self.v_eps], self._p_rls])
+    # ------------------------------------------------------------------ the law
+    @property
+    def n_x(self) -> int:
+        """``[theta (2); P (4)]`` and the feedback's state."""
+        return 6 + self.feedback.n_x
 
-    # ------------------------------------------------------------------ python path
-    def _build(self) -> None:
-        x = ca.SX.sym("x", 6)
-        uf = ca.SX.sym("u_ffw")
-        vin = ca.SX.sym("v")  # y_ref^(d)(t), used only without a symbolic reference
-        ub = ca.SX.sym("u_fb")
-        p = ca.SX.sym("p", 7)
-        t = ca.SX.sym("t")
-        sym = self.reference.symbolic(t, self.direction_order)
-        self._v_in = sym is None
-        v = vin if sym is None else sym[0]
-        x_next, u, s, tr = self._core(x, uf, v, ub, p)
-        fn = ca.Function("learn_step", [x, uf, vin, ub, p, t], [x_next, ca.vertcat(u, s, tr)])
-        k = compile_functions([fn]).kernel("learn_step")
-        k.inputs[4][0, :] = self._params()
-        self._kernel = k
+    @property
+    def n_in(self) -> int:
+        """The feedback's measurement size."""
+        return self.feedback.n_in
+
+    def log_fields(self) -> tuple[tuple[str, int], ...]:
+        """:data:`LEARNING_LOG_NAMES` (one entry each), then the feedback's extra fields."""
+        return (*((n, 1) for n in LEARNING_LOG_NAMES), *self._fb_fields)
+
+    def signals(self):
+        """``learn_ffw = [u_ffw, newton_iters]``, ``learn_v = y_ref^(d)``, the feedback's."""
+        return self._signals
+
+    def parameters(self, dt):
+        """``[v_eps, rho, p_max, lower/upper (4)]`` and the feedback's parameters.
+
+        Parameters
+        ----------
+        dt : float or None
+            Sampling period in s.
+        """
+        return np.concatenate([[self.v_eps], self._p_rls, self.feedback.parameters(dt)])
+
+    def initial_state(self, dt):
+        """``[theta0; diag(p0)]`` and the feedback's initial state.
+
+        Parameters
+        ----------
+        dt : float or None
+            Sampling period in s.
+        """
+        return np.concatenate([self._x0(), self.feedback.initial_state(dt)])
+
+    def law(self, t, x, y, w, p):
+        """The feedback's law, then the projected RLS step on its ``u_fb``.
+
+        Parameters
+        ----------
+        t, x, y, p : casadi.SX
+            Sample time, state, measurement and parameters (:meth:`SampledController.law`).
+        w : dict of str to casadi.SX
+            The exogenous signals by name (:meth:`signals`).
+        """
+        fb = self.feedback
+        x_fb_next, u_fb, lfb = fb.law(t, x[6:], y, w, p[7:])
+        named = {f[0]: v for f, v in zip(fb.log_fields(), lfb, strict=True)}
+        ffw = w["learn_ffw"]
+        x_next, u, s, tr = self._core(x[:6], ffw[0], w["learn_v"][0], u_fb[0], p[:7])
+        pick = [named[k] for k in ("y_ref", "e", "psi", "gain", "outside")]
+        extra = [named[f[0]] for f in self._fb_fields]
+        log = (*pick, ffw[0], u_fb, u, ffw[1], x[0], x[1], s, tr, *extra)
+        return ca.vertcat(x_next, x_fb_next), u, log
+
+    def violation(self, t, initial=False, signals=None):
+        """The feedback's violation, read from this controller's log.
+
+        Parameters
+        ----------
+        t : float
+            The sample time.
+        initial : bool
+            Whether it is the first sample of a run.
+        signals : dict, optional
+            Logged signals by base name (default :attr:`last`).
+        """
+        return self.feedback.violation(t, initial, self.last if signals is None else signals)
 
     def reset(self, t0: float = 0.0, dt: float | None = None) -> None:
-        """Reset feedforward, feedback and the estimate (to ``theta0``, covariance ``p0``).
+        """Reset the feedforward and the estimate (to ``theta0``, covariance ``p0``).
 
         Parameters
         ----------
         t0 : float
             Start time in s.
         dt : float, optional
-            Sampling period in s (passed to the feedback).
+            Sampling period in s (required when the feedback needs it).
         """
-        if self._kernel is None:
-            self._build()
-        ffw = self.feedforward
-        if hasattr(ffw, "reset"):
-            try:
-                ffw.reset(t0)
-            except TypeError:
-                ffw.reset()
-        self.feedback.reset(t0, dt)
-        self._kernel.inputs[0][0, :] = self._x0()
-        self._log[:] = 0.0
-        self.theta = self._kernel.inputs[0][0, 0:2]
-
-    def step(self, t: float, y: np.ndarray) -> np.ndarray:
-        """Return ``u`` for ``[t, t + dt)`` and update the estimate.
-
-        Parameters
-        ----------
-        t : float
-            Sample instant in s.
-        y : array_like of shape (1,)
-            The measurement.
-
-        Returns
-        -------
-        numpy.ndarray
-            ``u`` (1,), a view overwritten by the next step.
-
-        Raises
-        ------
-        RuntimeError
-            If :meth:`reset` was never called.
-        """
-        if self._kernel is None:
-            raise RuntimeError("LearningFeedforward.step called before reset()")
-        ffw, v = self.feedforward, self._views
-        if hasattr(ffw, "solve"):
-            u_ffw = float(ffw.step()[0])
-            v["newton_iters"][0] = ffw.last_iterations
-        else:
-            u_ffw = float(np.asarray(ffw(t)).reshape(-1)[0])
-        self.feedback.step(t, y)
-        last = self.feedback.last
-        for key in ("y_ref", "e", "psi", "gain", "outside", "u_fb"):
-            v[key][0] = last[key][0]
-        k = self._kernel
-        v["f_act_hat"][0], v["f_fric_hat"][0] = k.inputs[0][0, 0], k.inputs[0][0, 1]
-        k.inputs[1][0, 0] = u_ffw
-        if self._v_in:
-            k.inputs[2][0, 0] = float(self.reference(t, self.direction_order)[0])
-        k.inputs[5][0, 0] = t
-        k.inputs[3][0, 0] = v["u_fb"][0]
-        k.run()
-        k.inputs[0][0, :] = k.outputs[0][0]
-        u, s, tr = k.outputs[1][0]
-        v["u_ffw"][0] = u_ffw
-        v["u"][0] = u
-        v["direction"][0] = s
-        v["rls_trace"][0] = tr
-        return v["u"]
-
-    @property
-    def last(self) -> dict[str, np.ndarray]:
-        """Signals of the latest step (views, keys :attr:`log_names`)."""
-        return self._views
-
-    # ---------------------------------------------------------------- compiled path
-    def _feedforward_values(self, t_grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        u, iters = feedforward_on_grid(self.feedforward, t_grid, 1)
-        return u.reshape(-1), iters
-
-    def sample_block(self, dt: float) -> SampleBlock | None:
-        """Return the whole update (feedforward, feedback, RLS) as one block.
-
-        ``x = [theta (2); P (4); feedback x]``, ``w = [u_ffw, newton_iters,
-        y_ref^(d); feedback w]``, ``p = [v_eps, rho, p_max, lower/upper; feedback p]``.
-        ``None`` if the feedback has no block (then :meth:`step` runs from Python).
-
-        Parameters
-        ----------
-        dt : float
-            Sampling period in s (> 0).
-        """
-        fb = self.feedback.sample_block(dt)
-        if fb is None:
-            return None
-        idx = {name: i for i, name in enumerate(fb.log_names)}
-        missing = [k for k in ("y_ref", "e", "psi", "gain", "outside", "u_fb") if k not in idx]
-        if missing:
-            raise LearningError(f"feedback block does not log {missing}")
-        n_xfb, n_wfb, n_pfb = fb.n_x, fb.n_w, fb.p.size
-        order = self.direction_order
-
-        def body(t, x, y, w, p):
-            x_fb_next, u_fb, lfb = fb.fn(t, x[6:], y, w[3:], p[7:])
-            x_next, u, s, tr = self._core(x[:6], w[0], w[2], u_fb[0], p[:7])
-            pick = [lfb[idx[k]] for k in ("y_ref", "e", "psi", "gain", "outside")]
-            log = ca.vertcat(*pick, w[0], u_fb, u, w[1], x[0], x[1], s, tr)
-            return ca.vertcat(x_next, x_fb_next), u, log
-
-        def exogenous(t_grid: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-            u_ffw, iters = self._feedforward_values(t_grid)
-            v = np.asarray(self.reference(t_grid, order)).reshape(len(t_grid))
-            return np.column_stack([u_ffw, iters, v, fb.exo(t_grid, rng)])
-
-        return make_block(
-            "learning",
-            n_x=6 + n_xfb,
-            n_in=1,
-            n_w=3 + n_wfb,
-            n_p=7 + n_pfb,
-            body=body,
-            x0=np.concatenate([self._x0(), fb.x0]),
-            p=np.concatenate([self._params(), fb.p]),
-            log_names=self.log_names,
-            exogenous=exogenous,
-        )
+        super().reset(t0, dt)
+        reset_feedforward(self.feedforward, self.t0)
