@@ -330,6 +330,8 @@ def check_measurement(owner: str, t: Any, y: Any, n: int) -> tuple[float, np.nda
         If ``t`` or an entry of ``y`` is NaN or infinite.
     """
     try:
+        if isinstance(t, str | bytes | bool):
+            raise TypeError
         tf = float(t)
     except (TypeError, ValueError):
         raise MeasurementError(f"{owner}: t must be a number (s), got {t!r}") from None
@@ -337,7 +339,10 @@ def check_measurement(owner: str, t: Any, y: Any, n: int) -> tuple[float, np.nda
         ya = y
     else:
         try:
-            ya = np.asarray(y, dtype=float)
+            ya = np.asarray(y)
+            if ya.dtype.kind not in "iuf":  # strings, booleans, objects: not a measurement
+                raise TypeError
+            ya = ya.astype(float)
         except (TypeError, ValueError):
             raise MeasurementError(
                 f"{owner}: y must be {n} number(s), got {y!r}", tf if math.isfinite(tf) else None

@@ -258,8 +258,10 @@ class TwoDOFController(SampledController):
         if fb is not None:
             x_next, u_fb, lfb = fb.law(t, x, y, w, p[2:])
             named = {f[0]: v for f, v in zip(fb.log_fields(), lfb, strict=True)}
-            y_ref, e = named["y_ref"], named["e"]
-            psi, gain, outside = named["psi"], named["gain"], named["outside"]
+            y_ref = named["y_ref"]
+            e = named.get("e", y[:m] - y_ref)
+            psi = named.get("psi", ca.SX(np.nan))
+            gain, outside = named.get("gain", ca.SX(0.0)), named.get("outside", ca.SX(0.0))
             extra = [named[f[0]] for f in self._fb_fields]
         else:
             x_next = ca.SX(0, 1)

@@ -439,7 +439,9 @@ class LearningFeedforward(SampledController):
         named = {f[0]: v for f, v in zip(fb.log_fields(), lfb, strict=True)}
         ffw = w["learn_ffw"]
         x_next, u, s, tr = self._core(x[:6], ffw[0], w["learn_v"][0], u_fb[0], p[:7])
-        pick = [named[k] for k in ("y_ref", "e", "psi", "gain", "outside")]
+        default = {"e": y[:1] - named["y_ref"], "psi": ca.SX(np.nan), "gain": ca.SX(0.0)}
+        default["outside"] = ca.SX(0.0)
+        pick = [named.get(k, default.get(k)) for k in ("y_ref", "e", "psi", "gain", "outside")]
         extra = [named[f[0]] for f in self._fb_fields]
         log = (*pick, ffw[0], u_fb, u, ffw[1], x[0], x[1], s, tr, *extra)
         return ca.vertcat(x_next, x_fb_next), u, log
