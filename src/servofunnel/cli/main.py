@@ -63,6 +63,9 @@ def _parser() -> argparse.ArgumentParser:
 
     add_rt_commands(sub)
     add_study_commands(sub)
+    from servofunnel.cli.export import add_export_command
+
+    add_export_command(sub)
     return p
 
 

@@ -206,7 +206,7 @@ class ExportedController:
         self._par = Params()
         self._out = Out()
         L = self._lib
-        sizeof = L[f"{p}_sizeof"]
+        sizeof = getattr(L, f"{p}_sizeof")
         sizeof.restype, sizeof.argtypes = ctypes.c_ulong, [ctypes.c_int]
         if sizeof(1) != ctypes.sizeof(Params) or sizeof(2) != ctypes.sizeof(Out):
             raise ExportError(f"{d}: the library's structs do not match manifest.json")
@@ -222,9 +222,9 @@ class ExportedController:
             f.argtypes = args
             f.restype = None if fn == "default_params" else ctypes.c_int
             setattr(self, f"_c_{fn}", f)
-        L[f"{p}_strerror"].restype = ctypes.c_char_p
-        L[f"{p}_strerror"].argtypes = [ctypes.c_int]
-        self._strerror = L[f"{p}_strerror"]
+        strerror = getattr(L, f"{p}_strerror")
+        strerror.restype, strerror.argtypes = ctypes.c_char_p, [ctypes.c_int]
+        self._strerror = strerror
         self._c_default_params(ctypes.byref(self._par))
         for key, val in (params or {}).items():
             self._set(key, val)
@@ -267,11 +267,15 @@ class ExportedController:
             k = self.m if vec else 1
             views[base] = self._log[i : i + k]
             i += k
-        for j, name in enumerate(self.log_names[i:], start=i):
-            views[name] = self._log[j : j + 1]
-        for j, name in enumerate(self.log_names):  # the expanded names too (u[0], ...)
-            if name not in views:
+        groups: dict[str, list[int]] = {}
+        for j, name in enumerate(self.log_names):
+            if name not in views:  # the expanded names too (u[0], ...) and the extras
                 views[name] = self._log[j : j + 1]
+            if j >= i and "[" in name:
+                groups.setdefault(name.split("[")[0], []).append(j)
+        for base, idx in groups.items():  # vector extras also under their base name
+            if base not in views and idx == list(range(idx[0], idx[0] + len(idx))):
+                views[base] = self._log[idx[0] : idx[-1] + 1]
         return views
 
     def reset(self, t0: float = 0.0, dt: float | None = None) -> None:
