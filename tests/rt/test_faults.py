@@ -139,7 +139,7 @@ def test_controller_killed_bench_trips_and_log_readable(tmp_path):
     assert np.array_equal(c.t, c.seq * 1e-3)
     from servofunnel.experiments.build import show_run
 
-    assert "status: running (incomplete directory)" in show_run(tmp_path / "ctrl")
+    assert "status: running (incomplete" in show_run(tmp_path / "ctrl")
 
 
 def test_bench_stops_sending_controller_exits_cleanly(tmp_path):

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from servofunnel.rt import protocol as P
 from servofunnel.rt.log import ChunkLog, load_log
-from servofunnel.rt.loop import RTRunError, parse_udp_address
+from servofunnel.rt.transport import RTRunError, parse_udp_address
 from servofunnel.rt.timing import HIST_EDGES_US, TimingArrays, histogram, summarize, timing_report
 
 floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
@@ -25,18 +25,20 @@ floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
 @given(
     seq=st.integers(0, 2**64 - 1),
     t=floats,
-    y=st.lists(floats, min_size=1, max_size=8),
+    yu=st.lists(st.tuples(floats, floats), min_size=1, max_size=8),
     status=st.integers(0, 2**32 - 1),
 )
 @settings(max_examples=200, deadline=None)
-def test_measurement_round_trip(seq, t, y, status):
+def test_measurement_round_trip(seq, t, yu, status):
+    y, ua = [a for a, _ in yu], [b for _, b in yu]
     m = len(y)
-    buf = P.MeasurementPacker(m).pack(seq, t, y, status)
-    assert len(buf) == P.measurement_size(m) == 32 + 8 * m
-    out = np.zeros(m)
-    s, tt, stt = P.parse_measurement(buf, len(buf), m, out)
+    buf = P.MeasurementPacker(m).pack(seq, t, y, ua, status)
+    assert len(buf) == P.measurement_size(m) == 32 + 16 * m
+    out, uo = np.zeros(m), np.zeros(m)
+    s, tt, stt = P.parse_measurement(buf, len(buf), m, out, uo)
     assert (s, stt) == (seq, status)
     assert np.array_equal(out, np.array(y), equal_nan=True)
+    assert np.array_equal(uo, np.array(ua), equal_nan=True)
     assert struct.pack("<d", tt) == struct.pack("<d", t)
 
 
@@ -55,16 +57,33 @@ def test_command_round_trip(seq, u, flags):
 
 
 def test_layout_matches_documented_offsets():
-    buf = P.MeasurementPacker(2).pack(7, 0.5, [1.0, -2.0], P.MEAS_HELD)
-    assert buf[0:4] == b"SFRT" and buf[4] == 1 and buf[5] == P.KIND_MEASUREMENT
+    buf = P.MeasurementPacker(2).pack(7, 0.5, [1.0, -2.0], [0.25, 0.5], P.MEAS_HELD)
+    assert buf[0:4] == b"SFRT" and buf[4] == 2 and buf[5] == P.KIND_MEASUREMENT
     assert struct.unpack_from("<H", buf, 6)[0] == 2
     assert struct.unpack_from("<Q", buf, 8)[0] == 7
     assert struct.unpack_from("<I", buf, 16)[0] == P.MEAS_HELD
-    assert struct.unpack_from("<3d", buf, 24) == (0.5, 1.0, -2.0)
+    assert struct.unpack_from("<5d", buf, 24) == (0.5, 1.0, -2.0, 0.25, 0.5)
     cmd = P.CommandPacker(1).pack(9, [0.25], P.CMD_STOP)
-    assert struct.unpack_from("<4sBBHQIId", cmd, 0) == (b"SFRT", 1, 2, 1, 9, P.CMD_STOP, 0, 0.25)
+    assert struct.unpack_from("<4sBBHQIId", cmd, 0) == (b"SFRT", 2, 2, 1, 9, P.CMD_STOP, 0, 0.25)
     hello = P.pack_hello(1, 1000.0)
-    assert P.parse_hello(hello, len(hello)) == (1, 1000.0)
+    assert len(hello) == 40 and hello[4] == P.VERSION_MAX
+    assert struct.unpack_from("<dHHI", hello, 24) == (1000.0, P.VERSION_MIN, P.VERSION_MAX, 0)
+    assert P.parse_hello(hello, len(hello)) == (1, 1000.0, 2, 2)
+    w = P.pack_welcome(3, 500.0, 2)
+    assert len(w) == 32 and w[5] == P.KIND_WELCOME and P.parse_welcome(w, 32) == (3, 500.0, 2)
+    e = P.pack_error(P.ERR_RATE, 1, 1000.0, seq=4)
+    assert len(e) == 40 and struct.unpack_from("<I", e, 16)[0] == P.ERR_RATE == 3
+    assert P.parse_error(e, 40) == (P.ERR_RATE, 1, 1000.0, 2, 2)
+    # a version-1 hello (32 bytes, no range) parses, so that a bench can refuse it
+    v1 = b"SFRT\x01\x03\x01\x00" + bytes(16) + struct.pack("<d", 1000.0)
+    assert P.parse_hello(v1, 32) == (1, 1000.0, 1, 1)
+
+
+@pytest.mark.parametrize(
+    ("vmin", "vmax", "expected"), [(1, 1, None), (2, 2, 2), (1, 9, 2), (3, 9, None)]
+)
+def test_version_negotiation(vmin, vmax, expected):
+    assert P.negotiate(vmin, vmax) == expected
 
 
 @given(data=st.binary(max_size=80))
@@ -73,7 +92,7 @@ def test_garbage_never_parses_or_raises(data):
     out = np.zeros(1)
     r = P.parse_measurement(data, len(data), 1, out)
     if r is not None:  # only a datagram of exactly the documented form parses
-        assert len(data) == 40 and data[:6] == b"SFRT\x01\x01" and data[6:8] == b"\x01\x00"
+        assert len(data) == 48 and data[:6] == b"SFRT\x02\x01" and data[6:8] == b"\x01\x00"
 
 
 @pytest.mark.parametrize(
@@ -82,13 +101,13 @@ def test_garbage_never_parses_or_raises(data):
         lambda b: b[:-1],  # truncated
         lambda b: b + b"\0",  # too long
         lambda b: b"XFRT" + b[4:],  # wrong magic
-        lambda b: b[:4] + b"\x02" + b[5:],  # wrong version
+        lambda b: b[:4] + b"\x01" + b[5:],  # wrong version
         lambda b: b[:5] + b"\x02" + b[6:],  # wrong kind
         lambda b: b[:6] + b"\x02\x00" + b[8:],  # wrong m
     ],
 )
 def test_malformed_measurements_rejected(mutate):
-    good = bytes(P.MeasurementPacker(1).pack(3, 0.003, [1.5]))
+    good = bytes(P.MeasurementPacker(1).pack(3, 0.003, [1.5], [0.5]))
     bad = mutate(good)
     assert P.parse_measurement(bad, len(bad), 1, np.zeros(1)) is None
 

@@ -2,13 +2,15 @@
 
 The face (:mod:`servofunnel.cli.main`) wires these in with::
 
-    from servofunnel.rt.rt.cli import RT_HANDLERS, add_rt_commands
+    from servofunnel.cli.rt import RT_HANDLERS, add_rt_commands
     add_rt_commands(sub)          # in _parser(), after the other sub-commands
     handlers.update(RT_HANDLERS)  # in main(), after the handlers dict
 
-Exit status of both commands: 0 for a run that ended normally, 1 for a run ended by an
-event (bench timeout, fault with policy ``stop``, watchdog trip), 2 for a user error
-(printed by the face), 130 after Ctrl-C (the run is still closed and saved).
+Exit status of ``rt`` and ``bench serve``: that of the run's status in
+:mod:`servofunnel.sim.status` (0 for a normal end, 1 for a run ended by an event: bench
+timeout, fault, watchdog trip, early end; 130 after Ctrl-C or SIGTERM, the run still
+closed and saved); 2 for a user error (one line on stderr, nothing written). ``bench
+check`` exits 0 when every rule passed, 1 otherwise.
 """
 
 from __future__ import annotations
@@ -37,18 +39,12 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cpu", type=int, default=None, help="pin the process to this CPU")
     p.add_argument(
         "--fifo",
-        type=int,
-        default=None,
-        metavar="PRIO",
-        help="SCHED_FIFO priority 1..99 where permitted (else reported, run continues)",
+        default="auto",
+        metavar="PRIO|auto|off",
+        help="SCHED_FIFO priority 1..99; auto (default): priority 50 where permitted, else "
+        "the normal scheduler; off: leave the scheduler alone (what took effect is printed)",
     )
     p.add_argument("--no-gc-freeze", action="store_true", help="leave the garbage collector on")
-    p.add_argument(
-        "--spin-us",
-        type=float,
-        default=100.0,
-        help="busy-wait before each deadline, us (< half the period)",
-    )
     p.add_argument("--chunk", type=int, default=1000, help="rows per log chunk")
 
 
@@ -85,9 +81,36 @@ def add_rt_commands(subparsers: Any) -> None:
         help="policy on a non-finite measurement, Newton failure or funnel exit",
     )
     r.add_argument(
+        "--hold-max",
+        type=float,
+        default=0.1,
+        help="s a hold or zero policy may last before the run stops (default 0.1)",
+    )
+    r.add_argument(
+        "--seq-window",
+        type=float,
+        default=0.1,
+        help="largest accepted jump of a measurement's seq, in s of samples (default 0.1)",
+    )
+    r.add_argument(
         "--timeout", type=float, default=1.0, help="s without a measurement: end the run"
     )
     r.add_argument("--connect-timeout", type=float, default=10.0, help="s to wait for the bench")
+    r.add_argument("--hello-interval", type=float, default=0.2, help="s between hellos")
+    r.add_argument(
+        "--reply-timeout",
+        type=float,
+        default=0.8,
+        help="self-clocked: wait this fraction of a period after the deadline for the "
+        "measurement (0..1, default 0.8)",
+    )
+    r.add_argument(
+        "--spin-us",
+        type=float,
+        default=100.0,
+        help="busy-wait before each deadline (self-clocked) or before each expected "
+        "measurement (bench-clocked), us (< half the period)",
+    )
 
     b = subparsers.add_parser("bench", help="simulated bench")
     bs = b.add_subparsers(dest="bench_command", required=True, parser_class=type(b))
@@ -106,12 +129,53 @@ def add_rt_commands(subparsers: Any) -> None:
     )
     s.add_argument("--wait", type=float, default=60.0, help="s to wait for the controller's hello")
     s.add_argument("--seed", type=int, default=None, help="noise seed (default: the experiment's)")
+    s.add_argument(
+        "--spin-us",
+        type=float,
+        default=100.0,
+        help="busy-wait before each deadline, us (< half the period; commands are received "
+        "while spinning)",
+    )
+    s.add_argument(
+        "--port-file",
+        type=Path,
+        default=None,
+        help="also write the chosen udp://HOST:PORT to this file (atomically)",
+    )
+
+    c = bs.add_parser("check", help="conformance kit: drive a bench through the protocol's rules")
+    c.add_argument("address", metavar="udp://HOST:PORT", help="the bench under test")
+    c.add_argument(
+        "--end",
+        choices=("stop", "watchdog"),
+        default="stop",
+        help="end the session with a STOP (default) or by going silent (watchdog rules)",
+    )
+    c.add_argument("--samples", type=int, default=200, help="samples to drive (default 200)")
+    c.add_argument("--timeout", type=float, default=2.0, help="s to wait for any expected reply")
 
 
 def _setup(a: argparse.Namespace):
-    from servofunnel.rt.loop import RealtimeSetup
+    from servofunnel.rt.setup import RealtimeSetup
+    from servofunnel.rt.transport import RTRunError
 
-    return RealtimeSetup(cpu=a.cpu, fifo=a.fifo, freeze_gc=not a.no_gc_freeze)
+    fifo = a.fifo
+    if fifo == "off":
+        fifo = None
+    elif fifo != "auto":
+        try:
+            fifo = int(fifo)
+        except ValueError:
+            raise RTRunError(
+                f"--fifo: must be a priority 1..99, auto or off, got {a.fifo!r}"
+            ) from None
+    return RealtimeSetup(cpu=a.cpu, fifo=fifo, freeze_gc=not a.no_gc_freeze)
+
+
+def _exit(status: str) -> int:
+    from servofunnel.sim.status import exit_code
+
+    return exit_code(status)
 
 
 def cmd_rt(a: argparse.Namespace) -> int:
@@ -140,8 +204,12 @@ def cmd_rt(a: argparse.Namespace) -> int:
         u_max=u_max,
         du_max=a.du_max,
         on_fault=a.on_fault,
+        hold_max=a.hold_max,
+        seq_window=a.seq_window,
         timeout=a.timeout,
         connect_timeout=a.connect_timeout,
+        hello_interval=a.hello_interval,
+        reply_timeout=a.reply_timeout,
         spin_us=a.spin_us,
         chunk=a.chunk,
         duration=a.duration,
@@ -160,9 +228,7 @@ def cmd_rt(a: argparse.Namespace) -> int:
     )
     print(report, end="", flush=True)
     print(f"wrote {a.out}", flush=True)
-    if res.status == "interrupted":
-        return 130
-    return 0 if res.status == "ok" else 1
+    return _exit(res.status)
 
 
 def cmd_bench(a: argparse.Namespace) -> int:
@@ -178,15 +244,21 @@ def cmd_bench(a: argparse.Namespace) -> int:
     int
         Exit status.
     """
+    if a.bench_command == "check":
+        return cmd_check(a)
     from servofunnel.experiments.build import load_experiment
-    from servofunnel.rt.loop import parse_udp_address
     from servofunnel.rt.server import serve
+    from servofunnel.rt.transport import parse_udp_address
+    from servofunnel.sim.files import atomic_write_text
 
     exp = load_experiment(a.file, a.overrides)
     listen = parse_udp_address(a.listen, name="--listen")
 
     def ready(addr):
-        print(f"listening on udp://{addr[0]}:{addr[1]}", flush=True)
+        url = f"udp://{addr[0]}:{addr[1]}"
+        if a.port_file is not None:
+            atomic_write_text(a.port_file, url + "\n")
+        print(f"listening on {url}", flush=True)
 
     res, report = serve(
         exp,
@@ -205,12 +277,51 @@ def cmd_bench(a: argparse.Namespace) -> int:
     )
     print(report, end="", flush=True)
     print(f"wrote {a.out}", flush=True)
-    if res.status == "interrupted":
-        return 130
-    return 0 if res.status in ("ok", "controller_stop") else 1
+    return _exit(res.status)
 
 
-RT_HANDLERS = {"rt": cmd_rt, "bench": cmd_bench}
+def cmd_check(a: argparse.Namespace) -> int:
+    """Handle ``servofunnel bench check``.
+
+    Parameters
+    ----------
+    a : argparse.Namespace
+        Parsed arguments of the ``bench check`` sub-command.
+
+    Returns
+    -------
+    int
+        0 if every rule passed, 1 otherwise.
+    """
+    from servofunnel.rt.check import run_check
+    from servofunnel.rt.transport import parse_udp_address
+
+    addr = parse_udp_address(a.address, name="address")
+    results = run_check(addr, end=a.end, samples=a.samples, timeout=a.timeout)
+    for r in results:
+        print(r.line(), flush=True)
+    failed = sum(r.outcome == "FAIL" for r in results)
+    print(f"{len(results) - failed} of {len(results)} rules not failed, {failed} failed")
+    return 1 if failed else 0
+
+
+def _terminable(handler):
+    """Turn a SIGTERM that arrives before a run started into exit 130 and one line."""
+
+    def run(a: argparse.Namespace) -> int:
+        from servofunnel.rt.loop import Terminate
+
+        try:
+            return handler(a)
+        except Terminate:
+            print("servofunnel: terminated (SIGTERM) before the run started", file=sys.stderr)
+            return 130
+
+    run.__doc__ = handler.__doc__
+    return run
+
+
+RT_HANDLERS = {"rt": _terminable(cmd_rt), "bench": _terminable(cmd_bench)}
 """Command name -> handler, for the face's dispatch table."""
 
 

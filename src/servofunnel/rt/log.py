@@ -10,11 +10,17 @@ Layout of a real-time run directory ``DIR``::
     DIR/timeseries.parquet     written at a clean close (with run.json in the
     DIR/_COMPLETE              :class:`~servofunnel.sim.results.Result` format, then _COMPLETE)
 
-Rows are collected in a preallocated array; every ``chunk`` rows the array is written to
-a temporary file and renamed atomically to its part name, so a part is either absent or
-complete. The data is then in the kernel's page cache: a ``SIGKILL`` of the writer loses
-only the rows of the unfinished chunk (a power loss may lose more: parts are not
-``fsync``-ed inside the loop, which would cost milliseconds; the final close is).
+Rows are collected in a ring of preallocated arrays. With ``background=True`` (the
+real-time loops) a full chunk is handed to a **writer thread** and the control thread
+goes on filling the next array of the ring: no file is written and nothing is
+``fsync``-ed on the control thread. The writer writes the chunk to a temporary file,
+renames it atomically to its part name (a part is either absent or complete) and then
+rewrites ``run.json`` (atomic, with ``fsync``). A ``SIGKILL`` therefore loses the rows of
+the unfinished chunk plus, at most, the one chunk whose write was under way (a few
+milliseconds after its hand-over); when the writer falls behind by the whole ring the
+control thread waits for it rather than drop rows. While the run lasts, the interpreter's
+thread switch interval is lowered to 0.1 ms so that the writer never holds the GIL for
+long against the control thread.
 
 :func:`load_log` reads either form back as a :class:`~servofunnel.sim.results.Result`: the
 complete directory through :meth:`Result.load`, an interrupted one from its parts, with
@@ -25,6 +31,9 @@ from __future__ import annotations
 
 import json
 import os
+import queue
+import sys
+import threading
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -54,6 +63,10 @@ class ChunkLog:
         Rows per part file (>= 1).
     meta : mapping, optional
         Static JSON-serialisable metadata (e.g. ``config``, ``role``, ``dt``).
+    background : bool
+        Write full chunks on a writer thread (see the module docstring).
+    ring : int
+        Number of preallocated chunk arrays (>= 2) when ``background``.
 
     Attributes
     ----------
@@ -62,7 +75,9 @@ class ChunkLog:
     i : int
         Next row of :attr:`buf`.
     rows : int
-        Rows committed so far (all chunks).
+        Rows written to part files so far.
+    committed : int
+        Rows committed so far (written or not).
     counters : dict
         Free-form counters written to ``run.json`` with every chunk.
     events : list of Event
@@ -76,6 +91,8 @@ class ChunkLog:
         *,
         chunk: int = 1000,
         meta: Mapping[str, Any] | None = None,
+        background: bool = False,
+        ring: int = 4,
     ):
         if isinstance(chunk, bool) or int(chunk) != chunk or chunk < 1:
             raise ValueError(f"chunk: must be an integer >= 1 (rows per part), got {chunk!r}")
@@ -88,9 +105,13 @@ class ChunkLog:
         self.columns = tuple(columns)
         self.index = {c: j for j, c in enumerate(self.columns)}
         self.chunk = int(chunk)
-        self.buf = np.zeros((self.chunk, len(self.columns)))
+        if isinstance(ring, bool) or int(ring) != ring or ring < 2:
+            raise ValueError(f"ring: must be an integer >= 2 (chunk arrays), got {ring!r}")
+        self._ring = [np.zeros((self.chunk, len(self.columns)))]
+        self.buf = self._ring[0]
         self.i = 0
         self.rows = 0
+        self.committed = 0
         self.parts = 0
         self.meta = dict(meta or {})
         self.counters: dict[str, Any] = {}
@@ -108,6 +129,40 @@ class ChunkLog:
             self.log_dir / _HEADER,
         )
         self._write_run_json()
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+        if background:
+            self._ring += [np.zeros_like(self.buf) for _ in range(int(ring) - 1)]
+            self._free: queue.SimpleQueue = queue.SimpleQueue()
+            for b in self._ring[1:]:
+                self._free.put(b)
+            self._todo: queue.SimpleQueue = queue.SimpleQueue()
+            self._switch = sys.getswitchinterval()
+            sys.setswitchinterval(1e-4)
+            self._thread = threading.Thread(target=self._writer, name="rt-log-writer", daemon=True)
+            self._thread.start()
+
+    def _writer(self) -> None:
+        while True:
+            item = self._todo.get()
+            if item is None:
+                return
+            buf, rows = item
+            try:
+                self._write_part(buf, rows)
+            except BaseException as exc:  # reported by close(); the loop goes on
+                self._error = exc
+            self._free.put(buf)
+
+    def _write_part(self, buf: np.ndarray, rows: int) -> None:
+        name = self.log_dir / f"part-{self.parts:06d}.npy"
+        tmp = self.log_dir / f".part-{self.parts:06d}.npy.tmp"
+        with open(tmp, "wb") as fh:
+            np.lib.format.write_array(fh, buf[:rows], allow_pickle=False)
+        os.replace(tmp, name)
+        self.parts += 1
+        self.rows += rows
+        self._write_run_json()
 
     def commit(self) -> bool:
         """Finish row :attr:`i`; write the chunk if it is full.
@@ -118,24 +173,35 @@ class ChunkLog:
             Whether a chunk was written (the caller may record the time it took).
         """
         self.i += 1
+        self.committed += 1
         if self.i == self.chunk:
             self.flush()
             return True
         return False
 
     def flush(self) -> None:
-        """Write the rows collected so far as the next part (nothing if there are none)."""
+        """Write the rows collected so far as the next part (nothing if there are none).
+
+        With a writer thread the chunk is handed over and the next array of the ring is
+        used; the caller never waits for the disk unless the whole ring is being written.
+        """
         if self.i == 0:
             return
-        name = self.log_dir / f"part-{self.parts:06d}.npy"
-        tmp = self.log_dir / f".part-{self.parts:06d}.npy.tmp"
-        with open(tmp, "wb") as fh:
-            np.lib.format.write_array(fh, self.buf[: self.i], allow_pickle=False)
-        os.replace(tmp, name)
-        self.parts += 1
-        self.rows += self.i
-        self.i = 0
-        self._write_run_json()
+        rows, self.i = self.i, 0
+        if self._thread is None:
+            self._write_part(self.buf, rows)
+            return
+        self._todo.put((self.buf, rows))
+        self.buf = self._free.get()
+
+    def _stop_writer(self) -> None:
+        if self._thread is not None:
+            self._todo.put(None)
+            self._thread.join()
+            self._thread = None
+            sys.setswitchinterval(self._switch)
+            if self._error is not None:
+                raise OSError(f"{self.dir}: writing the log failed: {self._error}")
 
     def event(self, ev: Event) -> None:
         """Record an event (written to ``run.json`` with the next chunk and at close).
@@ -189,6 +255,7 @@ class ChunkLog:
             The whole run, as saved.
         """
         self.flush()
+        self._stop_writer()
         self.status = status
         self._write_run_json()
         res = load_log(self.dir, extra=extra, meta=meta, status=status, events=self.events)

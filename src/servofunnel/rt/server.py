@@ -1,40 +1,45 @@
 """The simulated bench as a UDP server: the digital twin in real time.
 
-:func:`serve` waits for a controller's hello, then runs a
-:class:`~servofunnel.sim.simulator.BenchTwin` of the experiment's bench at the experiment's rate:
+:func:`serve` implements the *bench* side of ``docs/rt-protocol.md`` around a
+:class:`~servofunnel.sim.BenchTwin` of the experiment's bench, at the experiment's rate:
 
-* **bench-clocked** (default): at every absolute deadline ``T0 + k dt`` (sleep, then spin
-  the last ``spin_us``) the bench sends measurement ``k``. A command answering ``k``
-  (``seq == k``) that arrives before the next deadline is accepted and applied at once:
-  the twin advances over ``[t_k, t_{k+1})`` with it (its own actuator delay line and
-  saturation as configured, exactly as in the offline simulation) and prepares ``y_{k+1}``.
-* **polled** (``polled=True``, for a self-clocked controller): the bench has no clock of
-  its own; a request for sample ``j`` advances the twin to ``t_j`` and is answered with
-  measurement ``j``.
+* **handshake:** a hello is answered with a welcome (version negotiated) or an error
+  (version, ``m`` or rate mismatch); the run starts at the first accepted hello. During
+  the run a repeated hello from the controller is answered with the welcome again; a hello
+  from any other address gets the error ``busy`` and never changes who drives the bench;
+* **bench-clocked** (default): at every absolute deadline ``T0 + k dt`` the bench sends
+  measurement ``k``. Until then it receives commands, also while it spins before the
+  deadline (it is never deaf), and it drains its socket before it judges the watchdog.
+  A command answering ``k`` that arrives before the next deadline is applied at once: the
+  twin advances over ``[t_k, t_{k+1})`` with it (the twin waits for the command, so it
+  realises exactly the timing the controller assumes);
+* **polled** (``polled=True``): no clock; a request for sample ``j`` advances the twin
+  to ``t_j`` (holding over samples without a command) and is answered with measurement
+  ``j``.
 
-**Zero-order hold of commands.** If no valid command for sample ``k`` has arrived when
-the twin must leave ``t_k`` (the next deadline, or a request for a later sample), the
-bench holds the last accepted command over ``[t_k, t_{k+1})`` (zero before the first one
-and after a watchdog trip), logs ``held = 1`` and sets ``MEAS_HELD`` in the next
-measurement. A command that arrives later than that (``seq < k``) is dropped and counted
-as late: holding, not replaying, keeps the plant's input causal.
+**Zero-order hold.** If no valid command for sample ``k`` has arrived when the twin must
+leave ``t_k``, the last accepted command is held (zero before the first and after a
+watchdog trip), ``held = 1`` is logged and ``MEAS_HELD`` set in the next measurement. Late
+commands are dropped and counted, never replayed; every measurement echoes the input
+that was applied (``u_applied``).
 
-**Watchdog.** When no valid command has arrived for ``watchdog`` seconds, the bench
-trips: the input is set to zero and stays zero (latched; commands are ignored), the
-status bit ``MEAS_WATCHDOG`` is set, an event ``watchdog`` with the cause is logged, and
-the run ends ``after_trip`` seconds later (to record the coast-down).
+**Watchdog.** No valid command for ``watchdog`` seconds: input zero (latched),
+``MEAS_WATCHDOG`` in every later measurement, an event, and the run ends ``after_trip``
+seconds later with status ``watchdog``.
 
-Ground truth (``y_true``, torque, ``q``, ``v``) is logged for every sample with the
-command that was applied, in the chunked log of :mod:`servofunnel.rt.log`.
+**End.** The run ends after its samples, on a STOP from the controller (status
+``controller_stop``), on a trip, or on SIGINT/SIGTERM (``interrupted``); the bench then
+sends END three times. The port is bound before the run directory is created, so a
+port in use is one error line and leaves nothing behind.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
-import select
 import signal
-import socket
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -42,11 +47,16 @@ import numpy as np
 
 from servofunnel.rt import protocol as P
 from servofunnel.rt.log import ChunkLog
-from servofunnel.rt.loop import RealtimeSetup, RTRunError, _raise_terminate, _Terminate, wait_until
+from servofunnel.rt.loop import Terminate, raise_terminate
+from servofunnel.rt.setup import RealtimeSetup
 from servofunnel.rt.timing import format_summary, summarize
+from servofunnel.rt.transport import Endpoint, RTRunError, wait_until
 from servofunnel.sim.results import Event
 
-__all__ = ["serve"]
+__all__ = ["END_REPEATS", "serve"]
+
+END_REPEATS = 3
+"""END is sent this many times."""
 
 
 def _vec(base: str, k: int) -> list[str]:
@@ -54,10 +64,15 @@ def _vec(base: str, k: int) -> list[str]:
 
 
 class _Bench:
-    def __init__(self, twin: Any, log: ChunkLog, cols: dict, m: int):
-        self.twin, self.log, self.c, self.m = twin, log, cols, m
+    """The bench's state: the twin, the held command, the watchdog, the counters."""
+
+    def __init__(self, twin: Any, log: ChunkLog, cols: dict, ep: Endpoint, rate: float):
+        m = int(twin.model.m)
+        self.twin, self.log, self.c, self.ep, self.m, self.rate = twin, log, cols, ep, m, rate
+        self.dt = 1.0 / rate
         self.u = np.zeros(m)  # last accepted command (held)
         self.u_in = np.zeros(m)
+        self.u_applied = np.zeros(m)  # input over the last interval (echoed)
         self.zero = np.zeros(m)
         self.y = np.zeros(m)
         self.k = 0  # twin is at t_k, y_k prepared
@@ -65,33 +80,68 @@ class _Bench:
         self.applied = False  # command for k applied (twin then at k+1)
         self.tripped = False
         self.stop = False
+        self.client: tuple | None = None
+        self.version = P.VERSION
         self.last_valid = 0
         self.last_cmd_seq = -1
         self.held_last = False
         self.trip_t = math.nan
+        self.t0 = 0
         self._send_ns = math.nan
         self._start_ns = math.nan
-        self.counts = {
-            "sent": 0,
-            "accepted": 0,
-            "held": 0,
-            "late": 0,
-            "duplicate": 0,
-            "malformed": 0,
-            "future": 0,
-            "foreign": 0,
-            "hello": 0,
-            "requests": 0,
-            "refused": 0,
-        }
+        self.counts = dict.fromkeys(
+            (
+                "sent",
+                "accepted",
+                "held",
+                "late",
+                "duplicate",
+                "malformed",
+                "future",
+                "hello",
+                "refused_hello",
+                "requests",
+                "stop",
+                "unreachable",
+            ),
+            0,
+        )
+        self.packer = P.MeasurementPacker(m)
         self.y[:] = twin.measure()
 
+    # -- handshake ----------------------------------------------------------------
+    def hello(self, nb: int, addr: tuple) -> bool:
+        """Answer a hello from ``addr``; True if it starts (or continues) the run."""
+        h = P.parse_hello(self.ep.buf, nb)
+        if h is None:
+            self.counts["malformed"] += 1
+            return False
+        m, rate, vmin, vmax = h
+        self.counts["hello"] += 1
+        if self.client is not None and addr != self.client:
+            code = P.ERR_BUSY
+        elif (version := P.negotiate(vmin, vmax)) is None:
+            code = P.ERR_VERSION
+        elif m != self.m:
+            code = P.ERR_M
+        elif not (math.isfinite(rate) and abs(rate - self.rate) <= 1e-9 * self.rate):
+            code = P.ERR_RATE
+        else:
+            self.version = version
+            self.ep.sock.sendto(P.pack_welcome(self.m, self.rate, version), addr)
+            self.client = addr
+            return True
+        self.counts["refused_hello"] += 1
+        self.ep.sock.sendto(P.pack_error(code, self.m, self.rate), addr)
+        return False
+
+    # -- the twin -----------------------------------------------------------------
     def advance(self, u: np.ndarray, held: bool, recv_ns: float) -> None:
         """Apply ``u`` over [t_k, t_{k+1}), log sample k, prepare y_{k+1}."""
         tw, c = self.twin, self.c
         tw.apply(u)
         row = self.log.buf[self.log.i]
-        row[0] = self.k * tw.dt
+        row[0] = self.k * self.dt
         row[c["seq"]] = self.k
         row[c["y"]] = self.y
         tr = tw.truth
@@ -105,6 +155,7 @@ class _Bench:
         row[c["rt.send_ns"]] = self._send_ns
         row[c["rt.start_ns"]] = self._start_ns
         self.log.commit()
+        self.u_applied[:] = u
         self.held_last = held
         self.k += 1
         self.applied = False
@@ -114,38 +165,151 @@ class _Bench:
         self.counts["held"] += 1
         self.advance(self.zero if self.tripped else self.u, True, math.nan)
 
-    def command(self, data: bytearray, nb: int, now: int, t0: int) -> None:
-        parsed = P.parse_command(data, nb, self.m, self.u_in)
+    # -- datagrams during the run ---------------------------------------------------
+    def on_datagram(self, nb: int, now: int) -> bool:
+        """Handle a datagram from the controller's host; True if the run must end."""
+        buf, addr = self.ep.buf, self.ep.last_addr
+        parsed = P.parse_command(buf, nb, self.m, self.u_in)
         if parsed is None:
-            h = P.parse_header(data, nb)
+            h = P.parse_header(buf, nb, any_version=True)
             if h is not None and h[0] == P.KIND_HELLO:
-                self.counts["hello"] += 1
+                self.hello(nb, addr)
+            elif h is not None and h[0] == P.KIND_REQUEST and h[1] == self.m:
+                return self.request(h[2], now)
             else:
                 self.counts["malformed"] += 1
-            return
+            return False
         seq, flags = parsed
         if seq > self.sent:
             self.counts["future"] += 1
-            return
-        if flags & P.CMD_STOP:
+            return False
+        if flags & P.CMD_STOP:  # accepted for any seq <= the last measurement sent
+            self.counts["stop"] += 1
             self.stop = True
-            return
+            return True
         if self.tripped:
-            return
+            return False
         if seq == self.k and seq == self.sent and not self.applied:
             if not np.all(np.isfinite(self.u_in)):
                 self.counts["malformed"] += 1
-                return
+                return False
             self.u[:] = self.u_in
             self.counts["accepted"] += 1
             self.last_valid = now
             self.last_cmd_seq = seq
             self.applied = True
-            self.advance(self.u, False, now - t0)
+            self.advance(self.u, False, now - self.t0)
         elif seq <= self.last_cmd_seq:
             self.counts["duplicate"] += 1
         else:
             self.counts["late"] += 1
+        return False
+
+    polled = False
+    n = 0
+    wd_ns = 0
+
+    def request(self, j: int, now: int) -> bool:
+        if not self.polled:
+            self.counts["malformed"] += 1
+            return False
+        self.counts["requests"] += 1
+        if j < self.k or (j == self.sent and j == self.k):
+            self.counts["duplicate"] += 1
+            if j == self.sent and j == self.k:  # answered again: same measurement
+                self.ep.send(self.packer.buffer)
+            return False
+        self.check_watchdog(now, self.wd_ns)
+        while self.k < j:  # advance with the held command over samples not commanded
+            self.hold()
+        if j >= self.n:
+            return True
+        self.measure(j, now)
+        return False
+
+    def measure(self, k: int, start: int) -> None:
+        st = (P.MEAS_WATCHDOG if self.tripped else 0) | (
+            P.MEAS_HELD if k > 0 and self.held_last else 0
+        )
+        self._start_ns = start - self.t0
+        self.packer.pack(k, k * self.dt, self.y, self.u_applied, st)
+        self._send_ns = time.perf_counter_ns() - self.t0  # just before the syscall
+        if not self.ep.send(self.packer.buffer):
+            self.counts["unreachable"] += 1  # the controller's port is closed (it died)
+        self.sent = k
+        self.counts["sent"] += 1
+
+    def check_watchdog(self, now: int, wd_ns: int) -> None:
+        if not self.tripped and now - self.last_valid > wd_ns:
+            self.tripped = True
+            self.trip_t = self.k * self.dt
+            self.u[:] = 0.0
+            silent = (now - self.last_valid) / 1e9
+            self.log.event(
+                Event(
+                    t=self.trip_t,
+                    kind="watchdog",
+                    message=f"no valid command for {silent:.6g} s (limit {wd_ns / 1e9:g} s; "
+                    f"last accepted command seq {self.last_cmd_seq}): input set to zero",
+                    values={"silent_s": silent, "last_seq": self.last_cmd_seq},
+                )
+            )
+
+    ended = False
+
+    def poll(self) -> None:
+        """Handle pending datagrams (called while spinning); sets :attr:`ended`."""
+        if not self.ended and self.ep.drain(self.on_datagram):
+            self.ended = True
+
+    def end_bits(self) -> int:
+        return P.MEAS_END | (P.MEAS_WATCHDOG if self.tripped else 0)
+
+
+def _clocked(b: _Bench, n: int, dt_ns: int, spin: int, wd_ns: int, after_trip: float) -> int:
+    k_stop = n
+    ep = b.ep
+    for k in range(n + int(after_trip * 1e9 / dt_ns) + 1):
+        deadline = b.t0 + k * dt_ns
+        if ep.receive_until(deadline - spin, b.on_datagram):
+            return b.k
+        start = wait_until(deadline, spin, b.poll)
+        if b.ended or ep.drain(b.on_datagram):  # drained before the watchdog is judged
+            return b.k
+        if k > 0 and not b.applied and b.k == k - 1:
+            b.hold()
+        b.check_watchdog(start, wd_ns)
+        if b.tripped:
+            k_stop = min(k_stop, k + round(after_trip * 1e9 / dt_ns))
+        if k >= min(n, k_stop):
+            return k
+        b.measure(k, start)
+    return b.k
+
+
+def _polled(b: _Bench, n: int, wd_ns: int, after_trip: float) -> int:
+    b.polled, b.n, b.wd_ns = True, n, wd_ns
+    ep = b.ep
+    while True:
+        now = time.perf_counter_ns()
+        if ep.receive_until(now + max(wd_ns // 4, 1_000_000), b.on_datagram):
+            return b.k
+        now = time.perf_counter_ns()
+        b.check_watchdog(now, wd_ns)
+        if b.tripped and (now - b.last_valid) > wd_ns + after_trip * 1e9:
+            return b.k
+
+
+@contextlib.contextmanager
+def _bound(listen: tuple[str, int]) -> Iterator[Endpoint]:
+    """The bench's endpoint, with SIGTERM raising :class:`Terminate` while it is open."""
+    ep = Endpoint(listen, name="--listen")
+    old_term = signal.signal(signal.SIGTERM, raise_terminate)
+    try:
+        yield ep
+    finally:
+        signal.signal(signal.SIGTERM, old_term)
+        ep.close()
 
 
 def serve(
@@ -183,7 +347,8 @@ def serve(
     polled : bool
         Answer requests instead of keeping the clock (for a self-clocked controller).
     spin_us : float
-        Busy-wait before each deadline, us (in ``[0, period / 2)``).
+        Busy-wait before each deadline, us (in ``[0, period / 2)``); commands are
+        received during the spin.
     wait : float
         Seconds to wait for the controller's hello (> 0).
     seed : int, optional
@@ -203,267 +368,130 @@ def serve(
     Raises
     ------
     RTRunError
-        On an invalid option or when no hello arrives within ``wait`` seconds.
+        On an invalid option, a port that cannot be bound, or when no hello arrives
+        within ``wait`` seconds (nothing is left behind in either case).
     """
-    from servofunnel.experiments.build import build_bench
-    from servofunnel.sim.simulator import BenchTwin
-
     cfg = exp.config
     rate = float(cfg["rate"])
     dt = 1.0 / rate
     duration = float(cfg["duration"] if duration is None else duration)
-    if not (math.isfinite(duration) and duration > 0):
-        raise RTRunError(f"--duration: must be > 0 s, got {duration}")
-    if not (math.isfinite(watchdog) and watchdog > 0):
-        raise RTRunError(f"--watchdog: must be > 0 s, got {watchdog}")
+    for name, v, lo in (("--duration", duration, 0), ("--watchdog", watchdog, 0)):
+        if not (math.isfinite(v) and v > lo):
+            raise RTRunError(f"{name}: must be a finite number > {lo} s, got {v}")
     if not (math.isfinite(after_trip) and after_trip >= 0):
         raise RTRunError(f"--after-trip: must be >= 0 s, got {after_trip}")
     if not 0 <= spin_us < 0.5e6 * dt:
         raise RTRunError(f"--spin-us: must be in [0, {0.5e6 * dt:g}) us, got {spin_us}")
-    if not wait > 0:
+    if not (math.isfinite(wait) and wait > 0):
         raise RTRunError(f"--wait: must be > 0 s, got {wait}")
+    if isinstance(chunk, bool) or int(chunk) != chunk or chunk < 1:
+        raise RTRunError(f"--chunk: must be an integer >= 1 rows, got {chunk}")
     n = round(duration / dt) + 1
-    twin = BenchTwin(build_bench(cfg), rate)
-    twin.reset(int(cfg["seed"] if seed is None else seed), duration=duration + 1.0 + after_trip)
-    model = twin.model
-    m, nq = int(model.m), int(model.n)
-    names = [
-        "t",
-        "seq",
-        *_vec("y", m),
-        *_vec("y_true", m),
-        *_vec("tau", m),
-        *_vec("q", nq),
-        *_vec("v", nq),
-        *_vec("u", m),
-        "held",
-        "watchdog",
-        "rt.start_ns",
-        "rt.send_ns",
-        "rt.cmd_recv_ns",
-    ]
-    cols: dict[str, Any] = {}
-    j = 2
-    for base, k in (("y", m), ("y_true", m), ("tau", m), ("q", nq), ("v", nq), ("u", m)):
-        cols[base] = slice(j, j + k)
-        j += k
-    for extra in ("held", "watchdog", "rt.start_ns", "rt.send_ns", "rt.cmd_recv_ns"):
-        cols[extra] = names.index(extra)
-    cols["seq"] = 1
-    meta = {
-        "role": "bench",
-        "name": exp.name,
-        "config": cfg,
-        "rate": rate,
-        "dt": dt,
-        "watchdog": watchdog,
-        "mode": "polled" if polled else "bench-clocked",
-        "transient": list(cfg["transient"]),
-        "stationary": list(cfg["stationary"]),
-    }
-    log = ChunkLog(out, names, chunk=chunk, meta=meta)
-    b = _Bench(twin, log, cols, m)
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(listen)
-    if ready is not None:
-        ready(sock.getsockname())
-    rbuf = bytearray(2048)
-    packer = P.MeasurementPacker(m)
-    setup = setup or RealtimeSetup()
-    old_term = signal.signal(signal.SIGTERM, _raise_terminate)
-    # wait for the hello
-    sock.settimeout(wait)
-    t_wait = time.monotonic() + wait
-    client = None
-    while client is None:
+    from servofunnel.experiments.build import build_bench
+    from servofunnel.sim import BenchTwin
+
+    with _bound(listen) as ep:  # bound before anything is written
+        twin = BenchTwin(build_bench(cfg), rate)
+        twin.reset(int(cfg["seed"] if seed is None else seed), duration=duration + 1.0 + after_trip)
+        m, nq = int(twin.model.m), int(twin.model.n)
+        groups = (("y", m), ("y_true", m), ("tau", m), ("q", nq), ("v", nq), ("u", m))
+        names = ["t", "seq"] + [c for base, k in groups for c in _vec(base, k)]
+        extras = ("held", "watchdog", "rt.start_ns", "rt.send_ns", "rt.cmd_recv_ns")
+        cols: dict[str, Any] = {"seq": 1}
+        j = 2
+        for base, k in groups:
+            cols[base] = slice(j, j + k)
+            j += k
+        for extra in extras:
+            cols[extra] = len(names)
+            names.append(extra)
+        if ready is not None:
+            ready(ep.address)
+        # wait for an acceptable hello (nothing is written before it)
+        b = _Bench(twin, None, cols, ep, rate)  # type: ignore[arg-type]
+        t_wait = time.perf_counter_ns() + int(wait * 1e9)
+        got = ep.receive_until(t_wait, lambda nb, now: b.hello(nb, ep.last_addr))
+        if not got:
+            raise RTRunError(f"no acceptable controller hello within --wait {wait:g} s")
+        ep.set_peer(b.client, name="hello")
+        meta = {
+            "role": "bench",
+            "name": exp.name,
+            "config": cfg,
+            "rate": rate,
+            "dt": dt,
+            "watchdog": watchdog,
+            "mode": "polled" if polled else "bench-clocked",
+            "protocol_version": b.version,
+            "controller": f"udp://{b.client[0]}:{b.client[1]}",
+            "transient": list(cfg["transient"]),
+            "stationary": list(cfg["stationary"]),
+        }
+        b.log = log = ChunkLog(out, names, chunk=chunk, meta=meta, background=True)
+        setup = setup or RealtimeSetup()
+        report = setup.apply()
+        dt_ns = round(dt * 1e9)
+        wd_ns = int(watchdog * 1e9)
+        status = "ok"
+        b.t0 = time.perf_counter_ns() + 2 * dt_ns
+        b.last_valid = b.t0
         try:
-            nb, addr = sock.recvfrom_into(rbuf)
-        except TimeoutError:
-            sock.close()
-            signal.signal(signal.SIGTERM, old_term)
-            raise RTRunError(f"no controller hello within --wait {wait:g} s") from None
-        h = P.parse_hello(rbuf, nb)
-        if h is not None and h[0] == m and abs(h[1] - rate) <= 1e-9 * rate:
-            client = addr
-        else:
-            b.counts["malformed" if h is None else "hello"] += 1
-            sock.settimeout(max(t_wait - time.monotonic(), 1e-3))
-    sock.connect(client)
-    report = setup.apply()
-    dt_ns = round(dt * 1e9)
-    spin = int(spin_us * 1e3)
-    wd_ns = int(watchdog * 1e9)
-    status = "ok"
-    t_trip = None
-    T0 = time.perf_counter_ns() + 2 * dt_ns
-    b.last_valid = T0
-    if polled:  # answer the hello with measurement 0 (the controller's sign of life)
-        sock.send(packer.pack(0, 0.0, b.y, 0))
-        b.sent = 0
-    k_end = n
-    try:
-        if polled:
-            k_end = _polled(b, sock, rbuf, packer, n, dt, wd_ns, after_trip, T0)
-        else:
-            k_end = _clocked(b, sock, rbuf, packer, n, dt_ns, spin, wd_ns, after_trip, T0)
-    except (KeyboardInterrupt, _Terminate) as exc:
-        what = "SIGTERM" if isinstance(exc, _Terminate) else "SIGINT (Ctrl-C)"
-        log.event(
-            Event(t=b.k * dt, kind="interrupted", message=f"{what}: bench stopped, input zero")
-        )
-        status = "interrupted"
-    except FloatingPointError as exc:
-        log.event(Event(t=b.k * dt, kind="nonfinite", message=str(exc)))
-        status = "nonfinite"
-    finally:
-        setup.restore()
-        signal.signal(signal.SIGTERM, old_term)
-        try:
-            for _ in range(3):
-                sock.send(packer.pack(b.k, 0.0, b.y, P.MEAS_END))
-        except OSError:
-            pass
-        sock.close()
-    if b.tripped:
-        t_trip = b.trip_t
-        status = "watchdog" if status == "ok" else status
-    elif b.stop and status == "ok":
-        log.event(
-            Event(
-                t=b.k * dt,
-                kind="controller_stop",
-                message=f"controller sent STOP at sample {b.k}; input zero, run ended",
+            if polled:
+                _polled(b, n, wd_ns, after_trip)
+            else:
+                _clocked(b, n, dt_ns, int(spin_us * 1e3), wd_ns, after_trip)
+        except (KeyboardInterrupt, Terminate) as exc:
+            what = "SIGTERM" if isinstance(exc, Terminate) else "SIGINT (Ctrl-C)"
+            msg = f"{what}: bench stopped, input zero"
+            log.event(Event(t=b.k * dt, kind="interrupted", message=msg))
+            status = "interrupted"
+        except FloatingPointError as exc:
+            log.event(Event(t=b.k * dt, kind="nonfinite", message=f"bench state: {exc}"))
+            status = "nonfinite"
+        finally:
+            setup.restore()
+            bits = b.end_bits() | (P.MEAS_FAULT if status == "nonfinite" else 0)
+            b.packer.pack(b.k, b.k * dt, b.y, b.u_applied, bits)
+            for _ in range(END_REPEATS):
+                ep.send(b.packer.buffer)
+        if b.tripped and status == "ok":
+            status = "watchdog"
+        elif b.stop and status == "ok":
+            status = "controller_stop"
+            log.event(
+                Event(
+                    t=b.k * dt,
+                    kind="controller_stop",
+                    message=f"controller sent STOP at sample {b.k} of {n}; input zero, run ended",
+                )
             )
+        counts = {**b.counts, "foreign": ep.foreign}
+        log.counters = dict(counts)
+        res = log.close(
+            status,
+            meta={
+                "counters": counts,
+                "setup": report,
+                "samples_planned": n,
+                "samples_done": b.k,
+            },
         )
-    log.counters = dict(b.counts)
-    res = log.close(
-        status,
-        meta={
-            "counters": dict(b.counts),
-            "setup": report,
-            "samples_planned": n,
-            "samples_done": b.k,
-            "k_end": k_end,
-        },
-    )
-    held = res["held"] if len(res) else np.zeros(0)
-    rtt = (res["rt.cmd_recv_ns"] - res["rt.send_ns"]) / 1e3 if len(res) else np.zeros(0)
-    late = (res["rt.start_ns"] - res["t"] * 1e9) / 1e3 if len(res) and not polled else np.zeros(0)
-    summary = format_summary({"round_trip_us": rtt, "lateness_us": late}, title="bench timing")
-    s = summarize(rtt)
-    lines = [
-        *report,
-        "counters: " + ", ".join(f"{k} {v}" for k, v in b.counts.items()),
-        f"held samples: {int(np.sum(held))} of {len(res)}",
-        f"round trip median {s['median']:.1f} us",
-        f"status: {res.status}",
-    ]
-    if t_trip is not None:
-        lines.append(f"watchdog tripped at t = {t_trip:.6g} s")
-    lines += [f"event: {e.kind} at t = {e.t:.6g} s: {e.message}" for e in res.events]
-    return res, "\n".join(lines) + "\n" + summary
-
-
-def _check_watchdog(b: _Bench, now: int, wd_ns: int, dt: float) -> None:
-    if not b.tripped and now - b.last_valid > wd_ns:
-        b.tripped = True
-        b.trip_t = b.k * dt
-        b.u[:] = 0.0
-        b.log.event(
-            Event(
-                t=b.trip_t,
-                kind="watchdog",
-                message=f"no valid command for {(now - b.last_valid) / 1e9:.6g} s "
-                f"(limit {wd_ns / 1e9:g} s; "
-                f"last accepted command seq {b.last_cmd_seq}): input set to zero",
-                values={"silent_s": (now - b.last_valid) / 1e9, "last_seq": b.last_cmd_seq},
-            )
+        held = res["held"] if len(res) else np.zeros(0)
+        rtt = (res["rt.cmd_recv_ns"] - res["rt.send_ns"]) / 1e3 if len(res) else np.zeros(0)
+        late = (
+            (res["rt.start_ns"] - res["t"] * 1e9) / 1e3 if len(res) and not polled else np.zeros(0)
         )
-
-
-def _clocked(b, sock, rbuf, packer, n, dt_ns, spin, wd_ns, after_trip, T0) -> int:
-    dt = dt_ns / 1e9
-    k_stop = n
-    sock.setblocking(False)
-    fds = (sock,)
-    for k in range(n + int(after_trip / dt) + 1):
-        deadline = T0 + k * dt_ns
-        while True:  # receive commands until shortly before the deadline
-            rem = deadline - spin - time.perf_counter_ns()
-            if rem <= 0:
-                break
-            # select has microsecond timeouts (a socket timeout rounds up to milliseconds)
-            if not select.select(fds, (), (), rem * 1e-9)[0]:
-                break
-            try:
-                nb = sock.recv_into(rbuf)
-            except (BlockingIOError, ConnectionRefusedError):
-                continue
-            b.command(rbuf, nb, time.perf_counter_ns(), T0)
-            if b.stop:
-                return b.k
-        start = wait_until(deadline, spin)
-        if k > 0 and not b.applied and b.k == k - 1:
-            b.hold()
-        _check_watchdog(b, start, wd_ns, dt)
+        summary = format_summary({"round_trip_us": rtt, "lateness_us": late}, title="bench timing")
+        s = summarize(rtt)
+        lines = [
+            *report,
+            f"protocol version {b.version}, controller udp://{b.client[0]}:{b.client[1]}",
+            "counters: " + ", ".join(f"{k} {v}" for k, v in counts.items()),
+            f"samples: {b.k} of {n} planned; held {int(np.sum(held))}",
+            f"round trip median {s['median']:.1f} us",
+            f"status: {res.status}",
+        ]
         if b.tripped:
-            k_stop = min(k_stop, k + round(after_trip / dt))
-        if k >= min(n, k_stop):
-            return k
-        st = (P.MEAS_WATCHDOG if b.tripped else 0) | (P.MEAS_HELD if k > 0 and b.held_last else 0)
-        b._start_ns = start - T0
-        packer.pack(k, k * dt, b.y, st)
-        b._send_ns = time.perf_counter_ns() - T0  # just before the syscall
-        try:
-            sock.send(packer.buffer)
-        except ConnectionRefusedError:  # the controller's port is closed (it died)
-            b.counts["refused"] += 1
-        b.sent = k
-        b.counts["sent"] += 1
-    return b.k
-
-
-def _polled(b, sock, rbuf, packer, n, dt, wd_ns, after_trip, T0) -> int:
-    k_stop = n
-    while True:
-        sock.settimeout(max(wd_ns * 1e-9 / 4, 1e-3))
-        try:
-            nb = sock.recv_into(rbuf)
-        except TimeoutError:
-            nb = 0
-        except ConnectionRefusedError:
-            continue
-        now = time.perf_counter_ns()
-        _check_watchdog(b, now, wd_ns, dt)
-        if b.tripped:
-            if k_stop == n:
-                k_stop = b.k
-            if (now - b.last_valid) / 1e9 > wd_ns / 1e9 + after_trip:
-                return b.k
-        if nb == 0:
-            continue
-        h = P.parse_header(rbuf, nb)
-        if h is not None and h[0] == P.KIND_REQUEST and h[1] == b.m:
-            b.counts["requests"] += 1
-            j = h[2]
-            if j < b.k:
-                b.counts["duplicate"] += 1
-                continue
-            while b.k < j:  # advance with the held command over the samples not commanded
-                b.hold()
-            if j >= n:
-                return b.k
-            st = P.MEAS_WATCHDOG if b.tripped else 0
-            b._start_ns = now - T0
-            packer.pack(j, j * dt, b.y, st)
-            b._send_ns = time.perf_counter_ns() - T0
-            try:
-                sock.send(packer.buffer)
-            except ConnectionRefusedError:
-                b.counts["refused"] += 1
-            b.sent = j
-            b.counts["sent"] += 1
-        else:
-            b.command(rbuf, nb, now, T0)
-            if b.stop:
-                return b.k
+            lines.append(f"watchdog tripped at t = {b.trip_t:.6g} s")
+        lines += [f"event: {e.kind} at t = {e.t:.6g} s: {e.message}" for e in res.events]
+        return res, "\n".join(lines) + "\n" + summary

@@ -17,6 +17,8 @@ status                    completed   exit  meaning
 ``bench_fault``           no          1     the bench reported a fault or a tripped watchdog
 ``ended_early``           no          1     the bench ended the run before its last sample
 ``watchdog``              no          1     the bench's watchdog zeroed the input
+``seq_jump``              no          1     a measurement's seq jumped beyond the window
+``bench_refused``         no          1     the bench refused the hello (version, m, rate)
 ``controller_stop``       yes         0     the controller ended the run normally (bench side)
 ``interrupted``           no          130   Ctrl-C or SIGTERM
 ``running``               no          -     a run directory whose run has not ended
@@ -69,6 +71,8 @@ STATUSES: dict[str, Status] = {
         Status("bench_fault", False, 1, "the bench reported a fault or a tripped watchdog"),
         Status("ended_early", False, 1, "the bench ended the run before its last sample"),
         Status("watchdog", False, 1, "the bench's watchdog zeroed the input"),
+        Status("seq_jump", False, 1, "a measurement's seq jumped beyond the accepted window"),
+        Status("bench_refused", False, 1, "the bench refused the hello (version, m or rate)"),
         Status("controller_stop", True, 0, "the controller ended the run normally"),
         Status("interrupted", False, 130, "interrupted (Ctrl-C or SIGTERM)"),
         Status("running", False, 1, "the run has not ended (or its process died)"),
