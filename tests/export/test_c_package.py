@@ -17,8 +17,7 @@ import pytest
 
 from servofunnel.export import ExportError, export_controller
 from servofunnel.export.native import ExportedController
-
-from export_helpers import needs_cc, replay_python
+from tests.export.export_helpers import needs_cc, replay_python
 
 pytestmark = needs_cc
 

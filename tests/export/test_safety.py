@@ -10,10 +10,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from export_helpers import needs_cc
 
 from servofunnel.core.feedforward import NewtonFailure
 from servofunnel.export.native import ExportedController
+from tests.export.export_helpers import needs_cc
 
 pytestmark = needs_cc
 

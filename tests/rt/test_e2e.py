@@ -21,11 +21,11 @@ from __future__ import annotations
 import time
 
 import numpy as np
-from rt_procs import EXP, start_bench, start_rt
 
 from servofunnel.experiments.build import build_bench, load_experiment, simulate_experiment
 from servofunnel.rt.log import load_log
 from servofunnel.sim.simulator import BenchTwin
+from tests.rt.rt_procs import EXP, start_bench, start_rt
 
 DUR = 3.0
 

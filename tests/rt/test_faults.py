@@ -12,9 +12,9 @@ import threading
 import time
 
 import numpy as np
-from rt_procs import start_bench, start_rt
 
 from servofunnel.rt.log import load_log
+from tests.rt.rt_procs import start_bench, start_rt
 
 
 class Proxy(threading.Thread):
