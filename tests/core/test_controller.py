@@ -104,6 +104,8 @@ def test_non_finite_and_malformed_inputs_raise_and_change_nothing(kind, ob):
         (t, np.full_like(good, np.nan), NonFiniteMeasurement),
         (t, np.full_like(good, np.inf), NonFiniteMeasurement),
         (t, np.concatenate([good[:-1], [-np.inf]]), NonFiniteMeasurement),
+        (t, [math.nan] * good.size, NonFiniteMeasurement),  # a list: the general path
+        (np.float64(math.nan), good, NonFiniteMeasurement),
         (math.nan, good, NonFiniteMeasurement),
         (math.inf, good, NonFiniteMeasurement),
         (t, [*good, 0.0], MeasurementError),  # one entry too many

@@ -283,6 +283,9 @@ class Signal:
         ``at(t) -> array (size,)``: the value at one sample for the Python step
         (default ``grid([t])[0]``). A stateful source, such as an online feedforward
         solved one step per sample, is read here.
+    fill : callable or None
+        ``fill(t, out)``: the same value written into ``out`` (a view of the kernel's
+        input buffer, ``(size,)``); preferred over ``at`` when given (no copies).
     """
 
     name: str
@@ -290,6 +293,7 @@ class Signal:
     grid: Callable[[np.ndarray], np.ndarray]
     symbolic: Callable[[ca.SX], ca.SX | None] | None = None
     at: Callable[[float], Any] | None = None
+    fill: Callable[[float, np.ndarray], None] | None = None
 
     def value(self, t: float) -> np.ndarray:
         """Return the value at ``t`` for the Python step (``at`` or ``grid``).
@@ -650,6 +654,13 @@ class SampledController(Controller):
         self._u = kernel.outputs[1][0]
         self._log = kernel.outputs[2][0]
         self._outside = outside
+        self._n1 = self.n_in == 1
+        views, i = [], 0
+        for sg in runtime:
+            view = self._w[i : i + sg.size]
+            views.append((sg.fill or _filler(sg), view))
+            i += sg.size
+        self._rt = tuple(views)
         self._last = {n: self._log[i : i + 1] for i, n in enumerate(self.log_names)}
         for b, k in fields:
             if k > 1:
@@ -719,18 +730,22 @@ class SampledController(Controller):
             raise RuntimeError(f"{self.owner}.step called before reset()")
         ybuf = self._y
         if (
-            not self._runtime
+            type(t) is float
             and type(y) is np.ndarray
             and y.shape == ybuf.shape
-            and y.dtype.char == "d"
-            and type(t) is float
+            and (y.dtype.char == "d")
         ):
-            ybuf[...] = y  # the common case; finiteness is checked in the kernel
-        else:  # checked before a stateful signal (an online feedforward) is advanced
+            ybuf[...] = y  # the common case; finiteness is checked in the kernel, or here
+            if self._runtime:  # before a stateful signal (an online feedforward) advances
+                if not (math.isfinite(t) and (math.isfinite(y[0]) if self._n1 else _finite(y))):
+                    self._flags(t, 4)
+                for fill, view in self._rt:
+                    fill(t, view)
+        else:
             t, ya = check_measurement(f"{self.owner}.step", t, y, self.n_in)
             ybuf[...] = ya
-            if self._runtime:
-                self._fill_runtime(t)
+            for fill, view in self._rt:
+                fill(t, view)
         if self._fast is not None:
             flags = self._fast(t)
         else:
@@ -739,12 +754,6 @@ class SampledController(Controller):
             self._flags(t, flags)
         self._first = False
         return self._u
-
-    def _fill_runtime(self, t: float) -> None:
-        i = 0
-        for s in self._runtime:
-            self._w[i : i + s.size] = s.value(t)
-            i += s.size
 
     def _run_vm(self, t: float) -> int:
         if not (math.isfinite(t) and np.isfinite(self._y).all()):
@@ -797,6 +806,17 @@ class SampledController(Controller):
                 raise RuntimeError(f"{self.owner}.last: call reset(t0, dt) first")
             self._build(None)
         return self._last
+
+
+def _finite(a: np.ndarray) -> bool:
+    return bool(np.isfinite(a).all())
+
+
+def _filler(sg: Signal) -> Callable[[float, np.ndarray], None]:
+    def fill(t: float, out: np.ndarray) -> None:
+        out[...] = sg.value(t)
+
+    return fill
 
 
 def _period_error(where: str, dt: Any) -> Exception:

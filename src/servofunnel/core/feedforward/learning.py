@@ -126,20 +126,31 @@ def feedforward_signal(feedforward: Feedforward | FeedforwardLookup, m: int, nam
             cache[0] = (key, table)
         return cache[0][1]
 
-    out = np.zeros(m + 1)
     if is_online(feedforward):
+        step = feedforward.step
 
-        def at(t: float) -> np.ndarray:
-            out[:m] = feedforward.step(t)
-            out[m] = feedforward.last_iterations
-            return out
+        if m == 1:
+
+            def fill(t: float, out: np.ndarray) -> None:
+                out[0] = step(t)[0]
+                out[1] = feedforward.last_iterations
+        else:
+
+            def fill(t: float, out: np.ndarray) -> None:
+                out[:m] = step(t)
+                out[m] = feedforward.last_iterations
     else:
 
-        def at(t: float) -> np.ndarray:
+        def fill(t: float, out: np.ndarray) -> None:
             out[:m] = np.asarray(feedforward(t), dtype=float).reshape(m)
-            return out
+            out[m] = 0.0
 
-    return Signal(name, m + 1, grid=grid, at=at)
+    def at(t: float) -> np.ndarray:
+        out = np.zeros(m + 1)
+        fill(t, out)
+        return out
+
+    return Signal(name, m + 1, grid=grid, at=at, fill=fill)
 
 
 def reset_feedforward(feedforward: Any, t0: float) -> None:
