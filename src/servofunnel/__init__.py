@@ -23,12 +23,20 @@ __version__ = "0.1.0"
 
 from servofunnel import _legacy
 from servofunnel._lazy import lazy_exports
+from servofunnel.core.controller import (
+    MeasurementError,
+    NonFiniteMeasurement,
+    NonFiniteOutput,
+    RelativeDegreeWarning,
+    SampledController,
+)
 from servofunnel.core.feedback import (
     ConstantFunnel,
     ExponentialFunnel,
     FunnelController,
     FunnelControllerR,
     FunnelViolation,
+    HigherOrderFunnelController,
     SampledFunnelController,
     paper_funnel,
     sampled_funnel_design,
@@ -43,7 +51,7 @@ from servofunnel.core.feedforward import (
 from servofunnel.core.linear import LinearSystem
 from servofunnel.core.model import ModelError, MultibodyModel
 from servofunnel.core.normal_form import byrnes_isidori
-from servofunnel.core.protocols import Controller
+from servofunnel.core.protocols import Controller, Feedforward, FeedforwardLookup
 from servofunnel.core.reference import (
     CallableReference,
     ConstantReference,
@@ -79,19 +87,27 @@ __all__ = [
     "ConstantReference",
     "Controller",
     "ExponentialFunnel",
+    "Feedforward",
+    "FeedforwardLookup",
     "FeedforwardTable",
     "FunnelController",
     "FunnelControllerR",
     "FunnelViolation",
+    "HigherOrderFunnelController",
     "InconsistentInitialValues",
     "LearningFeedforward",
     "LinearSystem",
+    "MeasurementError",
     "ModelError",
     "MultibodyModel",
     "NewtonFailure",
+    "NonFiniteMeasurement",
+    "NonFiniteOutput",
     "PolynomialTransition",
     "Reference",
+    "RelativeDegreeWarning",
     "Result",
+    "SampledController",
     "SampledFunnelController",
     "ServoConstraintFeedforward",
     "Simulator",

@@ -249,6 +249,8 @@ def test_relative_degree_warning():
     ffw = ServoConstraintFeedforward(angle, ref, DT)
     with pytest.warns(RelativeDegreeWarning, match=r"relative degree 1, but output .* degree 2"):
         TwoDOFController(ffw, FunnelController(ref, FUNNEL))
+    with pytest.warns(RelativeDegreeWarning, match="HigherOrderFunnelController"):
+        LearningFeedforward(ffw, FunnelController(ref, FUNNEL), direction_order=1)
     with warnings.catch_warnings():
         warnings.simplefilter("error", RelativeDegreeWarning)
         TwoDOFController(ffw, HigherOrderFunnelController(ref, FUNNEL, relative_degree=2))

@@ -240,7 +240,7 @@ def relative_degree_mismatch(controller: Any, model: Any) -> str | None:
         they match or a degree is unknown.
     """
     r = getattr(controller, "relative_degree", None)
-    if r is None or not hasattr(model, "relative_degree"):
+    if r is None or model is None or not hasattr(model, "relative_degree"):
         return None
     try:
         degrees = tuple(model.relative_degree())

@@ -68,13 +68,19 @@ Example
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from servofunnel.core.controller import SampledController, Signal
+from servofunnel.core.controller import (
+    RelativeDegreeWarning,
+    SampledController,
+    Signal,
+    relative_degree_mismatch,
+)
 from servofunnel.core.feedforward.table import feedforward_on_grid
 from servofunnel.core.protocols import Feedforward, FeedforwardLookup, is_online
 
@@ -352,6 +358,9 @@ class LearningFeedforward(SampledController):
         clash = {s.name for s in feedback.signals()} & {"learn_ffw", "learn_v"}
         if clash:
             raise LearningError(f"feedback signal names {sorted(clash)} are reserved")
+        msg = relative_degree_mismatch(feedback, getattr(feedforward, "model", None))
+        if msg:
+            warnings.warn(msg, RelativeDegreeWarning, stacklevel=2)
         self._signals = (
             feedforward_signal(feedforward, 1, "learn_ffw"),
             Signal(
