@@ -49,6 +49,9 @@ Safety policy of every step
 
 A new controller subclasses :class:`SampledController` and writes its law, its signals and
 its log fields, nothing else: see ``docs/add-a-controller.md``.
+
+This module does one thing, the controller base and its step contract (the errors a step
+raises are part of that contract), which is why it is longer than most.
 """
 
 from __future__ import annotations
