@@ -72,7 +72,7 @@ _legacy.install()
 _SIM = {
     "simulate": "servofunnel.sim.simulator",
     "Simulator": "servofunnel.sim.simulator",
-    "BenchTwin": "servofunnel.sim.simulator",
+    "BenchTwin": "servofunnel.sim.twin",
     "Result": "servofunnel.sim.results",
     "Bench": "servofunnel.sim.bench",
     "torsional_bench": "servofunnel.sim.bench",

@@ -24,7 +24,7 @@ import numpy as np
 
 from servofunnel.experiments.build import build_bench, load_experiment, simulate_experiment
 from servofunnel.rt.log import load_log
-from servofunnel.sim.simulator import BenchTwin
+from servofunnel.sim.twin import BenchTwin
 from tests.rt.rt_procs import EXP, start_bench, start_rt
 
 DUR = 3.0

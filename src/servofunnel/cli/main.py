@@ -113,7 +113,7 @@ def _load(a):
 
 
 def _cmd_run(a) -> int:
-    from servofunnel.experiments.runs import run_experiment
+    from servofunnel.experiments.build import run_experiment
     from servofunnel.sim.status import exit_code
 
     exp = _load(a)

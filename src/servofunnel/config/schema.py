@@ -609,7 +609,7 @@ def load_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
     except OSError as exc:
         raise ConfigError("", f"cannot read file ({exc.strerror or exc})", file=p) from None
     try:
-        text = raw.decode("utf-8")
+        text = raw.decode("utf-8-sig")  # a leading BOM (Windows editors) is no error
     except UnicodeDecodeError as exc:
         raise ConfigError("", f"not valid UTF-8 (byte {exc.start})", file=p) from None
     try:

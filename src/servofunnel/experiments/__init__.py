@@ -44,7 +44,7 @@ _LAZY = {
     "list_experiments": "build",
     "load_experiment": "build",
     "run_experiment": "build",
-    "show_run": "build",
+    "show_run": "runs",
     "simulate_experiment": "build",
 }
 

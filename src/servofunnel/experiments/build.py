@@ -1,30 +1,42 @@
-"""From a validated experiment file to a bench, a controller, a run, and its files."""
+"""From a validated experiment file to a bench, a controller, a run, and its files.
+
+Each kind a file can name (reference type, funnel type, feedback type, feedforward mode,
+bench preset) maps to its builder in one registry (:data:`REFERENCES`, :data:`FUNNELS`,
+:data:`FEEDBACKS`, :data:`FEEDFORWARD_MODES`, :data:`BENCH_PRESETS`; cf. scipy's
+``solve_ivp`` ``METHODS``): a new kind is one schema entry and one registry entry.
+
+Every error a builder meets on values that passed the schema (a bench that cannot be
+built, a reference no rest state is consistent with, a lookup table whose Newton step
+fails, a sampling time above the design's bound) becomes a
+:class:`~servofunnel.config.schema.ConfigError` naming the config path, so
+``servofunnel validate`` (which builds both, :func:`check_experiment`) rejects whatever
+``servofunnel run`` would.
+"""
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Any
-
-import numpy as np
 
 from servofunnel.config.schema import ConfigError, apply_overrides, dump_toml, load_toml, validate
 from servofunnel.core.feedback import (
     ConstantFunnel,
     ExponentialFunnel,
     FunnelController,
-    FunnelControllerR,
+    HigherOrderFunnelController,
     SampledFunnelController,
     sampled_funnel_design,
 )
 from servofunnel.core.feedforward import (
     FeedforwardTable,
+    InconsistentInitialValues,
     LearningError,
     LearningFeedforward,
+    NewtonFailure,
     ServoConstraintFeedforward,
 )
 from servofunnel.core.protocols import Controller
@@ -32,19 +44,41 @@ from servofunnel.core.reference import ConstantReference, PolynomialTransition, 
 from servofunnel.core.systems import torsional_oscillator
 from servofunnel.core.twodof import TwoDOFController
 from servofunnel.errors import UserError
+from servofunnel.experiments.catalog import (
+    _data_dir,
+    experiment_path,
+    experiment_text,
+    list_experiments,
+)
+from servofunnel.experiments.runs import (
+    DEFAULT_MAX_MEMORY,
+    check_disk,
+    check_memory,
+    estimate_run_size,
+    prepare_out,
+    show_run,
+    write_run,
+)
 from servofunnel.experiments.schema import EXPERIMENT
 from servofunnel.sim.bench.plant import Plant
 from servofunnel.sim.bench.presets import TORSIONAL_DEFAULTS, torsional_bench
-from servofunnel.sim.files import atomic_writer, is_complete, mark_complete
 from servofunnel.sim.results import Result
 from servofunnel.sim.simulator import Simulator
 
 __all__ = [
+    "BENCH_PRESETS",
+    "DEFAULT_MAX_MEMORY",
+    "FEEDBACKS",
+    "FEEDFORWARD_MODES",
+    "FUNNELS",
+    "REFERENCES",
     "Experiment",
     "build_bench",
     "build_controller",
     "build_reference",
+    "check_experiment",
     "dump_experiment",
+    "estimate_run_size",
     "experiment_path",
     "experiment_text",
     "list_experiments",
@@ -83,54 +117,11 @@ class Experiment:
         return float(self.config["duration"])
 
 
-def _data_dir():
-    return resources.files("servofunnel.experiments") / "data"
-
-
-def list_experiments() -> list[tuple[str, str]]:
-    """Return ``(name, description)`` of every shipped experiment file, sorted."""
-    out = []
-    for f in sorted(_data_dir().iterdir(), key=lambda p: p.name):
-        if f.name.endswith(".toml"):
-            cfg = load_toml(Path(str(f)))
-            out.append((f.name[:-5], str(cfg.get("description", ""))))
-    return out
-
-
-def experiment_path(name: str) -> Path:
-    """Path of a shipped experiment file.
-
-    Parameters
-    ----------
-    name : str
-        A shipped experiment's name (with or without ``.toml``).
-
-    Raises
-    ------
-    UserError
-        If no such file ships, naming the ones that do.
-    """
-    stem = name[:-5] if name.endswith(".toml") else name
-    f = _data_dir() / f"{stem}.toml"
-    if not f.is_file():
-        known = ", ".join(n for n, _ in list_experiments())
-        raise UserError(f"experiment {name!r}: no such shipped file (known: {known})")
-    return Path(str(f))
-
-
-def experiment_text(name: str) -> str:
-    """The text of a shipped experiment file, to copy and edit.
-
-    Parameters
-    ----------
-    name : str
-        A shipped experiment's name (with or without ``.toml``).
-    """
-    return experiment_path(name).read_text()
-
-
 def load_experiment(
-    source: str | Path | dict, overrides: list[str] | tuple[str, ...] = ()
+    source: str | Path | dict,
+    overrides: list[str] | tuple[str, ...] = (),
+    *,
+    max_memory: float = DEFAULT_MAX_MEMORY,
 ) -> Experiment:
     """Read and validate an experiment (a TOML path, a shipped name, or a dict).
 
@@ -140,6 +131,9 @@ def load_experiment(
         A TOML file, the name of a shipped experiment, or an already parsed document.
     overrides : sequence of str
         ``dotted.key=value`` items applied before validation (as ``--set``).
+    max_memory : float
+        Refuse a run whose memory estimate (:func:`estimate_run_size`) exceeds this many
+        bytes (default :data:`DEFAULT_MAX_MEMORY`; ``math.inf``: no limit).
 
     Returns
     -------
@@ -149,6 +143,11 @@ def load_experiment(
     ------
     ConfigError
         One line naming the field and the accepted values.
+
+    Notes
+    -----
+    This checks the schema and the relations between fields (cheap, no model is built).
+    :func:`check_experiment` also builds the bench and the controller.
     """
     if isinstance(source, dict):
         data, label, stem = source, "<dict>", "experiment"
@@ -159,7 +158,7 @@ def load_experiment(
         data, label, stem = load_toml(path), str(path), path.stem
     try:
         cfg = validate(EXPERIMENT, apply_overrides(data, list(overrides), EXPERIMENT))
-        _cross_check(cfg)
+        _cross_check(cfg, max_memory)
     except ConfigError as exc:
         raise (exc.with_file(label) if label != "<dict>" else exc) from None
     name = cfg["name"] or stem
@@ -167,7 +166,7 @@ def load_experiment(
     return Experiment(name=name, config=cfg, source=label)
 
 
-def _cross_check(cfg: dict) -> None:
+def _cross_check(cfg: dict, max_memory: float = DEFAULT_MAX_MEMORY) -> None:
     ref = cfg["reference"]
     if ref["type"] == "polynomial" and ref["tf"] <= ref["t0"]:
         raise ConfigError("reference.tf", f"must be > reference.t0 = {ref['t0']}, got {ref['tf']}")
@@ -175,6 +174,22 @@ def _cross_check(cfg: dict) -> None:
         a, b = cfg[key]
         if b <= a:
             raise ConfigError(key, f"must be [start, end] with end > start, got [{a}, {b}]")
+    rate, duration = float(cfg["rate"]), float(cfg["duration"])
+    if rate * duration < 1.0:
+        raise ConfigError(
+            "rate",
+            f"rate x duration = {rate * duration:.3g}: the run must have at least 2 samples "
+            f"(rate >= 1 / duration = {1.0 / duration:.6g} Hz)",
+        )
+    bench = cfg["bench"]
+    filtered = bench["sensor"] == "encoder" and bench["filter"] != "none"
+    if filtered and bench["cutoff_hz"] >= rate / 2:
+        raise ConfigError(
+            "bench.cutoff_hz",
+            f"must be below the Nyquist frequency rate / 2 = {rate / 2:.6g} Hz, "
+            f"got {bench['cutoff_hz']}",
+        )
+    check_memory(cfg, max_memory)
     ffw = cfg["controller"]["feedforward"]
     if ffw is not None and ffw["mode"] == "online" and ffw["table_rate"] is not None:
         raise ConfigError("controller.feedforward.table_rate", "applies to mode = 'table' only")
@@ -185,12 +200,64 @@ def _cross_check(cfg: dict) -> None:
             "controller.feedforward.learning",
             "needs a feedback (the funnel is the safeguard and the learning signal)",
         )
+    fb = cfg["controller"]["feedback"]
+    if fb is not None and fb["type"] == "sampled_funnel" and fb["design"] is not None:
+        d = fb["design"]
+        if d["g_max"] < d["g_min"]:
+            raise ConfigError(
+                "controller.feedback.design.g_max",
+                f"must be >= g_min = {d['g_min']}, got {d['g_max']}",
+            )
     if output_kind(cfg) == "angle" and cfg["bench"]["sensor"] != "ideal":
         raise ConfigError(
             "bench.sensor",
             "the angle output (feedback relative_degree = 2) needs 'ideal' (the encoder chain "
             f"models a velocity measurement), got {cfg['bench']['sensor']!r}",
         )
+
+
+def check_experiment(exp: Experiment) -> tuple[Any, Controller]:
+    """Build the bench and the controller of ``exp`` and reset the controller, as a run does.
+
+    ``servofunnel validate`` calls it, so a file that validates does not fail later in
+    ``run`` on its values.
+
+    Parameters
+    ----------
+    exp : Experiment
+        A loaded experiment.
+
+    Returns
+    -------
+    (Bench, Controller)
+        Ready to simulate (the controller reset to ``t = 0``).
+
+    Raises
+    ------
+    ConfigError
+        Naming the config path whose value makes the build fail.
+    """
+    cfg = exp.config
+    try:
+        bench = build_bench(cfg)
+        ctrl = build_controller(cfg)
+        _reset(ctrl, cfg)
+    except ConfigError as exc:
+        raise (exc.with_file(exp.source) if exp.source not in ("", "<dict>") else exc) from None
+    return bench, ctrl
+
+
+def _reset(ctrl: Controller, cfg: dict) -> None:
+    dt = 1.0 / float(cfg["rate"])
+    try:
+        ctrl.reset(0.0, dt)
+        ctrl.sample_block(dt)  # what the simulator builds first
+    except InconsistentInitialValues as exc:
+        raise ConfigError("reference", f"the feedforward cannot start on it: {exc}") from None
+    except ConfigError:
+        raise
+    except UserError as exc:
+        raise ConfigError("controller", str(exc)) from None
 
 
 def dump_experiment(exp: Experiment) -> str:
@@ -204,8 +271,17 @@ def dump_experiment(exp: Experiment) -> str:
     return dump_toml(exp.config)
 
 
+REFERENCES: dict[str, Callable[[dict], Reference]] = {
+    "polynomial": lambda r: PolynomialTransition(
+        r["y0"], r["yf"], r["t0"], r["tf"], smoothness=r["smoothness"]
+    ),
+    "constant": lambda r: ConstantReference(r["value"]),
+}
+"""Reference ``type`` -> builder from the resolved ``[reference]`` section."""
+
+
 def build_reference(cfg: dict) -> Reference:
-    """The reference of a resolved config.
+    """The reference of a resolved config (built by :data:`REFERENCES`).
 
     Parameters
     ----------
@@ -213,9 +289,7 @@ def build_reference(cfg: dict) -> Reference:
         A resolved experiment config (:attr:`Experiment.config`).
     """
     r = cfg["reference"]
-    if r["type"] == "constant":
-        return ConstantReference(r["value"])
-    return PolynomialTransition(r["y0"], r["yf"], r["t0"], r["tf"], smoothness=r["smoothness"])
+    return REFERENCES[r["type"]](r)
 
 
 def output_kind(cfg: dict) -> str:
@@ -236,18 +310,7 @@ def output_kind(cfg: dict) -> str:
     return "velocity"
 
 
-def build_bench(cfg: dict):
-    """The simulated bench of a resolved config.
-
-    For the angle output (:func:`output_kind`) the bench's model and plant are the same
-    torsional oscillator with ``y = phi1``; the sensor must then be ``"ideal"`` (the
-    encoder chain models a velocity measurement).
-
-    Parameters
-    ----------
-    cfg : dict
-        A resolved experiment config (:attr:`Experiment.config`).
-    """
+def _torsional_bench(cfg: dict):
     b = dict(cfg["bench"])
     b.pop("preset")
     if b["Fs"] is None:
@@ -257,15 +320,14 @@ def build_bench(cfg: dict):
     # pass only what differs from the preset, so the bench description keeps the source
     # ("paper", "inferred: ...", "assumed: ...") of every value the file did not change
     changed = {k: v for k, v in b.items() if TORSIONAL_DEFAULTS[k][0] != v}
-    bench = torsional_bench(**changed)
+    try:
+        bench = torsional_bench(**changed)
+    except (UserError, ValueError) as exc:
+        # name the field when the file changed one value; else the section
+        path = f"bench.{next(iter(changed))}" if len(changed) == 1 else "bench"
+        raise ConfigError(path, f"no valid bench with this value: {exc}") from None
     if output_kind(cfg) == "velocity":
         return bench
-    if b["sensor"] != "ideal":
-        raise ConfigError(
-            "bench.sensor",
-            "the angle output (feedback relative_degree = 2) needs 'ideal' (the encoder chain "
-            f"models a velocity measurement), got {b['sensor']!r}",
-        )
     model = torsional_oscillator(b["I1"], b["I2"], b["k"], b["d"], output="angle")
     plant = Plant(model, friction=bench.plant.friction, method=b["method"], substeps=b["substeps"])
     description = dict(bench.description)
@@ -273,49 +335,134 @@ def build_bench(cfg: dict):
     return dataclasses.replace(bench, model=model, plant=plant, description=description)
 
 
-def _funnel(fun: dict):
-    if fun["type"] == "exponential":
-        return ExponentialFunnel(fun["s"], fun["q"], fun["c"])
-    return ConstantFunnel(fun["c"])
+BENCH_PRESETS: dict[str, Callable[[dict], Any]] = {"torsional": _torsional_bench}
+"""Bench ``preset`` -> builder from the resolved config."""
 
 
-def _feedback(fb: dict, ref: Reference) -> Controller:
-    kind = fb["type"]
-    funnel = _funnel(fb["funnel"])
-    if kind == "funnel":
-        return FunnelController(ref, funnel, on_boundary=fb["on_boundary"], max_gain=fb["max_gain"])
-    bandwidth = math.inf if fb["bandwidth"] is None else fb["bandwidth"]
-    if kind == "funnel_r":
-        return FunnelControllerR(
-            ref,
-            funnel,
-            relative_degree=fb["relative_degree"],
-            bandwidth=bandwidth,
-            scale=fb["scale"],
-            on_boundary=fb["on_boundary"],
-            max_gain=fb["max_gain"],
+def build_bench(cfg: dict):
+    """The simulated bench of a resolved config (built by :data:`BENCH_PRESETS`).
+
+    For the angle output (:func:`output_kind`) the bench's model and plant are the same
+    torsional oscillator with ``y = phi1``; the sensor must then be ``"ideal"`` (the
+    encoder chain models a velocity measurement).
+
+    Parameters
+    ----------
+    cfg : dict
+        A resolved experiment config (:attr:`Experiment.config`).
+
+    Raises
+    ------
+    ConfigError
+        If the values give no valid bench (naming the field where one was changed).
+    """
+    if output_kind(cfg) == "angle" and cfg["bench"]["sensor"] != "ideal":
+        raise ConfigError(
+            "bench.sensor",
+            "the angle output (feedback relative_degree = 2) needs 'ideal' (the encoder chain "
+            f"models a velocity measurement), got {cfg['bench']['sensor']!r}",
         )
-    design = None
-    d = fb["design"]
-    if d is not None:
-        if d["g_max"] < d["g_min"]:
-            raise ConfigError(
-                "controller.feedback.design.g_max",
-                f"must be >= g_min = {d['g_min']}, got {d['g_max']}",
-            )
-        design = sampled_funnel_design(d["kappa0"], d["g_min"], d["g_max"], funnel, fb["lam"])
-    return SampledFunnelController(
+    return BENCH_PRESETS[cfg["bench"]["preset"]](cfg)
+
+
+FUNNELS: dict[str, Callable[[dict], Any]] = {
+    "exponential": lambda f: ExponentialFunnel(f["s"], f["q"], f["c"]),
+    "constant": lambda f: ConstantFunnel(f["c"]),
+}
+"""Funnel ``type`` -> builder from the resolved ``funnel`` table."""
+
+
+def _bandwidth(fb: dict) -> float:
+    return math.inf if fb["bandwidth"] is None else fb["bandwidth"]
+
+
+def _funnel_fb(fb: dict, ref: Reference, funnel: Any) -> Controller:
+    return FunnelController(ref, funnel, on_boundary=fb["on_boundary"], max_gain=fb["max_gain"])
+
+
+def _funnel_r_fb(fb: dict, ref: Reference, funnel: Any) -> Controller:
+    return HigherOrderFunnelController(
         ref,
         funnel,
-        lam=fb["lam"],
-        beta=fb["beta"],
-        design=design,
         relative_degree=fb["relative_degree"],
-        bandwidth=bandwidth,
-        on_tau_violation=d["on_tau_violation"] if d is not None else "warn",
+        bandwidth=_bandwidth(fb),
+        scale=fb["scale"],
         on_boundary=fb["on_boundary"],
         max_gain=fb["max_gain"],
     )
+
+
+def _sampled_fb(fb: dict, ref: Reference, funnel: Any) -> Controller:
+    d = fb["design"]
+    design = None
+    if d is not None:
+        design = sampled_funnel_design(d["kappa0"], d["g_min"], d["g_max"], funnel, fb["lam"])
+    try:
+        return SampledFunnelController(
+            ref,
+            funnel,
+            lam=fb["lam"],
+            beta=fb["beta"],
+            design=design,
+            relative_degree=fb["relative_degree"],
+            bandwidth=_bandwidth(fb),
+            on_tau_violation=d["on_tau_violation"] if d is not None else "warn",
+            on_boundary=fb["on_boundary"],
+            max_gain=fb["max_gain"],
+        )
+    except UserError as exc:
+        path = "controller.feedback.design" if d is not None else "controller.feedback"
+        raise ConfigError(path, str(exc)) from None
+
+
+FEEDBACKS: dict[str, Callable[[dict, Reference, Any], Controller]] = {
+    "funnel": _funnel_fb,
+    "funnel_r": _funnel_r_fb,
+    "sampled_funnel": _sampled_fb,
+}
+"""Feedback ``type`` -> builder ``(section, reference, funnel) -> controller``."""
+
+
+def _feedback(fb: dict, ref: Reference) -> Controller:
+    return FEEDBACKS[fb["type"]](fb, ref, FUNNELS[fb["funnel"]["type"]](fb["funnel"]))
+
+
+def _solver(f: dict, nominal: Any, ref: Reference, rate: float) -> ServoConstraintFeedforward:
+    try:
+        return ServoConstraintFeedforward(
+            nominal, ref, 1.0 / rate, method=f["method"], max_iter=f["max_iter"], tol=f["tol"]
+        )
+    except InconsistentInitialValues as exc:
+        raise ConfigError("reference", f"the feedforward cannot start on it: {exc}") from None
+
+
+def _online_ffw(f: dict, nominal: Any, ref: Reference, cfg: dict) -> Any:
+    return _solver(f, nominal, ref, float(cfg["rate"]))
+
+
+def _table_ffw(f: dict, nominal: Any, ref: Reference, cfg: dict) -> Any:
+    table_rate = f["table_rate"] or float(cfg["rate"])
+    solver = _solver(f, nominal, ref, table_rate)
+    try:
+        traj = solver.solve(float(cfg["duration"]) + 2.0 / table_rate)
+    except NewtonFailure as exc:
+        raise ConfigError(
+            "controller.feedforward",
+            f"the lookup table cannot be solved: {exc} (raise tol or max_iter)",
+        ) from None
+    except InconsistentInitialValues as exc:
+        raise ConfigError("reference", f"the feedforward cannot start on it: {exc}") from None
+    table = FeedforwardTable(traj, interpolation=f["interpolation"])
+    table.reference = ref
+    table.m = ref.m
+    return table
+
+
+FEEDFORWARD_MODES: dict[str, Callable[[dict, Any, Reference, dict], Any]] = {
+    "online": _online_ffw,
+    "table": _table_ffw,
+}
+"""Feedforward ``mode`` -> builder ``(section, nominal model, reference, config)``."""
 
 
 def build_controller(cfg: dict, reference: Reference | None = None) -> Controller:
@@ -323,7 +470,8 @@ def build_controller(cfg: dict, reference: Reference | None = None) -> Controlle
 
     A :class:`~servofunnel.core.twodof.TwoDOFController`, or a
     :class:`~servofunnel.core.feedforward.LearningFeedforward` when the feedforward has a
-    ``learning`` section.
+    ``learning`` section. Parts are built by :data:`FEEDFORWARD_MODES`, :data:`FEEDBACKS`
+    and :data:`FUNNELS`.
 
     Parameters
     ----------
@@ -331,34 +479,19 @@ def build_controller(cfg: dict, reference: Reference | None = None) -> Controlle
         A resolved experiment config (:attr:`Experiment.config`).
     reference : Reference, optional
         The reference to use (default: built from ``cfg``).
+
+    Raises
+    ------
+    ConfigError
+        Naming the config path whose value makes a part fail to build.
     """
     ref = reference or build_reference(cfg)
-    rate = float(cfg["rate"])
     c = cfg["controller"]
     ffw_part = None
     f = c["feedforward"]
     if f is not None:
         nominal = torsional_oscillator(**f["model"], output=output_kind(cfg))
-        if f["mode"] == "online":
-            ffw_part = ServoConstraintFeedforward(
-                nominal, ref, 1.0 / rate, method=f["method"], max_iter=f["max_iter"], tol=f["tol"]
-            )
-        else:
-            table_rate = f["table_rate"] or rate
-            solver = ServoConstraintFeedforward(
-                nominal,
-                ref,
-                1.0 / table_rate,
-                method=f["method"],
-                max_iter=f["max_iter"],
-                tol=f["tol"],
-            )
-            ffw_part = FeedforwardTable(
-                solver.solve(float(cfg["duration"]) + 2.0 / table_rate),
-                interpolation=f["interpolation"],
-            )
-            ffw_part.reference = ref
-            ffw_part.m = ref.m
+        ffw_part = FEEDFORWARD_MODES[f["mode"]](f, nominal, ref, cfg)
     fb = c["feedback"]
     fb_part = _feedback(fb, ref) if fb is not None else None
     learn = f["learning"] if f is not None else None
@@ -394,21 +527,29 @@ def build_controller(cfg: dict, reference: Reference | None = None) -> Controlle
     )
 
 
-def simulate_experiment(exp: Experiment) -> Result:
+def simulate_experiment(exp: Experiment, built: tuple[Any, Controller] | None = None) -> Result:
     """Build and simulate an experiment; the result carries the resolved config.
 
     Parameters
     ----------
     exp : Experiment
         The experiment.
+    built : (Bench, Controller), optional
+        What :func:`check_experiment` returned for ``exp`` (default: built here).
 
     Returns
     -------
     Result
+        With ``meta`` holding the name, description, group, resolved ``config`` and the
+        metric windows.
+
+    Raises
+    ------
+    ConfigError
+        If the bench or the controller cannot be built (see :func:`check_experiment`).
     """
     cfg = exp.config
-    bench = build_bench(cfg)
-    ctrl = build_controller(cfg)
+    bench, ctrl = built if built is not None else check_experiment(exp)
     sim = Simulator(bench, ctrl, cfg["rate"], stop_on_exit=cfg["stop_on_exit"])
     res = sim.run(cfg["duration"], cfg["seed"])
     meta = dict(res.meta)
@@ -428,64 +569,35 @@ def simulate_experiment(exp: Experiment) -> Result:
 def run_experiment(exp: Experiment, out: str | Path, *, figure: bool = True) -> Result:
     """Simulate ``exp`` and write ``out/timeseries.parquet``, ``out/run.json``, a figure.
 
-    Files are written atomically and the directory is marked complete last, so an
-    interrupted run never leaves a directory that looks finished.
+    The output directory is checked before the simulation, the run is written into a
+    staging directory and put in place complete (the policy of
+    :mod:`servofunnel.experiments.runs`), so an
+    interrupted run never leaves a directory that looks finished. The output directory,
+    then the bench and the controller (:func:`~.build.check_experiment`) are checked
+    before anything is simulated.
 
     Parameters
     ----------
     exp : Experiment
         The experiment.
     out : str or pathlib.Path
-        The run directory (created; existing files are replaced).
+        The run directory: new, empty, or holding a previous run (which is replaced).
     figure : bool
         Also draw ``figure.png`` (input, output, error with its funnel).
 
     Returns
     -------
     Result
-    """
-    out = Path(out)
-    res = simulate_experiment(exp)
-    res.save(out, complete=False)
-    if figure:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        fig = res.plot()
-        fig.suptitle(f"{exp.name}: {res.status}")
-        with atomic_writer(out / "figure.png") as fh:
-            fig.savefig(fh, dpi=110, format="png")
-        plt.close(fig)
-    mark_complete(out)
-    return res
-
-
-def show_run(directory: str | Path) -> str:
-    """Status, events and metrics of a run directory as text.
-
-    Parameters
-    ----------
-    directory : str or pathlib.Path
-        A directory written by :func:`run_experiment`.
 
     Raises
     ------
     UserError
-        If it holds no ``run.json``.
+        If ``out`` cannot take a run (before anything is simulated), or the experiment's
+        bench or controller cannot be built.
     """
-    d = Path(directory)
-    if not (d / "run.json").exists():
-        raise UserError(f"{d}: not a run directory (no run.json)")
-    info = json.loads((d / "run.json").read_text())
-    name = (info.get("config") or {}).get("name") or d.name
-    lines = [
-        f"run: {name}",
-        f"status: {info.get('status')}" + ("" if is_complete(d) else " (incomplete directory)"),
-    ]
-    for ev in info.get("events", []):
-        lines.append(f"event: {ev.get('kind')} at t = {ev.get('t')} s: {ev.get('message')}")
-    for k, v in (info.get("metrics") or {}).items():
-        lines.append(f"{k}: {np.nan if v is None else v:.6g}")
-    return "\n".join(lines) + "\n"
+    target = prepare_out(out)
+    check_disk(target, estimate_run_size(exp.config)[1])
+    built = check_experiment(exp)
+    res = simulate_experiment(exp, built)
+    write_run(res, target, name=exp.name, figure=figure)
+    return res

@@ -19,6 +19,7 @@ import numpy as np
 __all__ = [
     "PAPER_METRICS",
     "MetricsError",
+    "check_time_grid",
     "max_normalised_error",
     "paper_metrics",
     "rms",
@@ -34,15 +35,36 @@ class MetricsError(ValueError):
 PAPER_METRICS: tuple[str, ...] = ("u_sum_t", "e_sum_t", "sigma2_u_s", "e_sum_s")
 
 
-def _time_grid(t: np.ndarray) -> np.ndarray:
+def check_time_grid(t: np.ndarray, error: type[Exception] = MetricsError) -> np.ndarray:
+    """Return ``t`` as a float array after checking it is a sample grid.
+
+    Parameters
+    ----------
+    t : array_like
+        Sample instants.
+    error : type of Exception
+        Raised on a bad grid (default :class:`MetricsError`; results raise their own).
+
+    Returns
+    -------
+    numpy.ndarray, shape (N,)
+
+    Raises
+    ------
+    error
+        If ``t`` is not one-dimensional, not finite, or not strictly increasing.
+    """
     t = np.asarray(t, dtype=float)
     if t.ndim != 1:
-        raise MetricsError(f"t: must be one-dimensional, got shape {t.shape}")
+        raise error(f"t: must be one-dimensional, got shape {t.shape}")
     if not np.all(np.isfinite(t)):
-        raise MetricsError("t: must be finite")
+        raise error("t: must be finite")
     if t.size > 1 and not np.all(np.diff(t) > 0):
-        raise MetricsError("t: must be strictly increasing")
+        raise error("t: must be strictly increasing")
     return t
+
+
+_time_grid = check_time_grid
 
 
 def _signal(x: np.ndarray, n: int, name: str) -> np.ndarray:

@@ -42,7 +42,7 @@ from servofunnel.sim.files import (
     write_json_atomic,
     write_parquet_atomic,
 )
-from servofunnel.sim.metrics import paper_metrics
+from servofunnel.sim.metrics import check_time_grid, paper_metrics
 
 __all__ = [
     "EVENT_KINDS",
@@ -315,13 +315,7 @@ class Result:
         events: Iterable[Event] = (),
         meta: Mapping[str, Any] | None = None,
     ) -> None:
-        tt = np.array(t, dtype=np.float64, copy=True)
-        if tt.ndim != 1:
-            raise ResultError(f"t: must be one-dimensional, got shape {tt.shape}")
-        if not np.all(np.isfinite(tt)):
-            raise ResultError("t: must be finite")
-        if tt.size > 1 and not np.all(np.diff(tt) > 0):
-            raise ResultError("t: must be strictly increasing")
+        tt = np.array(check_time_grid(t, ResultError), dtype=np.float64, copy=True)
         tt.setflags(write=False)
         n = tt.size
         sig: dict[str, np.ndarray] = {}

@@ -58,13 +58,6 @@ Python), ``"compiled"`` (required), ``"python"`` (its ``step`` method, even if i
 block)."""
 
 
-def __getattr__(name: str) -> Any:  # the twin moved to sim/twin.py; old imports keep working
-    if name == "BenchTwin":
-        from servofunnel.sim.twin import BenchTwin
-
-        return BenchTwin
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
 
 _DRIVER_C = r"""
 #include <math.h>
