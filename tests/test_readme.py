@@ -89,3 +89,19 @@ def test_readme_realtime_commands_run(tmp_path):
     samples = int(re.search(r"^samples: (\d+)", shown, flags=re.M).group(1))
     assert status in ("ok", "left_funnel"), p.stdout
     assert (samples == 3001) if status == "ok" else (samples > 0), p.stdout
+
+
+def test_readme_after_make_demo_commands_run():
+    """The commands 'after make demo' start the CLI from the virtual environment."""
+    import subprocess
+
+    root = README.parent
+    sec = _section("## Two commands")
+    block = [b for b in re.findall(r"```sh\n(.*?)```", sec, flags=re.S) if ".venv/bin" in b][0]
+    venv = root / ".venv" / "bin"
+    if not (venv / "servofunnel").exists():
+        pytest.skip("no .venv in the checkout (installed elsewhere)")
+    p = subprocess.run(["bash", "-c", block], cwd=root, capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    assert "combined_P6_1kHz" in p.stdout  # the listing by path
+    assert "usage: servofunnel" in p.stdout  # --help after activating
