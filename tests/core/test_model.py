@@ -426,3 +426,82 @@ class TestFromSympy:
             MultibodyModel.from_sympy([x], [xd], [F], [[1]], [0], [[1]], [x], params=[c])
         with pytest.raises(ModelError, match=r"v must have shape \(1, 1\)"):
             MultibodyModel.from_sympy([x], [xd, c], [F], [[1]], [0], [[1]], [x])
+
+
+class TestFromSympyNames:
+    """Issue 20: string parameter keys, symbols with assumptions, output names."""
+
+    def _chain(self, **assumptions):
+        p1, p2, w1, w2, T = sp.symbols("phi1 phi2 w1 w2 T")
+        J1, J2, k, lam = sp.symbols("J1 J2 k lambda", **assumptions)
+        M = sp.diag(J1, J2)
+        f = [-k * (p1 - p2), k * (p1 - p2)]
+        return (p1, p2, w1, w2, T), M, f, (J1, J2, k, lam)
+
+    def test_string_keys_match_symbols_with_assumptions(self):
+        (p1, p2, w1, w2, T), M, f, _ = self._chain(positive=True)
+        model = MultibodyModel.from_sympy(
+            [p1, p2], [w1, w2], [T], M, f, [[1], [0]], [w2],
+            params={"J1": 0.1, "J2": 0.05, "k": 20.0},
+        )
+        assert model.param_names == ("J1", "J2", "k")
+        np.testing.assert_array_equal(model.p_default, [0.1, 0.05, 20.0])
+        Mq = np.asarray(model.functions["M"]([0, 0], model.p_default))
+        np.testing.assert_array_equal(np.diag(Mq), [0.1, 0.05])
+        # a sympy key without the assumptions of the expressions' symbol is matched by name
+        plain = MultibodyModel.from_sympy(
+            [p1, p2], [w1, w2], [T], M, f, [[1], [0]], [w2],
+            params={sp.Symbol("J1"): 0.1, "J2": 0.05, "k": 20.0},
+        )
+        assert plain.param_names == ("J1", "J2", "k")
+
+    def test_names_sympify_would_misread(self):
+        x, xd, F = sp.symbols("x x_dot F")
+        I, lam = sp.Symbol("I"), sp.Symbol("lambda")
+        model = MultibodyModel.from_sympy(
+            [x], [xd], [F], [[I]], [-lam * x], [[1]], [x], params={"I": 2.0, "lambda": 3.0}
+        )
+        assert model.param_names == ("I", "lambda")
+
+    def test_parameter_errors_are_clear(self):
+        (p1, p2, w1, w2, T), M, f, _ = self._chain()
+        J1p = sp.Symbol("J1", positive=True)
+        M2 = sp.diag(J1p + sp.Symbol("J1"), sp.Symbol("J2"))
+        with pytest.raises(ModelError, match="2 different symbols named 'J1'"):
+            MultibodyModel.from_sympy(
+                [p1, p2], [w1, w2], [T], M2, f, [[1], [0]], [w2],
+                params={"J1": 1.0, "J2": 1.0, "k": 1.0},
+            )
+        with pytest.raises(ModelError, match="parameter J1: value must be a number"):
+            MultibodyModel.from_sympy(
+                [p1, p2], [w1, w2], [T], M, f, [[1], [0]], [w2],
+                params={"J1": "heavy", "J2": 1.0, "k": 1.0},
+            )
+        with pytest.raises(ModelError, match="not a symbol name"):
+            MultibodyModel.from_sympy(
+                [p1, p2], [w1, w2], [T], M, f, [[1], [0]], [w2], params={"J 1": 1.0}
+            )
+
+    def test_output_names_from_expressions(self):
+        (p1, p2, w1, w2, T), M, f, _ = self._chain()
+        params = {"J1": 0.1, "J2": 0.05, "k": 20.0}
+        m1 = MultibodyModel.from_sympy([p1, p2], [w1, w2], [T], M, f, [[1], [0]], [w2], params)
+        assert m1.output_names == ("w2",)
+        m2 = MultibodyModel.from_sympy(
+            [p1, p2], [w1, w2], [T], M, f, [[1], [0]], [p1 - p2], params
+        )
+        assert m2.output_names == ("phi1 - phi2",)
+        m3 = MultibodyModel.from_sympy(
+            [p1, p2], [w1, w2], [T], M, f, [[1], [0]], [w2], params, output_names=["speed"]
+        )
+        assert m3.output_names == ("speed",)
+        kane, (_phi1, _phi2, w1k, _w2, Tk), _ = _kane_torsional()
+        mk = MultibodyModel.from_kane(
+            kane, [Tk], [w1k], params={"I1": 0.136, "I2": 0.12, "k": 33.6, "d": 0.016}
+        )
+        assert mk.output_names == ("phi1_dot",)
+        t = me.dynamicsymbols._t
+        mk2 = MultibodyModel.from_kane(
+            kane, [Tk], [_phi1.diff(t)], params={"I1": 0.136, "I2": 0.12, "k": 33.6, "d": 0.016}
+        )
+        assert mk2.output_names == ("phi1_dot",)

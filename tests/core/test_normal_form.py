@@ -246,3 +246,38 @@ def test_exact_inverse_against_index_reduction(n, m, r, seed):
     np.testing.assert_allclose(res.u, u_ref, atol=1e-7 * (1 + abs(u_ref).max()))
     # and the output is the reference
     np.testing.assert_allclose(res.x @ sys.C.T, np.array([derivs[0](s) for s in t]), atol=1e-12)
+
+
+# --------------------------------------------------------- rigid-body modes
+def test_rigid_body_mode_detected_with_reduced_verdict_and_hint():
+    """A free chain with a velocity output: 'critical' only through its rigid-body mode."""
+    from servofunnel.core.systems import mass_spring_chain
+
+    sys = mass_spring_chain(3, output="first_velocity", anchored=False, damping=0.1).linearize()
+    nf = byrnes_isidori(sys)
+    assert nf.minimum_phase == "critical"  # the eigenvalue 0 is real: the verdict stays honest
+    assert nf.rigid_modes.shape == (6, 1)
+    # the mode: all positions shifted equally, at rest
+    mode = nf.rigid_modes[:, 0] / nf.rigid_modes[0, 0]
+    np.testing.assert_allclose(mode, [1, 1, 1, 0, 0, 0], atol=1e-12)
+    assert nf.reduced_minimum_phase == "minimum phase"
+    assert "rigid-body mode" in nf.verdict and "reduced: minimum phase" in nf.verdict
+    assert "reduce(" in nf.verdict
+    red = byrnes_isidori(sys.reduce(nf.reduction()))
+    assert red.minimum_phase == "minimum phase" and red.rigid_modes.shape[1] == 0
+    # eigenvalues other than the rigid mode's 0 are kept
+    np.testing.assert_allclose(
+        np.sort_complex(red.zero_dynamics_eigenvalues),
+        np.sort_complex(nf.zero_dynamics_eigenvalues[np.abs(nf.zero_dynamics_eigenvalues) > 1e-9]),
+        atol=1e-10,
+    )
+
+
+def test_no_rigid_mode_no_hint():
+    crit = byrnes_isidori(LinearSystem([[0, 1], [-1, 0], ], [0, 1], [1, 0]))
+    assert crit.rigid_modes.shape[1] == 0
+    # the double integrator with velocity output: its 0 zero is a rigid mode (position unseen)
+    di = byrnes_isidori(LinearSystem([[0, 1], [0, 0]], [0, 1], [0, 1]))
+    assert di.rigid_modes.shape[1] == 1 and di.reduced_minimum_phase == "minimum phase"
+    osc = byrnes_isidori(LinearSystem([[0, 1, 0], [0, 0, 1], [-1, -4, -1]], [0, 0, 1], [4, 0, 1]))
+    assert osc.rigid_modes.shape[1] == 0 and osc.verdict == "critical"

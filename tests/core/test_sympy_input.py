@@ -10,7 +10,7 @@ from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 from sympy.physics import mechanics as me
 
-from servofunnel.core.model import ModelError
+from servofunnel.core.model import ModelError, MultibodyModel
 from servofunnel.core.sympy_input import (
     SympyTranslationError,
     casadi_symbols,
@@ -140,6 +140,64 @@ def test_errors_name_the_construct():
         casadi_symbols([x, x])
 
 
+# ------------------------------------------------ complex parts, real arithmetic
+def test_complex_parts_sympy_inserts_are_read_for_real_arguments():
+    """SymPy rewrites Abs(exp(sin(x))) with re/im for symbols without assumptions."""
+    e = sp.Abs(sp.exp(sp.sin(x)))
+    assert e.has(sp.re) and e.has(sp.im)  # what made the translator fail (issue 22)
+    for xv in (-1.7, 0.3, 2.0):
+        assert _eval(e, {x: xv}) == pytest.approx(np.exp(np.sin(xv)), rel=1e-15)
+    f = sp.re(x * y) + 3 * sp.im(x) + sp.conjugate(y) + sp.arg(x)
+    assert _eval(f, {x: -0.5, y: 2.0}) == pytest.approx(-1.0 + 2.0 + np.pi, rel=1e-15)
+    assert _eval(sp.arg(x), {x: 0.5, y: 0.0}) == 0.0
+
+
+def test_derivatives_sympy_leaves_unevaluated():
+    """d/dx Abs(x) = (re(x) Derivative(re(x), x) + im(x) Derivative(im(x), x)) sign(x) / x."""
+    d = sp.diff(sp.Abs(x), x)
+    assert d.has(sp.Derivative)
+    for xv in (-0.7, 1.3):
+        assert _eval(d, {x: xv}) == pytest.approx(np.sign(xv), rel=1e-15)
+    d2 = sp.diff(sp.Abs(x * y + sp.sin(x)), x)
+    for xv, yv in ((0.4, 2.0), (-0.4, 2.0), (1.1, -3.0)):
+        g = xv * yv + np.sin(xv)
+        assert _eval(d2, {x: xv, y: yv}) == pytest.approx(np.sign(g) * (yv + np.cos(xv)))
+
+
+def test_distributions_and_piecewise_sympy_produces():
+    _, table = casadi_symbols([x, y])
+    with pytest.raises(SympyTranslationError, match=r"DiracDelta.*distribution"):
+        sympy_to_casadi(sp.diff(sp.Heaviside(x), x), table, label="f")
+    with pytest.raises(SympyTranslationError, match="distribution"):
+        sympy_to_casadi(sp.diff(sp.sign(x), x), table, label="f")
+    # Min/Max derivatives are Heaviside expressions; Abs rewritten as Piecewise
+    dmin = sp.diff(sp.Min(x, y**2), x)
+    for xv, yv in ((0.5, 2.0), (3.0, 1.0)):
+        assert _eval(dmin, {x: xv, y: yv}) == (1.0 if xv < yv**2 else 0.0)
+    pw = sp.Abs(x).rewrite(sp.Piecewise)
+    assert _eval(pw, {x: -2.5, y: 0.0}) == 2.5
+    ite = sp.Piecewise((x, sp.ITE(x > 0, y > 0, y < -1)), (-1, True))
+    assert _eval(ite, {x: 1.0, y: 1.0}) == 1.0 and _eval(ite, {x: -1.0, y: 1.0}) == -1.0
+    assert _eval(ite, {x: -1.0, y: -2.0}) == -1.0
+    xor = sp.Piecewise((1, sp.Xor(x > 0, y > 0)), (0, True))
+    assert [_eval(xor, {x: a, y: b}) for a, b in ((1, 1), (1, -1), (-1, 1), (-1, -1))] == [
+        0,
+        1,
+        1,
+        0,
+    ]
+
+
+def test_from_sympy_with_abs_friction_and_kane_abs():
+    """A model whose expressions hold Abs of a velocity builds and evaluates."""
+    th, om, tau = sp.symbols("th om tau")
+    model = MultibodyModel.from_sympy(
+        [th], [om], [tau], [[1.0]], [-sp.Abs(sp.exp(sp.sin(om))) * om], [[1.0]], [om]
+    )
+    a = model.functions["acc"]([0.1], [0.7], [0.0], [])
+    assert float(a) == pytest.approx(-np.exp(np.sin(0.7)) * 0.7, rel=1e-14)
+
+
 # --------------------------------------------------------- property test
 _leaves = st.sampled_from([x, y, z, sp.Integer(2), sp.Rational(1, 3), sp.Float(0.75)])
 _unary = [sp.sin, sp.cos, sp.tanh, sp.atan, sp.Abs, lambda e: sp.exp(sp.sin(e)),
@@ -155,7 +213,7 @@ def _extend(children):
     )
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60, deadline=None, derandomize=True)
 @given(
     expr=st.recursive(_leaves, _extend, max_leaves=10),
     pt=st.tuples(*[st.floats(-2, 2, allow_nan=False) for _ in range(3)]),

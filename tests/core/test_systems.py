@@ -290,3 +290,73 @@ class TestChain:
             chain_flat_input({"m1": 1, "m2": 1, "k1": 1}, np.zeros(5))
         with pytest.raises(ModelError, match="contain the masses"):
             chain_flat_input({"k1": 1}, np.zeros(3))
+
+
+# ------------------------------------------------------------------ cranes
+class TestCranes:
+    """The planar crane (issue 17): flat inverse, servo-constraint feedforward, refusals."""
+
+    @staticmethod
+    def ref():
+        from servofunnel.core.reference import PolynomialTransition
+
+        return PolynomialTransition([0.0, -0.5], [1.0, -0.3], 0.0, 3.0)
+
+    def test_flat_inverse_drives_the_model_onto_the_reference(self):
+        """Independent: the flat input, integrated through the model by scipy, tracks."""
+        from scipy.integrate import solve_ivp
+
+        from servofunnel.core.systems import planar_crane, planar_crane_flat
+
+        model = planar_crane()
+        ref = self.ref()
+
+        def flat(t):
+            Y = np.stack([np.asarray(ref(t, k), dtype=float) for k in range(5)])
+            return planar_crane_flat(model, Y)
+
+        q0, v0, _ = flat(0.0)
+        np.testing.assert_allclose(q0, model.q0, atol=1e-12)  # rest: T = ml g, L = 0.5
+        ode = model.functions["ode"]
+        p = model.p_default
+        sol = solve_ivp(
+            lambda t, x: np.asarray(ode(x, flat(t)[2], p), dtype=float).reshape(-1),
+            (0.0, 3.5), np.concatenate([q0, v0]), rtol=1e-11, atol=1e-12, method="DOP853",
+            dense_output=True,
+        )
+        ts = np.linspace(0.0, 3.5, 36)
+        h = model.functions["h"]
+        for t in ts:
+            x = sol.sol(t)
+            y = np.asarray(h(x[:4], x[4:], p), dtype=float).reshape(-1)
+            np.testing.assert_allclose(y, ref(t), atol=1e-7)
+
+    def test_relative_degree_and_refusal_without_extension(self):
+        from servofunnel.core.feedforward import IllPosedOutput, ServoConstraintFeedforward
+        from servofunnel.core.systems import planar_crane
+
+        assert planar_crane().relative_degree() == (4, 4)
+        with pytest.raises(IllPosedOutput, match="planar_crane_unextended"):
+            ServoConstraintFeedforward(planar_crane(extended=False), self.ref(), 1e-3)
+        with pytest.raises(ModelError, match="ml must be finite and > 0"):
+            planar_crane(ml=-1.0)
+
+    def test_feedforward_matches_the_flat_inverse(self):
+        """Exact to rounding at 1 kHz and finer (flat: no truncation error), Newton converges."""
+        from servofunnel.core.feedforward import ServoConstraintFeedforward
+        from servofunnel.core.systems import planar_crane, planar_crane_flat
+
+        model = planar_crane()
+        ref = self.ref()
+        for method, dt in (("bdf2", 1e-3), ("euler", 2.5e-4)):
+            ff = ServoConstraintFeedforward(model, ref, dt, method=method)
+            assert ff.relative_degree == (4, 4) and ff.formulation == "projected"
+            tr = ff.solve(4.0)
+            assert tr.converged.all() and tr.well_posed.all()
+            Y = np.stack([ref(tr.t + dt, k).T for k in range(5)])
+            q, _, u = planar_crane_flat(model, Y)
+            peak = np.abs(u).max(axis=1)  # 1.45 N, 1.57 N/s^2
+            err = np.abs(tr.u - u.T).max(axis=0)
+            assert np.all(err < 1e-8 * peak), err  # measured <= 1.3e-10
+            # the winch's tension command is the coordinate T of the solution
+            np.testing.assert_allclose(tr.q[1:, 3], q[3, :-1], atol=1e-9)

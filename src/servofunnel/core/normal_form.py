@@ -154,6 +154,12 @@ class NormalForm:
     tol : float
         Tolerance for the verdict (an eigenvalue with ``|Re| <= tol * max(1, |lambda|)``
         is on the imaginary axis).
+    rigid_modes : numpy.ndarray, shape (n, k)
+        Orthonormal columns spanning the rigid-body modes the output does not see,
+        ``ker A ∩ ker C`` (e.g. the common rotation of a free drive train with a
+        velocity output): each adds a zero-dynamics eigenvalue 0, which makes the verdict
+        ``'critical'`` although :meth:`LinearSystem.reduce
+        <servofunnel.core.linear.LinearSystem.reduce>` removes it exactly.
     """
 
     R: np.ndarray
@@ -165,6 +171,7 @@ class NormalForm:
     Xi: np.ndarray
     r: int
     tol: float = 1e-9
+    rigid_modes: np.ndarray | None = None
 
     @property
     def m(self) -> int:
@@ -200,6 +207,58 @@ class NormalForm:
         if np.any(np.abs(ev.real) <= margin):
             return "critical"
         return "minimum phase"
+
+    @property
+    def reduced_minimum_phase(self) -> Verdict:
+        """The verdict of the zero dynamics without the :attr:`rigid_modes`.
+
+        One eigenvalue 0 per rigid-body mode is removed from
+        :attr:`zero_dynamics_eigenvalues`; this is the verdict of the system reduced by
+        :meth:`reduction` (the reduction is exact).
+        """
+        ev = list(self.zero_dynamics_eigenvalues)
+        for _ in range(0 if self.rigid_modes is None else self.rigid_modes.shape[1]):
+            if ev:
+                ev.pop(int(np.argmin(np.abs(ev))))
+        ev_a = np.asarray(ev, dtype=complex)
+        margin = self.tol * np.maximum(1.0, np.abs(ev_a))
+        if np.any(ev_a.real > margin):
+            return "non-minimum phase"
+        if np.any(np.abs(ev_a.real) <= margin):
+            return "critical"
+        return "minimum phase"
+
+    def reduction(self) -> np.ndarray:
+        """A map ``W`` (orthonormal rows) onto coordinates without the rigid-body modes.
+
+        ``sys.reduce(W)`` is exact (``ker W`` is the span of :attr:`rigid_modes`, which is
+        ``A``-invariant and unseen by ``C``). For a drive train, the shaft twists
+        ``phi_i - phi_{i+1}`` with the velocities span the same coordinates and may be
+        passed instead.
+
+        Returns
+        -------
+        numpy.ndarray, shape (n - k, n)
+        """
+        n = self.Xi.shape[1]
+        if self.rigid_modes is None or self.rigid_modes.shape[1] == 0:
+            return np.eye(n)
+        return scipy.linalg.null_space(self.rigid_modes.T).T
+
+    @property
+    def verdict(self) -> str:
+        """The verdict in words, with the hint to ``reduce()`` when rigid-body modes decide it."""
+        v = self.minimum_phase
+        k = 0 if self.rigid_modes is None else self.rigid_modes.shape[1]
+        if v != "critical" or k == 0:
+            return v
+        red = self.reduced_minimum_phase
+        return (
+            f"critical, because of {k} rigid-body mode(s) the output does not see (zero "
+            f"eigenvalue(s) of the zero dynamics, e.g. a common rotation of a free chain); "
+            f"reduced: {red}. Reduce the model to coordinates without them, e.g. the shaft "
+            "twists and velocities: sys.reduce(W) with W = normal_form.reduction()"
+        )
 
     @property
     def is_minimum_phase(self) -> bool:
@@ -443,4 +502,11 @@ def byrnes_isidori(sys: LinearSystem, basis=None, tol: float = 1e-10) -> NormalF
         N=N,
         Xi=Xi,
         r=r,
+        rigid_modes=_rigid_modes(A, C, tol),
     )
+
+
+def _rigid_modes(A: np.ndarray, C: np.ndarray, tol: float) -> np.ndarray:
+    """Orthonormal basis of ``ker A ∩ ker C`` (modes at rest that the output does not see)."""
+    scale = max(1.0, float(np.max(np.abs(A), initial=0.0)), float(np.max(np.abs(C), initial=0.0)))
+    return scipy.linalg.null_space(np.vstack([A, C]) / scale, rcond=max(tol, 1e-12))

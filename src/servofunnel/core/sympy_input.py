@@ -374,7 +374,8 @@ def _resolve_parameters(params, exprs: Sequence[Any]) -> list[tuple[Any, float]]
         if not (isinstance(item, tuple) and len(item) == 2):
             raise ModelError(f"params[{i}] must be a pair (sympy symbol or name, value)")
         key, val = item
-        if isinstance(key, str):
+        by_name = isinstance(key, str)
+        if by_name:
             if not key.isidentifier():
                 raise ModelError(f"params[{i}]: {key!r} is not a symbol name")
             key = sp.Symbol(key)
@@ -382,9 +383,9 @@ def _resolve_parameters(params, exprs: Sequence[Any]) -> list[tuple[Any, float]]
             raise ModelError(f"params[{i}]: {key!r} is not a sympy symbol or a name")
         if isinstance(key, sp.Symbol):
             same = list(dict.fromkeys(free.get(key.name, [])))
-            if key not in same and len(same) == 1:
+            if (by_name or key not in same) and len(same) == 1:
                 key = same[0]
-            elif key not in same and len(same) > 1:
+            elif (by_name or key not in same) and len(same) > 1:
                 raise ModelError(
                     f"params[{i}]: the expressions hold {len(same)} different symbols named "
                     f"{key.name!r} (with different assumptions); pass the symbol itself"

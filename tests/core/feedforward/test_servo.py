@@ -20,11 +20,12 @@ from scipy.integrate import solve_ivp
 
 from servofunnel.core.feedforward import (
     FeedforwardTable,
+    IllPosedOutput,
     InconsistentInitialValues,
     NewtonFailure,
     ServoConstraintFeedforward,
 )
-from servofunnel.core.model import MultibodyModel
+from servofunnel.core.model import ModelError, MultibodyModel
 from servofunnel.core.reference import CallableReference, PolynomialTransition, paper_reference
 
 I1, I2, K, D = 0.136, 0.12, 33.6, 0.016
@@ -390,3 +391,214 @@ def test_condition_numbers_documented():
     ff = ServoConstraintFeedforward(torsional(), paper_reference(), 1e-3)
     c, cs = ff.condition_numbers()
     assert cs < c and cs < 10
+
+
+# ------------------------------------------------- issue 10: time and parameters
+def test_step_refuses_a_non_finite_time():
+    ff = ServoConstraintFeedforward(torsional(), paper_reference(), 1e-3)
+    for bad in (float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="does not match the solver's time"):
+            ff.step(bad)
+    assert ff.steps_done == 0  # nothing was solved
+    ff.step(0.0)
+    assert ff.steps_done == 1
+
+
+def test_parameter_vector_validated_like_the_model_values():
+    model = torsional(params=True)
+    ref = paper_reference()
+    with pytest.raises(ModelError, match=r"caused by I1 = -0.136.*not positive definite"):
+        ServoConstraintFeedforward(model, ref, 1e-3, p=[-I1, I2, K, D])
+    with pytest.raises(ModelError, match="parameter I2 of model torsional must be finite, got nan"):
+        ServoConstraintFeedforward(model, ref, 1e-3, p=[I1, np.nan, K, D])
+    with pytest.raises(ModelError, match="must have 4 entries, got 3"):
+        ServoConstraintFeedforward(model, ref, 1e-3, p=[I1, I2, K])
+    with pytest.raises(ModelError, match="must hold 4 numbers"):
+        ServoConstraintFeedforward(model, ref, 1e-3, p=["a", I2, K, D])
+    # a valid vector other than the default is used
+    ff = ServoConstraintFeedforward(model, ref, 1e-3, p=[2 * I1, I2, K, D])
+    np.testing.assert_array_equal(ff.p, [2 * I1, I2, K, D])
+
+
+# ------------------------------------ issue 17: index reduction, any relative degree
+def chain3() -> MultibodyModel:
+    """Three unit masses, unit springs, anchored; output the middle position (r = 4).
+
+    Unlike the two-mass chain, the output leaves internal dynamics (the third mass), so
+    the projected scheme has a truncation error of the method's order.
+    """
+    q, v, u = ca.SX.sym("x", 3), ca.SX.sym("w", 3), ca.SX.sym("F", 1)
+    f = ca.vertcat(-q[0] - (q[0] - q[1]), (q[0] - q[1]) - (q[1] - q[2]), q[1] - q[2])
+    return MultibodyModel(q, v, u, ca.DM.eye(3), f, ca.DM([1, 0, 0]), q[1], name="chain3")
+
+
+def exact_chain3(ref, t: np.ndarray) -> np.ndarray:
+    """x3'' = y - x3 (solve_ivp), x1 = y + y'' + (y - x3), u = x1'' + x1 + (x1 - y)."""
+    sol = solve_ivp(
+        lambda s, x: [x[1], ref(s)[0] - x[0]], (0.0, t[-1]), [0.0, 0.0], t_eval=t,
+        rtol=1e-13, atol=1e-15, method="DOP853",
+    )
+    x3 = sol.y[0]
+    y, y2, y4 = ref(t)[:, 0], ref(t, 2)[:, 0], ref(t, 4)[:, 0]
+    x1 = y + y2 + (y - x3)
+    x1dd = y2 + y4 + (y2 - (y - x3))
+    return x1dd + x1 + (x1 - y)
+
+
+HALVINGS = (2e-3, 1e-3, 5e-4, 2.5e-4, 1.25e-4)
+
+
+@pytest.mark.parametrize(("method", "ratio"), [("euler", 2.0), ("bdf2", 4.0)])
+def test_projected_relative_degree_four_converges_at_the_method_order(method, ratio):
+    """r = 4 with internal dynamics: error halves (Euler) / quarters (BDF2) down to 0.125 ms."""
+    ref = PolynomialTransition(0.0, 1.0, 0.0, 2.0)
+    model = chain3()
+    errs, ests = [], []
+    for dt in HALVINGS:
+        ff = ServoConstraintFeedforward(model, ref, dt, method=method)
+        assert ff.formulation == "projected" and ff.relative_degree == (4,)
+        tr = ff.solve(5.0)
+        assert tr.converged.all()
+        errs.append(float(np.max(np.abs(tr.u[:, 0] - exact_chain3(ref, tr.t + dt)))))
+        ests.append(tr.error_estimate_max)
+    print(f"chain3 r=4 {method}: {errs}")
+    for coarse, fine in itertools.pairwise(errs):
+        assert coarse / fine == pytest.approx(ratio, rel=0.02)
+    # the step-doubling estimate is the error to within 2 % (asymptotic regime)
+    np.testing.assert_allclose(ests, errs, rtol=0.02)
+    u_peak = 100.1  # max |u_exact| of this transition (measured, 100.09)
+    if method == "bdf2":
+        assert errs[1] < 1e-3 * u_peak  # 1 kHz: 3.7e-5 of a 100 N peak
+
+
+def test_projected_flat_chain_is_exact_to_rounding():
+    """No internal dynamics (flat output): no truncation error at any step, any method."""
+    ref = PolynomialTransition(0.0, 1.0, 0.0, 2.0)
+    u_peak = np.abs(exact_chain(ref, np.linspace(0, 2, 2001))).max()
+    for method in ("euler", "bdf2"):
+        for dt in (2e-3, 1.25e-4):
+            err = max_input_error(chain(), ref, exact_chain, dt, 5.0, method)
+            assert err < 1e-11 * u_peak  # measured <= 1.2e-10 of 106 N
+
+
+def test_projected_is_well_conditioned_where_direct_is_not():
+    ref = PolynomialTransition(0.0, 1.0, 0.0, 2.0)
+    direct = ServoConstraintFeedforward(chain(), ref, 1e-3, formulation="direct")
+    proj = ServoConstraintFeedforward(chain(), ref, 1e-3, formulation="projected")
+    assert direct.condition_numbers()[1] > 1e9  # ~dt^-4
+    assert proj.condition_numbers()[1] < 1e4
+
+
+def test_projected_needs_reference_derivatives():
+    pr = PolynomialTransition(0.0, 1.0, 0.0, 2.0)
+    cref = CallableReference(lambda t: pr(t), 1, derivatives=[lambda t: pr(t, 1)], vectorized=True)
+    with pytest.raises(ValueError, match="derivatives up to order"):
+        ServoConstraintFeedforward(torsional("angle"), cref, 1e-3, formulation="projected")
+
+
+def test_projected_with_a_reference_evaluated_in_numpy_matches_compiled():
+    pr = PolynomialTransition(0.0, 1.0, 0.0, 2.0)
+    cref = CallableReference(
+        lambda t: pr(t), 1, derivatives=[lambda t, k=k: pr(t, k) for k in (1, 2, 3, 4)],
+        vectorized=True,
+    )
+    a = ServoConstraintFeedforward(chain3(), pr, 1e-3).solve(2.0)
+    ffb = ServoConstraintFeedforward(chain3(), cref, 1e-3)
+    assert not ffb.reference_compiled
+    b = ffb.solve(2.0)
+    np.testing.assert_allclose(b.u, a.u, rtol=0, atol=1e-9)
+    online = np.array([ffb.step().copy() for _ in range(100)])
+    assert np.array_equal(online, b.u[:100])
+    py = ServoConstraintFeedforward(chain3(), pr, 1e-3, backend="python").solve(2.0)
+    np.testing.assert_allclose(py.u, a.u, rtol=0, atol=1e-10)
+
+
+def test_error_estimate_flags_above_tolerance():
+    ref = paper_reference()
+    tr = ServoConstraintFeedforward(torsional(), ref, 1e-3, error_tol=1e-3).solve(15.0)
+    err = np.abs(tr.u[:, 0] - exact_velocity_output(ref, tr.t + 1e-3))
+    assert tr.error_estimate.shape == tr.u.shape
+    assert tr.error_estimate_max == pytest.approx(err.max(), rel=0.05)
+    assert not tr.estimate_exceeds
+    tight = ServoConstraintFeedforward(torsional(), ref, 1e-3, error_tol=1e-5).solve(15.0)
+    assert tight.estimate_exceeds
+    assert np.isnan(ServoConstraintFeedforward(torsional(), ref, 1e-3).solve(
+        1.0, estimate_error=False).error_estimate_max)
+
+
+# ------------------------------------------------------ issue 17: well-posedness
+def test_single_input_crane_refused_at_every_step():
+    """The crane of issue 17: relative degree 4 at theta = 0, 2 anywhere else."""
+    from servofunnel.core.systems import cart_pendulum_crane
+
+    ref = PolynomialTransition(0.0, 1.0, 0.0, 3.0, smoothness=7)
+    for dt in HALVINGS:
+        with pytest.raises(IllPosedOutput, match="no well-defined relative degree") as info:
+            ServoConstraintFeedforward(cart_pendulum_crane(), ref, dt)
+        err = info.value
+        assert err.degree == (4,) and err.degree_here == (2,)
+        assert "4 at the point and 2 in every neighbourhood" in str(err)
+        assert "q = [0.0, 0.0]" in str(err)
+
+
+def test_single_input_crane_from_kane_refused():
+    """The new user's route: the same crane through sympy.physics.mechanics."""
+    sp = pytest.importorskip("sympy")
+    me = pytest.importorskip("sympy.physics.mechanics")
+    t = me.dynamicsymbols._t
+    x, th, xd, thd, F = me.dynamicsymbols("x theta xd thetad F")
+    mc, ml, l, g = sp.symbols("mc ml l g")
+    N = me.ReferenceFrame("N")
+    O = me.Point("O")
+    O.set_vel(N, 0)
+    cart = O.locatenew("C", x * N.x)
+    cart.set_vel(N, xd * N.x)
+    P = cart.locatenew("P", l * sp.sin(th) * N.x - l * sp.cos(th) * N.y)
+    P.set_vel(N, P.pos_from(O).dt(N).subs({x.diff(t): xd, th.diff(t): thd}))
+    kane = me.KanesMethod(
+        N, q_ind=[x, th], u_ind=[xd, thd], kd_eqs=[x.diff(t) - xd, th.diff(t) - thd]
+    )
+    kane.kanes_equations(
+        [me.Particle("cart", cart, mc), me.Particle("load", P, ml)],
+        [(cart, F * N.x), (P, -ml * g * N.y)],
+    )
+    model = MultibodyModel.from_kane(
+        kane, [F], [x + l * sp.sin(th)], params={"mc": 1.0, "ml": 0.2, "l": 0.5, "g": 9.81}
+    )
+    assert model.relative_degree() == (4,)  # pointwise: what misled the user
+    with pytest.raises(IllPosedOutput, match="relative degree is 4 at the point and 2"):
+        ServoConstraintFeedforward(model, PolynomialTransition(0.0, 1.0, 0.0, 3.0), 1e-3)
+
+
+def lever() -> MultibodyModel:
+    """u acts through cos(q): the decoupling matrix cos(q) vanishes at q = pi/2."""
+    q, v, u = ca.SX.sym("q"), ca.SX.sym("v"), ca.SX.sym("u")
+    return MultibodyModel(q, v, u, ca.DM([[1.0]]), -0.1 * v, ca.cos(q), q, name="lever")
+
+
+def test_singularity_along_the_trajectory_stops_the_solve_with_time_and_state():
+    ref = PolynomialTransition(0.0, 2.0, 0.0, 2.0)
+    t_star = 1.19873289322492  # y_ref(t*) = pi/2 (brentq)
+    for dt in (1e-3, 1.25e-4):
+        with pytest.raises(IllPosedOutput, match=r"ill-posed at t = .*decoupling matrix") as info:
+            ServoConstraintFeedforward(lever(), ref, dt).solve(3.0)
+        err = info.value
+        assert t_star <= err.t < t_star + dt + 1e-12  # the first state past the singularity
+        assert err.q[0] == pytest.approx(ref(err.t)[0], abs=1e-9) and err.q[0] > np.pi / 2
+        assert err.degree == (2,)
+        online = ServoConstraintFeedforward(lever(), ref, dt)
+        with pytest.raises(IllPosedOutput) as info2:
+            for _ in range(round(3.0 / dt)):
+                online.step()
+        assert info2.value.t == err.t
+        flag = ServoConstraintFeedforward(lever(), ref, dt, on_ill_posed="flag", on_failure="flag")
+        tr = flag.solve(3.0)
+        bad = np.flatnonzero(~tr.well_posed)
+        assert bad.size >= 1 and tr.t[bad[0]] + dt == pytest.approx(err.t)
+
+
+def test_constant_decoupling_is_checked_once():
+    ff = ServoConstraintFeedforward(torsional(), paper_reference(), 1e-3)
+    assert not ff.lie.state_dependent
+    lev = ServoConstraintFeedforward(lever(), PolynomialTransition(0, 1, 0, 1), 1e-3)
+    assert lev.lie.state_dependent

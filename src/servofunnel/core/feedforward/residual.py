@@ -59,7 +59,7 @@ import casadi as ca
 import numpy as np
 
 from servofunnel.core.kernels import KernelLibrary, compile_functions
-from servofunnel.core.model import MultibodyModel
+from servofunnel.core.model import ModelError, MultibodyModel
 
 __all__ = [
     "FORMULATIONS",
@@ -217,15 +217,21 @@ def lie_structure(
                 break
             if big > tol:
                 far = int(np.argmax(there))
+                try:
+                    at_point = model.relative_degree(q0, v0, p, tol=tol)[i]
+                    said = f"{at_point} at the point"
+                except ModelError:
+                    at_point, said = 0, "undefined at the point"
                 raise IllPosedOutput(
                     f"output {model.output_names[i]!r} of model {model.name} has no well-defined "
                     f"relative degree at q = {np.asarray(q0).tolist()}, v = "
                     f"{np.asarray(v0).tolist()}: its input coefficient of order {k} vanishes "
                     f"there but not nearby (|L_g L_f^{k - 1} h| = {there[far]:.3g} at q = "
-                    f"{near[far][:n].tolist()}), so the relative degree is > {k} at the point "
-                    f"and {k} in every neighbourhood: the servo-constraint problem is singular "
-                    "(choose another output, e.g. one with a constant relative degree)",
-                    degree=(k + 1,),
+                    f"{near[far][:n].tolist()}), so the relative degree is {said} and {k} in "
+                    "every neighbourhood: the servo-constraint problem is singular (choose "
+                    "another output, one with the same relative degree around the initial "
+                    "point, or a dynamic extension)",
+                    degree=(at_point,),
                     degree_here=(k,),
                     q=q0,
                     v=v0,

@@ -270,7 +270,10 @@ class ServoConstraintFeedforward:
 
         # decoupling matrix at the initial point (the scale of the singularity test)
         D0, _ = self.lie.check(self.q0, self.v0, self.p)
-        self._sigma0 = float(np.linalg.svd(np.atleast_2d(np.asarray(D0)), compute_uv=False)[-1])
+        D0 = np.atleast_2d(np.asarray(D0, dtype=float))
+        self._sigma0 = float(np.linalg.svd(D0, compute_uv=False)[-1])
+        self._det0 = float(np.linalg.det(D0))
+        self._det_prev = self._det0
 
         # buffers (shared by both paths)
         self._pbuf = np.zeros(max(1, self.p.size))
@@ -340,15 +343,13 @@ class ServoConstraintFeedforward:
         Js = self.row_scale[:, None] * J * self.col_scale[None, :]
         return float(np.linalg.cond(J)), float(np.linalg.cond(Js))
 
-    def _ill_posed(self, q: np.ndarray, v: np.ndarray) -> str | None:
-        """Why the relative degree does not hold at ``(q, v)``, or ``None``."""
-        D, low = self.lie.check(q, v, self.p)
-        D = np.atleast_2d(np.asarray(D, dtype=float))
-        low = np.asarray(low, dtype=float).reshape(-1)
+    def _ill_posed(self, D: np.ndarray, low: np.ndarray, det_prev: float) -> str | None:
+        """Why the relative degree does not hold for the decoupling matrix ``D`` and the
+        lower-order coefficients ``low`` (``det_prev``: ``det D`` at the previous state)."""
         if not (np.all(np.isfinite(D)) and np.all(np.isfinite(low))):
             return "the decoupling matrix is not finite"
         scale = max(1.0, float(np.max(np.abs(D), initial=0.0)))
-        if low.size and np.max(np.abs(low)) > 1e-9 * scale:
+        if low.size and not np.max(np.abs(low)) <= 1e-9 * scale:
             return (
                 f"a lower-order input coefficient is non-zero ({np.max(np.abs(low)):.3g}): "
                 "the relative degree dropped"
@@ -359,7 +360,21 @@ class ServoConstraintFeedforward:
                 f"the decoupling matrix is near-singular (smallest singular value {smin:.3g}, "
                 f"{self._sigma0:.3g} at t0; singular_tol = {self.singular_tol:g})"
             )
+        if np.sign(np.linalg.det(D)) != np.sign(det_prev):
+            return (
+                "the decoupling matrix changed the sign of its determinant since the previous "
+                "step: it was singular in between"
+            )
         return None
+
+    def _check_state(
+        self, q: np.ndarray, v: np.ndarray, det_prev: float
+    ) -> tuple[str | None, float]:
+        D, low = self.lie.check(q, v, self.p)
+        D = np.atleast_2d(np.asarray(D, dtype=float))
+        low = np.asarray(low, dtype=float).reshape(-1)
+        why = self._ill_posed(D, low, det_prev)
+        return why, float(np.linalg.det(D)) if np.all(np.isfinite(D)) else det_prev
 
     def _ill_posed_error(self, t: float, q: np.ndarray, v: np.ndarray, why: str):
         try:
@@ -447,6 +462,7 @@ class ServoConstraintFeedforward:
         self._z[2 * self.n : 2 * self.n + self.m] = self.u0
         self.any_failed = False
         self.any_ill_posed = False
+        self._det_prev = self._det0
         self.last_converged = True
         self.last_well_posed = True
         if self._ctx is not None:
@@ -551,7 +567,9 @@ class ServoConstraintFeedforward:
                 )
         if self.lie.state_dependent:
             n = self.n
-            why = self._ill_posed(self._st[:n], self._st[n : 2 * n])
+            why, self._det_prev = self._check_state(
+                self._st[:n], self._st[n : 2 * n], self._det_prev
+            )
             self.last_well_posed = why is None
             if why is not None:
                 self.any_ill_posed = True
@@ -621,20 +639,17 @@ class ServoConstraintFeedforward:
         D, low = fn(Z[:done, :n].T, Z[:done, n : 2 * n].T, np.tile(self.p[:, None], done))
         D = np.asarray(D, dtype=float).reshape(self.m, self.m, done, order="F")
         low = np.asarray(low, dtype=float).reshape(-1, done, order="F")
+        det_prev = self._det0
         for k in range(done):
             Dk = D[:, :, k]
-            scale = max(1.0, float(np.max(np.abs(Dk))) if np.all(np.isfinite(Dk)) else 1.0)
-            bad = not np.all(np.isfinite(Dk)) or (
-                low.shape[0] and not np.max(np.abs(low[:, k])) <= 1e-9 * scale
-            )
-            if not bad:
-                bad = not np.linalg.svd(Dk, compute_uv=False)[-1] > self.singular_tol * self._sigma0
-            if bad:
+            why = self._ill_posed(Dk, low[:, k], det_prev)
+            if np.all(np.isfinite(Dk)):
+                det_prev = float(np.linalg.det(Dk))
+            if why is not None:
                 ok[k] = False
                 if self.on_ill_posed == "raise":
-                    q, v = Z[k, :n], Z[k, n : 2 * n]
                     raise self._ill_posed_error(
-                        self.t0 + (k + 1) * dt, q, v, self._ill_posed(q, v) or "ill-posed"
+                        self.t0 + (k + 1) * dt, Z[k, :n], Z[k, n : 2 * n], why
                     )
         return ok
 
