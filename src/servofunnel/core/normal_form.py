@@ -200,13 +200,7 @@ class NormalForm:
     def minimum_phase(self) -> Verdict:
         """``'minimum phase'`` (all ``Re < 0``), ``'non-minimum phase'`` (some ``Re > 0``)
         or ``'critical'`` (none positive, some on the imaginary axis, within ``tol``)."""
-        ev = self.zero_dynamics_eigenvalues
-        margin = self.tol * np.maximum(1.0, np.abs(ev))
-        if np.any(ev.real > margin):
-            return "non-minimum phase"
-        if np.any(np.abs(ev.real) <= margin):
-            return "critical"
-        return "minimum phase"
+        return _verdict(self.zero_dynamics_eigenvalues, self.tol)
 
     @property
     def reduced_minimum_phase(self) -> Verdict:
@@ -220,13 +214,7 @@ class NormalForm:
         for _ in range(0 if self.rigid_modes is None else self.rigid_modes.shape[1]):
             if ev:
                 ev.pop(int(np.argmin(np.abs(ev))))
-        ev_a = np.asarray(ev, dtype=complex)
-        margin = self.tol * np.maximum(1.0, np.abs(ev_a))
-        if np.any(ev_a.real > margin):
-            return "non-minimum phase"
-        if np.any(np.abs(ev_a.real) <= margin):
-            return "critical"
-        return "minimum phase"
+        return _verdict(np.asarray(ev, dtype=complex), self.tol)
 
     def reduction(self) -> np.ndarray:
         """A map ``W`` (orthonormal rows) onto coordinates without the rigid-body modes.
@@ -504,6 +492,15 @@ def byrnes_isidori(sys: LinearSystem, basis=None, tol: float = 1e-10) -> NormalF
         r=r,
         rigid_modes=_rigid_modes(A, C, tol),
     )
+
+
+def _verdict(ev: np.ndarray, tol: float) -> Verdict:
+    margin = tol * np.maximum(1.0, np.abs(ev))
+    if np.any(ev.real > margin):
+        return "non-minimum phase"
+    if np.any(np.abs(ev.real) <= margin):
+        return "critical"
+    return "minimum phase"
 
 
 def _rigid_modes(A: np.ndarray, C: np.ndarray, tol: float) -> np.ndarray:
