@@ -425,3 +425,24 @@ def test_kill_9_of_run_at_seeded_moments_leaves_complete_or_nothing(tmp_path):
     _, err = p.communicate(timeout=300)
     assert p.returncode == 0, err
     assert [q for q in os.listdir(tmp_path) if q.startswith(".")] == []
+
+
+def test_ctrl_c_while_the_package_loads_is_one_line():
+    """SIGINT at seeded moments of `servofunnel validate`, mostly inside the import."""
+    exe = Path(sys.executable).parent / "servofunnel"
+    if not exe.exists():
+        pytest.skip("the console script is not installed next to this interpreter")
+    rng = np.random.default_rng(7)
+    seen = set()
+    for moment in rng.uniform(0.15, 1.2, size=8):
+        p = subprocess.Popen([str(exe), "validate", "combined_P6_1kHz", "--quiet"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        time.sleep(moment)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=120)
+        assert "Traceback" not in err, (moment, err)
+        assert p.returncode in (0, 130), (moment, p.returncode, err)
+        if p.returncode == 130:
+            assert err == "servofunnel: interrupted\n"
+        seen.add(p.returncode)
+    assert 130 in seen  # at least one interrupt landed while it was working
