@@ -29,6 +29,7 @@ LAYERS = {
     "rt": 5,
     "studies": 5,
     "export": 5,
+    "ident": 5,
     "paper": 6,
     "cli": 7,
 }

@@ -464,7 +464,21 @@ def _funnel_label(name: str) -> str:
 
 
 def draw_figures(results: Mapping[str, Result], figdir: Path) -> dict[str, Path]:
-    """Draw and save the paper's figures; returns figure key -> PNG path."""
+    """Draw and save the reproduction's figures (PNG and PDF).
+
+    Parameters
+    ----------
+    results : mapping of str to Result
+        Run name -> its result (the shipped experiments' names).
+    figdir : Path
+        Directory for the figure files (must exist).
+
+    Returns
+    -------
+    dict of str to Path
+        Figure key (``group_<g>``, ``compare_1kHz``, ``funnel_overview``,
+        ``performance_<regime>``) -> its PNG file.
+    """
     pngs: dict[str, Path] = {}
     groups: dict[str, dict[str, Result]] = {}
     for n, r in results.items():
