@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+
 @dataclass
 class Exported:
     exp: Any

@@ -10,6 +10,7 @@ import sys
 
 import numpy as np
 import pytest
+
 from tests.export.export_helpers import needs_cc
 
 fmpy = pytest.importorskip("fmpy", reason="fmpy (test extra) is not installed")
@@ -73,19 +74,34 @@ def fmus(tmp_path_factory):
             d = tmp_path_factory.mktemp("fmu_" + name)
             proc = subprocess.run(
                 [sys.executable, "-m", "servofunnel.cli", "export", name, "--out", str(d), "--fmu"],
-                capture_output=True, text=True,
+                capture_output=True,
+                text=True,
             )
             assert proc.returncode == 0, proc.stderr
             run = tmp_path_factory.mktemp("run_" + name)
             proc = subprocess.run(
-                [sys.executable, "-m", "servofunnel.cli", "run", name, "--out", str(run), "--no-figure"],
-                capture_output=True, text=True,
+                [
+                    sys.executable,
+                    "-m",
+                    "servofunnel.cli",
+                    "run",
+                    name,
+                    "--out",
+                    str(run),
+                    "--no-figure",
+                ],
+                capture_output=True,
+                text=True,
             )
             assert proc.returncode in (0, 1), proc.stderr
             import pandas as pd
 
-            cache[name] = (d / "fmu" / "sfc_controller.fmu", d / "fmu" / "sfc_twin.fmu",
-                           pd.read_parquet(run / "timeseries.parquet"), load_experiment(name, []))
+            cache[name] = (
+                d / "fmu" / "sfc_controller.fmu",
+                d / "fmu" / "sfc_twin.fmu",
+                pd.read_parquet(run / "timeseries.parquet"),
+                load_experiment(name, []),
+            )
             assert build_fmus  # the CLI is a thin face over it
         return cache[name]
 
@@ -112,7 +128,7 @@ def test_fmus_validate_and_reproduce_the_run(fmus, name):
 
 def test_controller_fmu_parameters_and_step_rules(fmus):
     """Parameters are set before initialisation; the step must be the sample period."""
-    ctrl, twin, run, exp = fmus("combined_P6_1kHz")
+    ctrl, twin, _, exp = fmus("combined_P6_1kHz")
     dt = 1.0 / exp.rate
     out, status = _master(ctrl, twin, dt, 200, params={"u_max": 0.15})
     assert np.max(np.abs(out["u"])) <= 0.15 and (status & 8).any()  # SATURATED

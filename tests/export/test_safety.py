@@ -73,7 +73,7 @@ def test_nonfinite_measurement_latches_the_policy(exported, policy):
 def test_funnel_exit_is_a_fault(exported):
     ex = exported("combined_P6_1kHz")
     # a funnel that the measured error (encoder steps) leaves at once: psi = 1e-6
-    ctrl, out, status = _run(ex, 400, {"funnel_s": 0.0, "funnel_c": 1e-6, "on_fault": "zero"})
+    _, out, status = _run(ex, 400, {"funnel_s": 0.0, "funnel_c": 1e-6, "on_fault": "zero"})
     k = int(np.flatnonzero(status & F_FUNNEL)[0])
     assert status[k] & LATCHED and status[k] & ZERO
     assert np.all(out[k:] == 0.0) and np.all(status[k:] & LATCHED)
@@ -87,7 +87,8 @@ def test_newton_failure_at_the_same_step_as_python(exported):
     ex = exported("combined_P6_1kHz")
     Y = ex.measurements()
     exp = load_experiment(
-        "combined_P6_1kHz", ["controller.feedforward.tol=1e-300", "controller.feedforward.max_iter=2"]
+        "combined_P6_1kHz",
+        ["controller.feedforward.tol=1e-300", "controller.feedforward.max_iter=2"],
     )
     py = build_controller(exp.config)
     py.reset(0.0, ex.dt)

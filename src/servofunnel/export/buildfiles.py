@@ -162,7 +162,8 @@ int main(int argc, char **argv)
         for (i = 0; i < @PU@_NY; ++i) {
             p = end;
             if (*p != ',') {
-                fprintf(stderr, "replay: %s row %ld: expected %d measurement values\\n", argv[1], row,
+                fprintf(stderr, "replay: %s row %ld: expected %d measurement values\\n",
+                        argv[1], row,
                         @PU@_NY);
                 return 1;
             }

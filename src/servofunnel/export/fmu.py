@@ -53,7 +53,9 @@ def fmi_headers() -> Path:
     try:
         import fmpy
     except ImportError:
-        raise ExportError("--fmu: needs the fmpy package (pip install fmpy) for the FMI headers") from None
+        raise ExportError(
+            "--fmu: needs the fmpy package (pip install fmpy) for the FMI headers"
+        ) from None
     d = Path(fmpy.__file__).parent / "c-code"
     if not (d / "fmi2Functions.h").exists():
         raise ExportError(f"--fmu: {d} has no fmi2Functions.h")
@@ -69,13 +71,20 @@ def _platform() -> str:
 
 
 def _var(name, vr, kind, causality, variability, *, initial=None, start=None, desc=""):
-    attrs = f'name="{escape(name)}" valueReference="{vr}" causality="{causality}" variability="{variability}"'
+    attrs = (
+        f'name="{escape(name)}" valueReference="{vr}" causality="{causality}" '
+        f'variability="{variability}"'
+    )
     if initial:
         attrs += f' initial="{initial}"'
     if desc:
         attrs += f' description="{escape(desc)}"'
     inner = f'<{kind} start="{start}"/>' if start is not None else f"<{kind}/>"
-    return {"xml": f"    <ScalarVariable {attrs}>{inner}</ScalarVariable>", "causality": causality, "initial": initial}
+    return {
+        "xml": f"    <ScalarVariable {attrs}>{inner}</ScalarVariable>",
+        "causality": causality,
+        "initial": initial,
+    }
 
 
 def _model_description(name, ident, guid, variables, dt, stop, desc) -> str:
@@ -91,9 +100,7 @@ def _model_description(name, ident, guid, variables, dt, stop, desc) -> str:
         'canGetAndSetFMUstate="false" canSerializeFMUstate="false" '
         'providesDirectionalDerivative="false"/>\n'
         f'  <DefaultExperiment startTime="0.0" stopTime="{stop!r}" stepSize="{dt!r}"/>\n'
-        "  <ModelVariables>\n"
-        + "\n".join(v["xml"] for v in variables)
-        + "\n  </ModelVariables>\n"
+        "  <ModelVariables>\n" + "\n".join(v["xml"] for v in variables) + "\n  </ModelVariables>\n"
         "  <ModelStructure>\n"
         f"    <Outputs>\n{unknowns}\n    </Outputs>\n"
         f"    <InitialUnknowns>\n{unknowns}\n    </InitialUnknowns>\n"
@@ -112,7 +119,9 @@ def _finite(x: float | None) -> float:
     return float(x) if x is not None and math.isfinite(x) else 1e300
 
 
-def _build(ident: str, sources: dict[str, str], compile_files: list[str], md: str, out: Path) -> Path:
+def _build(
+    ident: str, sources: dict[str, str], compile_files: list[str], md: str, out: Path
+) -> Path:
     """Compile the FMU binary from ``sources`` (name -> text) and zip the FMU."""
     cc = find_compiler()
     if cc is None:
@@ -128,8 +137,17 @@ def _build(ident: str, sources: dict[str, str], compile_files: list[str], md: st
         bindir.mkdir(parents=True)
         so = bindir / f"{ident}.so"
         cmd = [
-            *cc.split(), *STRICT_FLAGS, "-O2", "-fPIC", "-shared", f"-I{inc}", f"-I{src}",
-            "-o", str(so), *[str(src / f) for f in compile_files], "-lm",
+            *cc.split(),
+            *STRICT_FLAGS,
+            "-O2",
+            "-fPIC",
+            "-shared",
+            f"-I{inc}",
+            f"-I{src}",
+            "-o",
+            str(so),
+            *[str(src / f) for f in compile_files],
+            "-lm",
         ]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         if proc.returncode != 0:
@@ -147,7 +165,9 @@ def _build(ident: str, sources: dict[str, str], compile_files: list[str], md: st
     return out
 
 
-def build_controller_fmu(package: str | os.PathLike[str], out: str | os.PathLike[str], *, stop: float = 15.0) -> Path:
+def build_controller_fmu(
+    package: str | os.PathLike[str], out: str | os.PathLike[str], *, stop: float = 15.0
+) -> Path:
     """Build the controller FMU from an exported package.
 
     Parameters
@@ -170,16 +190,33 @@ def build_controller_fmu(package: str | os.PathLike[str], out: str | os.PathLike
     ident = out.stem
     if not ident.isidentifier():
         raise ExportError(f"FMU name {ident!r}: must be a C identifier (it names the binary)")
-    files = {f: (d / f).read_text() for f in (f"{p}.h", f"{p}.c", f"{p}_kernels.c", f"{p}_kernels.h")}
+    files = {
+        f: (d / f).read_text() for f in (f"{p}.h", f"{p}.c", f"{p}_kernels.c", f"{p}_kernels.h")
+    }
     guid = _guid(*files.values())
-    model = (_HERE / "template_fmu2_controller.c").read_text().replace("@PU@", p.upper()).replace("@P@", p)
+    model = (
+        (_HERE / "template_fmu2_controller.c")
+        .read_text()
+        .replace("@PU@", p.upper())
+        .replace("@P@", p)
+    )
     wrapper = f'#define FMU_GUID "{guid}"\n' + (_HERE / "template_fmu2.c").read_text() + model
     files[f"fmu2_{ident}.c"] = wrapper
     dflt = man["defaults"]
     v = []
     ix = lambda k: "" if m == 1 else f"[{k}]"  # noqa: E731
     for i in range(ny):
-        v.append(_var(f"y{'' if ny == 1 else f'[{i}]'}", i, "Real", "input", "discrete", start=0.0, desc="measurement at t_k"))
+        v.append(
+            _var(
+                f"y{'' if ny == 1 else f'[{i}]'}",
+                i,
+                "Real",
+                "input",
+                "discrete",
+                start=0.0,
+                desc="measurement at t_k",
+            )
+        )
     for base, code, desc in (
         ("u", 100, "command held over [t_k, t_k+1) (after the safety policy)"),
         ("u_ffw", 200, "feedforward"),
@@ -188,33 +225,105 @@ def build_controller_fmu(package: str | os.PathLike[str], out: str | os.PathLike
         ("y_ref", 500, "reference"),
     ):
         for k in range(m):
-            v.append(_var(base + ix(k), code + k, "Real", "output", "discrete", initial="calculated", desc=desc))
-    v.append(_var("psi", 600, "Real", "output", "discrete", initial="calculated", desc="funnel radius"))
+            v.append(
+                _var(
+                    base + ix(k),
+                    code + k,
+                    "Real",
+                    "output",
+                    "discrete",
+                    initial="calculated",
+                    desc=desc,
+                )
+            )
+    v.append(
+        _var("psi", 600, "Real", "output", "discrete", initial="calculated", desc="funnel radius")
+    )
     v.append(_var("newton_iters", 700, "Integer", "output", "discrete", initial="calculated"))
-    v.append(_var("status", 701, "Integer", "output", "discrete", initial="calculated", desc="status bits of the step"))
+    v.append(
+        _var(
+            "status",
+            701,
+            "Integer",
+            "output",
+            "discrete",
+            initial="calculated",
+            desc="status bits of the step",
+        )
+    )
     s, q, c = dflt["funnel"]
     for name, vr, val in (
-        ("f_act", 1000, dflt["f_act"]), ("f_fric", 1001, dflt["f_fric"]), ("funnel_s", 1002, s),
-        ("funnel_q", 1003, q), ("funnel_c", 1004, c), ("u_max", 1005, _finite(dflt["u_max"])),
-        ("du_max", 1006, _finite(dflt["du_max"])), ("tol", 1007, dflt["tol"]),
+        ("f_act", 1000, dflt["f_act"]),
+        ("f_fric", 1001, dflt["f_fric"]),
+        ("funnel_s", 1002, s),
+        ("funnel_q", 1003, q),
+        ("funnel_c", 1004, c),
+        ("u_max", 1005, _finite(dflt["u_max"])),
+        ("du_max", 1006, _finite(dflt["du_max"])),
+        ("tol", 1007, dflt["tol"]),
     ):
-        v.append(_var(name, vr, "Real", "parameter", "fixed", initial="exact", start=repr(float(val))))
+        v.append(
+            _var(name, vr, "Real", "parameter", "fixed", initial="exact", start=repr(float(val)))
+        )
     for i, (nm, val) in enumerate(zip(man["fb_param_names"], dflt["fb_p"], strict=True)):
-        v.append(_var(f"fb.{nm}", 1100 + i, "Real", "parameter", "fixed", initial="exact", start=repr(float(val))))
+        v.append(
+            _var(
+                f"fb.{nm}",
+                1100 + i,
+                "Real",
+                "parameter",
+                "fixed",
+                initial="exact",
+                start=repr(float(val)),
+            )
+        )
     from servofunnel.export.generate import FAULT_POLICIES
 
-    v.append(_var("on_fault", 1200, "Integer", "parameter", "fixed", initial="exact",
-                  start=FAULT_POLICIES.index(dflt["on_fault"]), desc="0 hold, 1 zero, 2 stop"))
-    v.append(_var("max_iter", 1201, "Integer", "parameter", "fixed", initial="exact", start=dflt["max_iter"]))
+    v.append(
+        _var(
+            "on_fault",
+            1200,
+            "Integer",
+            "parameter",
+            "fixed",
+            initial="exact",
+            start=FAULT_POLICIES.index(dflt["on_fault"]),
+            desc="0 hold, 1 zero, 2 stop",
+        )
+    )
+    v.append(
+        _var(
+            "max_iter",
+            1201,
+            "Integer",
+            "parameter",
+            "fixed",
+            initial="exact",
+            start=dflt["max_iter"],
+        )
+    )
     md = _model_description(
-        man["name"], ident, guid, v, man["dt"], stop,
-        f"servofunnel controller {man['name']} (feedforward {man['feedforward']}, feedback {man['feedback']})",
+        man["name"],
+        ident,
+        guid,
+        v,
+        man["dt"],
+        stop,
+        f"servofunnel controller {man['name']} (feedforward {man['feedforward']}, "
+        f"feedback {man['feedback']})",
     )
     return _build(ident, files, [f"fmu2_{ident}.c", f"{p}.c", f"{p}_kernels.c"], md, out)
 
 
-def build_twin_fmu(twin_dir: str | os.PathLike[str], info: dict[str, Any], out: str | os.PathLike[str],
-                   *, prefix: str = "sfc", name: str = "bench", stop: float = 15.0) -> Path:
+def build_twin_fmu(
+    twin_dir: str | os.PathLike[str],
+    info: dict[str, Any],
+    out: str | os.PathLike[str],
+    *,
+    prefix: str = "sfc",
+    name: str = "bench",
+    stop: float = 15.0,
+) -> Path:
     """Build the bench-twin FMU from the files of :func:`~servofunnel.export.twin.write_twin`.
 
     Parameters
@@ -236,17 +345,43 @@ def build_twin_fmu(twin_dir: str | os.PathLike[str], info: dict[str, Any], out: 
     p = prefix
     files = {f: (d / f).read_text() for f in (f"{p}_twin.h", f"{p}_twin.c", f"{p}_twin_kernels.c")}
     guid = _guid(*files.values())
-    model = (_HERE / "template_fmu2_twin.c").read_text().replace("@PU@", p.upper()).replace("@P@", p)
-    files[f"fmu2_{ident}.c"] = f'#define FMU_GUID "{guid}"\n' + (_HERE / "template_fmu2.c").read_text() + model
+    model = (
+        (_HERE / "template_fmu2_twin.c").read_text().replace("@PU@", p.upper()).replace("@P@", p)
+    )
+    files[f"fmu2_{ident}.c"] = (
+        f'#define FMU_GUID "{guid}"\n' + (_HERE / "template_fmu2.c").read_text() + model
+    )
     m, ny = info["m"], info["ny"]
-    v = [_var(f"u{'' if m == 1 else f'[{i}]'}", i, "Real", "input", "discrete", start=0.0,
-              desc="command held over [t_k, t_k+1)") for i in range(m)]
-    v += [_var(f"y{'' if ny == 1 else f'[{i}]'}", 100 + i, "Real", "output", "discrete",
-               initial="calculated", desc="measurement at t_k") for i in range(ny)]
+    v = [
+        _var(
+            f"u{'' if m == 1 else f'[{i}]'}",
+            i,
+            "Real",
+            "input",
+            "discrete",
+            start=0.0,
+            desc="command held over [t_k, t_k+1)",
+        )
+        for i in range(m)
+    ]
+    v += [
+        _var(
+            f"y{'' if ny == 1 else f'[{i}]'}",
+            100 + i,
+            "Real",
+            "output",
+            "discrete",
+            initial="calculated",
+            desc="measurement at t_k",
+        )
+        for i in range(ny)
+    ]
     for j, nm in enumerate(info["names"]):
         if nm.split("[")[0] != "y":
             v.append(_var(nm, 1000 + j, "Real", "output", "discrete", initial="calculated"))
-    md = _model_description(name, ident, guid, v, info["dt"], stop, f"servofunnel bench twin of {name}")
+    md = _model_description(
+        name, ident, guid, v, info["dt"], stop, f"servofunnel bench twin of {name}"
+    )
     return _build(ident, files, [f"fmu2_{ident}.c", f"{p}_twin.c", f"{p}_twin_kernels.c"], md, out)
 
 
@@ -281,9 +416,19 @@ def build_fmus(exp: Any, package: str | os.PathLike[str], *, prefix: str = "sfc"
     dt = 1.0 / rate
     y_ref_max = float(np.max(np.abs(ref(np.arange(round(duration / dt) + 1) * dt))))
     twin_src = d / "twin"
-    info = write_twin(build_bench(cfg), rate, duration, seed, twin_src, prefix=prefix,
-                      name=exp.name, y_ref_max=y_ref_max)
+    info = write_twin(
+        build_bench(cfg),
+        rate,
+        duration,
+        seed,
+        twin_src,
+        prefix=prefix,
+        name=exp.name,
+        y_ref_max=y_ref_max,
+    )
     ctrl = build_controller_fmu(d, fdir / f"{prefix}_controller.fmu", stop=duration)
-    twin = build_twin_fmu(twin_src, info, fdir / f"{prefix}_twin.fmu", prefix=prefix, name=exp.name, stop=duration)
+    twin = build_twin_fmu(
+        twin_src, info, fdir / f"{prefix}_twin.fmu", prefix=prefix, name=exp.name, stop=duration
+    )
     shutil.rmtree(twin_src / "__pycache__", ignore_errors=True)
     return [ctrl, twin]

@@ -100,7 +100,9 @@ def compile_package(
     p = man["prefix"]
     cc = find_compiler(cxx)
     if cc is None:
-        raise ExportError(f"no {'C++' if cxx else 'C'} compiler found (set {'CXX' if cxx else 'CC'})")
+        raise ExportError(
+            f"no {'C++' if cxx else 'C'} compiler found (set {'CXX' if cxx else 'CC'})"
+        )
     lib = Path(out) if out is not None else d / (f"lib{p}_cxx.so" if cxx else f"lib{p}.so")
     std = ["-x", "c++", "-std=c++11"] if cxx else ["-std=c99"]
     warn = [f for f in STRICT_FLAGS if not f.startswith("-std")]
@@ -230,7 +232,9 @@ class ExportedController:
             self._set(key, val)
         rc = self._c_init(ctypes.byref(self._ctx), ctypes.byref(self._par))
         if rc < 0:
-            raise ExportError(f"exported controller {man['name']}: init: {self._strerror(rc).decode()}")
+            raise ExportError(
+                f"exported controller {man['name']}: init: {self._strerror(rc).decode()}"
+            )
         self._y = np.zeros(ny)
         self._yp = self._y.ctypes.data_as(ctypes.c_void_p)
         self._ctx_p = ctypes.cast(self._ctx, ctypes.c_void_p)
@@ -245,7 +249,9 @@ class ExportedController:
     def _set(self, key: str, val: Any) -> None:
         if key == "on_fault":
             if val not in FAULT_POLICIES:
-                raise ExportError(f"on_fault: must be one of {', '.join(FAULT_POLICIES)}, got {val!r}")
+                raise ExportError(
+                    f"on_fault: must be one of {', '.join(FAULT_POLICIES)}, got {val!r}"
+                )
             self._par.on_fault = FAULT_POLICIES.index(val)
         elif key == "fb_p":
             vals = list(val)
@@ -327,15 +333,19 @@ class ExportedController:
             from servofunnel.core.feedforward import NewtonFailure
 
             raise NewtonFailure(
-                t + self.dt, self.dt, int(self._out.newton_iters), math.nan,
-                float(self._par.tol), int(self._par.max_iter),
+                t + self.dt,
+                self.dt,
+                int(self._out.newton_iters),
+                math.nan,
+                float(self._par.tol),
+                int(self._par.max_iter),
                 "the exported Newton step failed",
             )
         return self._u_ctrl
 
     @property
     def last(self) -> dict[str, np.ndarray]:
-        """Signals of the latest step (views into the C output struct), as the Python controller's."""
+        """Signals of the latest step (views into the C output struct), keyed as the Python's."""
         return self._views
 
     def sample_block(self, dt: float) -> None:

@@ -186,7 +186,9 @@ def _feedback_part(fb: Any, dt: float, m: int):
     return block, (s, q, c), kind, t, x, y, pfb, pf, x_next, u_fb, log, refs[0]
 
 
-def controller_spec(ctrl: Any, *, name: str = "controller", dt: float | None = None) -> ControllerSpec:
+def controller_spec(
+    ctrl: Any, *, name: str = "controller", dt: float | None = None
+) -> ControllerSpec:
     """Describe ``ctrl`` for the C generator.
 
     Parameters
@@ -234,7 +236,12 @@ def controller_spec(ctrl: Any, *, name: str = "controller", dt: float | None = N
     else:
         funnel, fkind = (0.0, 0.0, 1.0), "constant"
         t = ca.SX.sym("t")
-        x, y, pfb, pf = ca.SX.sym("x", 0), ca.SX.sym("y", m), ca.SX.sym("p_fb", 1), ca.SX.sym("p_funnel", 3)
+        x, y, pfb, pf = (
+            ca.SX.sym("x", 0),
+            ca.SX.sym("y", m),
+            ca.SX.sym("p_fb", 1),
+            ca.SX.sym("p_funnel", 3),
+        )
         rs = ctrl.reference.symbolic(t, 0)
         if rs is None:
             raise ExportError("reference: has no symbolic form; only symbolic references export")
@@ -245,7 +252,12 @@ def controller_spec(ctrl: Any, *, name: str = "controller", dt: float | None = N
     fb_fn = ca.Function(
         "fb",
         [t, x, y, pfb, pf],
-        [ca.densify(ca.SX(x_next)), ca.densify(ca.SX(u_fb)), ca.densify(ca.SX(log)), ca.densify(y_ref)],
+        [
+            ca.densify(ca.SX(x_next)),
+            ca.densify(ca.SX(u_fb)),
+            ca.densify(ca.SX(log)),
+            ca.densify(y_ref),
+        ],
         ["t", "x", "y", "p_fb", "p_funnel"],
         ["x_next", "u_fb", "log", "y_ref"],
     )
@@ -326,7 +338,7 @@ def _log_sources(spec: ControllerSpec, has_fb: bool, has_ffw: bool) -> tuple[lis
                 out.append("NAN")
             else:
                 out.append("0.0")
-    for nm in spec.log_names[len(out):]:
+    for nm in spec.log_names[len(out) :]:
         out.append(f"fblog[{idx[nm]}]")
     if len(out) != len(spec.log_names):
         raise ExportError("controller: log layout does not match its log names")
