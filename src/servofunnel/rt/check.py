@@ -64,6 +64,8 @@ RULES: dict[str, str] = {
 """Rule name -> what it checks (the specification's conformance index)."""
 
 _HDR = struct.Struct("<4sBBHQII")
+START_WAIT = 1.0
+"""Seconds the kit waits after the welcome for an unasked measurement 0 (bench-clocked)."""
 
 
 @dataclass
@@ -348,7 +350,12 @@ def _stop(kit: _Kit, d: _Drive, k: int) -> None:
         if meas is not None and meas[2] & P.MEAS_END:
             end = meas
             break
-    if not kit.verdict("stop-accepted", end is not None, "" if end else "no END after STOP"):
+    if end is None:
+        kit.verdict("stop-accepted", False, "no END after STOP")
+        return
+    if not kit.verdict(
+        "stop-accepted", not end[2] & P.MEAS_WATCHDOG, f"END bits {end[2]:#x} (not a watchdog end)"
+    ):
         return
     ok = end[0] >= k
     after = []
@@ -416,7 +423,7 @@ def run_check(
     kit = _Kit(addr, timeout)
     try:
         if _handshake(kit):
-            r = kit.recv(min(0.5, 50 / kit.rate))
+            r = kit.recv(START_WAIT)  # bench-clocked: measurement 0 comes unasked
             meas = kit.measurement(r) if r is not None else None
             _drive_with_first(kit, meas is None, samples, end, r)
     finally:

@@ -149,6 +149,7 @@ class SafetyLayer:
         self.computed = False
         self.last_seq = -1
         self.window = max(1, round(opts.seq_window / dt))
+        self.hold_samples = max(1, round(opts.hold_max / dt))
         self.counts = {
             k: 0
             for k in (
@@ -267,7 +268,11 @@ class SafetyLayer:
                         self._fault("newton_failed", t, f"feedforward while catching up: {exc}")
             ok = self._control(seq, t, y)
         flags = 0
-        if self.fault is not None and not self.stop and t - self.fault_t >= opts.hold_max:
+        if (
+            self.fault is not None
+            and not self.stop
+            and round((t - self.fault_t) / dt) >= self.hold_samples  # samples since the fault
+        ):
             self.stop = True
             self.events.append(
                 Event(

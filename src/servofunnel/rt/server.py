@@ -208,6 +208,7 @@ class _Bench:
     polled = False
     n = 0
     wd_ns = 0
+    wait_ns = 0
 
     def request(self, j: int, now: int) -> bool:
         if not self.polled:
@@ -228,6 +229,8 @@ class _Bench:
         return False
 
     def measure(self, k: int, start: int) -> None:
+        if self.sent < 0:  # the watchdog runs from the first measurement
+            self.last_valid = start
         st = (P.MEAS_WATCHDOG if self.tripped else 0) | (
             P.MEAS_HELD if k > 0 and self.held_last else 0
         )
@@ -240,6 +243,8 @@ class _Bench:
         self.counts["sent"] += 1
 
     def check_watchdog(self, now: int, wd_ns: int) -> None:
+        if self.sent < 0:  # before the first measurement: wait as long as for the hello
+            wd_ns = max(wd_ns, self.wait_ns)
         if not self.tripped and now - self.last_valid > wd_ns:
             self.tripped = True
             self.trip_t = self.k * self.dt
@@ -435,6 +440,7 @@ def serve(
         status = "ok"
         b.t0 = time.perf_counter_ns() + 2 * dt_ns
         b.last_valid = b.t0
+        b.wait_ns = int(wait * 1e9)
         try:
             if polled:
                 _polled(b, n, wd_ns, after_trip)
