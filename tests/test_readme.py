@@ -97,7 +97,8 @@ def test_readme_after_make_demo_commands_run():
 
     root = README.parent
     sec = _section("## Two commands")
-    block = [b for b in re.findall(r"```sh\n(.*?)```", sec, flags=re.S) if ".venv/bin" in b][0]
+    blocks = re.findall(r"```sh\n(.*?)```", sec, flags=re.S)
+    block = next(b for b in blocks if ".venv/bin" in b)
     venv = root / ".venv" / "bin"
     if not (venv / "servofunnel").exists():
         pytest.skip("no .venv in the checkout (installed elsewhere)")

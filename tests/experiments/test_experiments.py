@@ -122,3 +122,17 @@ def test_table_and_online_feedforward_agree_at_same_rate():
         load_experiment(base, ["duration=3.0", "controller.feedforward.mode='online'"])
     )
     np.testing.assert_allclose(a.u_ffw, b.u_ffw, rtol=0, atol=1e-12)
+
+
+def test_metric_windows_are_derived_from_the_run_or_checked_against_it(tmp_path, capsys):
+    """Issue 20: a 3 s run has finite stationary metrics; a window after the run is refused."""
+    exp = load_experiment("ffw_P5_1kHz", ["duration=3.0"])
+    assert exp.config["transient"] == [0.0, 2.0] and exp.config["stationary"] == [2.0, 3.0]
+    paper = load_experiment("ffw_P5_1kHz")
+    assert paper.config["transient"] == [0.0, 10.0] and paper.config["stationary"] == [10.0, 15.0]
+    code, out, err = _cli(["run", "ffw_P5_1kHz", "--out", str(tmp_path / "r"), "--no-figure",
+                           "--set", "duration=3.0"], capsys)
+    assert code == 0 and "nan" not in out and "warning" not in err
+    code, _, err = _cli(["validate", "ffw_P5_1kHz", "--set", "duration=3.0",
+                         "--set", "stationary=[10.0, 15.0]"], capsys)
+    assert code == 2 and "stationary: [10, 15] s starts after the run" in err

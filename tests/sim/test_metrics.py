@@ -112,13 +112,13 @@ def test_runs_that_end_early_use_the_available_samples_and_nan_for_empty_windows
     assert m["u_sum_t"] == pytest.approx(5.0)
     assert math.isnan(m["sigma2_u_s"]) and math.isnan(m["e_sum_s"])
     # ending exactly at t = 10: one stationary sample -> NaN
-    t10 = full[: 10001]
+    t10 = full[:10001]
     assert t10[-1] == 10.0
     m10 = paper_metrics(t10, np.ones_like(t10), np.ones_like(t10))
     assert math.isnan(m10["e_sum_s"]) and math.isnan(m10["sigma2_u_s"])
     assert m10["e_sum_t"] == pytest.approx(10.0)
     # two stationary samples: finite
-    t2 = full[: 10002]
+    t2 = full[:10002]
     m2 = paper_metrics(t2, np.ones_like(t2), np.ones_like(t2))
     assert m2["e_sum_s"] == pytest.approx(1e-3)
     assert m2["sigma2_u_s"] == 0.0
@@ -214,3 +214,14 @@ def test_rms_sample_and_time_averages():
         rms(np.ones(1), np.zeros(1))
     with pytest.raises(MetricsError, match=r"t: must have shape \(3,\)"):
         rms(np.ones(3), np.arange(4.0))
+
+
+def test_run_windows_follow_the_reference_or_two_thirds():
+    from servofunnel.sim.metrics import run_windows
+
+    assert run_windows(15.0, 10.0) == ((0.0, 10.0), (10.0, 15.0))  # the paper's
+    assert run_windows(3.0, 10.0) == ((0.0, 2.0), (2.0, 3.0))  # transition beyond the run
+    assert run_windows(3.0) == ((0.0, 2.0), (2.0, 3.0))
+    assert run_windows(3.0, 1.0) == ((0.0, 1.0), (1.0, 3.0))
+    with pytest.raises(MetricsError, match="duration"):
+        run_windows(0.0)

@@ -321,3 +321,56 @@ def test_twin_uses_the_public_seam_only():
 
     src = inspect.getsource(twin)
     assert not re.findall(r"_sim\._\w+", src)
+
+
+def test_short_runs_get_windows_from_their_length_not_silent_nan():
+    """A 3 s run: windows [0, 2] and [2, 3] (the reference's 10 s transition is beyond
+    it), all four metrics finite; an empty window warns instead of a silent NaN."""
+    import warnings
+
+    from servofunnel.sim.results import MetricWindowWarning, Result
+
+    res = simulate(torsional_bench(), _ffw_only(1000.0), 1000.0, 3.0)
+    assert res.meta["transient"] == [0.0, 2.0] and res.meta["stationary"] == [2.0, 3.0]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", MetricWindowWarning)
+        m = res.metrics()
+    assert all(np.isfinite(v) for v in m.values())
+    full = simulate(torsional_bench(), _ffw_only(1000.0), 1000.0, 15.0)
+    assert full.meta["transient"] == [0.0, 10.0] and full.meta["stationary"] == [10.0, 15.0]
+    bare = Result(res.t, {"u": res.u, "e": res.e})  # no windows: the paper's, empty here
+    with pytest.warns(MetricWindowWarning, match=r"stationary window \[10, 15\]"):
+        assert np.isnan(bare.metrics()["e_sum_s"])
+
+
+def test_a_bench_composed_in_code_is_described_value_by_value(tmp_path):
+    import json
+
+    import casadi as ca
+
+    from servofunnel import MultibodyModel, PolynomialTransition
+    from servofunnel.sim.bench import Actuator, Bench, IdealSensor, Plant
+
+    q, v, u = ca.SX.sym("q"), ca.SX.sym("v"), ca.SX.sym("u")
+    model = MultibodyModel(q, v, u, ca.SX(1.0), -4.0 * q, ca.SX(1.0), v, name="osc")
+    bench = Bench(
+        model=model,
+        plant=Plant(model, substeps=3),
+        actuator=Actuator(gain=2.5, saturation=None, delay=1),
+        sensor=IdealSensor(noise_std=0.01),
+    )
+    ref = PolynomialTransition(0.0, 1.0, 0.0, 1.0)
+    fb = FunnelController(ref, ExponentialFunnel(1.0, 1.0, 0.5), on_boundary="saturate")
+    res = simulate(bench, TwoDOFController(None, fb), 1000.0, 0.5)
+    d = res.meta["bench"]
+    assert d["model"]["value"] == "osc" and res.meta["model"] == "osc"
+    assert d["actuator.gain"]["value"] == 2.5 and d["actuator.delay"]["value"] == 1
+    assert d["sensor"]["value"] == "IdealSensor" and d["sensor.noise_std"]["value"] == 0.01
+    assert d["plant.substeps"]["value"] == 3 and "plant.method" in d
+    assert {e["source"] for e in d.values()} == {"given in code"}
+    run = json.loads((res.save(tmp_path / "r") / "run.json").read_text())
+    assert run["meta"]["bench"]["actuator.gain"]["value"] == 2.5
+    assert run["meta"]["controller"] == "TwoDOFController"
+    # a preset keeps its own documented sources
+    preset = simulate(torsional_bench(), _ffw_only(1000.0), 1000.0, 0.1).meta["bench"]
+    assert preset["I1"]["source"] != "given in code"

@@ -113,12 +113,18 @@ def _load(a):
 
 
 def _cmd_run(a) -> int:
+    import warnings
+
     from servofunnel.experiments.build import run_experiment
     from servofunnel.sim.status import exit_code
 
     exp = _load(a)
     res = run_experiment(exp, a.out, figure=not a.no_figure)
-    m = res.metrics()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        m = res.metrics()
+    for w in caught:
+        print(f"servofunnel: warning: {w.message}", file=sys.stderr)
     print(f"{exp.name}: status {res.status}, " + ", ".join(f"{k} {v:.6g}" for k, v in m.items()))
     for ev in res.events[:3]:
         print(f"event: {ev.kind} at t = {ev.t:.6g} s: {ev.message}")

@@ -62,6 +62,7 @@ from servofunnel.experiments.runs import (
 from servofunnel.experiments.schema import EXPERIMENT
 from servofunnel.sim.bench.plant import Plant
 from servofunnel.sim.bench.presets import TORSIONAL_DEFAULTS, torsional_bench
+from servofunnel.sim.metrics import run_windows
 from servofunnel.sim.results import Result
 from servofunnel.sim.simulator import Simulator
 
@@ -170,11 +171,21 @@ def _cross_check(cfg: dict, max_memory: float = DEFAULT_MAX_MEMORY) -> None:
     ref = cfg["reference"]
     if ref["type"] == "polynomial" and ref["tf"] <= ref["t0"]:
         raise ConfigError("reference.tf", f"must be > reference.t0 = {ref['t0']}, got {ref['tf']}")
-    for key in ("transient", "stationary"):
+    rate, duration = float(cfg["rate"]), float(cfg["duration"])
+    settle = ref["tf"] if ref["type"] == "polynomial" else None
+    for key, window in zip(("transient", "stationary"), run_windows(duration, settle)):
+        if cfg[key] is None:
+            cfg[key] = list(window)
+            continue
         a, b = cfg[key]
         if b <= a:
             raise ConfigError(key, f"must be [start, end] with end > start, got [{a}, {b}]")
-    rate, duration = float(cfg["rate"]), float(cfg["duration"])
+        if a >= duration:
+            raise ConfigError(
+                key,
+                f"[{a:g}, {b:g}] s starts after the run (duration = {duration:g} s): its "
+                "metrics would be NaN; leave it out to derive it from the run",
+            )
     if rate * duration < 1.0:
         raise ConfigError(
             "rate",

@@ -277,8 +277,16 @@ EXPERIMENT = Section(
         "duration": Field(float, 15.0, gt=0, le=3600.0, doc="s"),
         "seed": Field(int, 0, ge=0, doc="noise seed"),
         "stop_on_exit": Field(bool, True, doc="end the run when the error leaves the funnel"),
-        "transient": Field(ListOf(float, 2, 2), [0.0, 10.0], ge=0, doc="s, metrics window"),
-        "stationary": Field(ListOf(float, 2, 2), [10.0, 15.0], ge=0, doc="s, metrics window"),
+        "transient": Field(
+            ListOf(float, 2, 2),
+            None,
+            ge=0,
+            doc="s, metrics window (default: [0, t_s], t_s the end of a polynomial "
+            "reference's transition, else two thirds of the run)",
+        ),
+        "stationary": Field(
+            ListOf(float, 2, 2), None, ge=0, doc="s, metrics window (default: [t_s, duration])"
+        ),
         "reference": _REFERENCE,
         "bench": _bench_section(),
         "controller": Section(

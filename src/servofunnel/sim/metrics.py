@@ -23,6 +23,7 @@ __all__ = [
     "max_normalised_error",
     "paper_metrics",
     "rms",
+    "run_windows",
     "time_outside",
 ]
 
@@ -85,6 +86,40 @@ def _window(w: tuple[float, float], name: str) -> tuple[float, float]:
     if not (math.isfinite(a) and math.isfinite(b)) or a >= b:
         raise MetricsError(f"{name}: must satisfy start < end (both finite), got ({a}, {b})")
     return a, b
+
+
+def run_windows(
+    duration: float, settle: float | None = None
+) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Transient and stationary windows of a run of ``duration`` seconds.
+
+    Parameters
+    ----------
+    duration : float
+        Length of the run in s (> 0).
+    settle : float, optional
+        When the reference settles (e.g. the end ``tf`` of a transition). Used if
+        ``0 < settle < duration``; otherwise two thirds of the run.
+
+    Returns
+    -------
+    ((float, float), (float, float))
+        ``[0, t_s]`` and ``[t_s, duration]``. For the paper's runs (transition ending at
+        10 s, 15 s long) these are its windows ``[0, 10]`` and ``[10, 15]``.
+
+    Raises
+    ------
+    MetricsError
+        If ``duration`` is not finite and > 0.
+    """
+    duration = float(duration)
+    if not math.isfinite(duration) or duration <= 0:
+        raise MetricsError(f"duration: must be finite and > 0 s, got {duration}")
+    if settle is not None and math.isfinite(settle) and 0.0 < settle < duration:
+        ts = float(settle)
+    else:
+        ts = 2.0 * duration / 3.0
+    return (0.0, ts), (ts, duration)
 
 
 def _sq_norm(x: np.ndarray) -> np.ndarray:

@@ -26,6 +26,7 @@ import json
 import math
 import os
 import platform
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -47,6 +48,7 @@ from servofunnel.sim.metrics import check_time_grid, paper_metrics
 __all__ = [
     "EVENT_KINDS",
     "Event",
+    "MetricWindowWarning",
     "Result",
     "ResultError",
     "collect_versions",
@@ -74,6 +76,10 @@ _FORMAT_VERSION = 1
 
 class ResultError(ValueError):
     """An inconsistent result (shapes, names, status) or an unreadable run directory."""
+
+
+class MetricWindowWarning(UserWarning):
+    """A metric window holds fewer than 2 samples of the run, so its metrics are NaN."""
 
 
 def _event_value(key: str, value: Any) -> Any:
@@ -435,8 +441,10 @@ class Result:
         -------
         dict
             ``u_sum_t``, ``e_sum_t``, ``sigma2_u_s``, ``e_sum_s``. The windows are
-            ``meta["transient"]`` and ``meta["stationary"]`` if present, else the paper's
-            ``[0, 10]`` and ``[10, 15]`` s.
+            ``meta["transient"]`` and ``meta["stationary"]`` if present (the simulator
+            derives them from the run, :func:`.metrics.run_windows`), else the paper's
+            ``[0, 10]`` and ``[10, 15]`` s. A window with fewer than 2 samples gives NaN
+            metrics and a :class:`MetricWindowWarning`.
 
         Raises
         ------
@@ -446,11 +454,21 @@ class Result:
         for name in ("u", "e"):
             if name not in self._signals:
                 raise KeyError(f"metrics need signal {name!r} (signals: {', '.join(self.names)})")
-        kwargs = {}
-        for w in ("transient", "stationary"):
+        windows = {"transient": (0.0, 10.0), "stationary": (10.0, 15.0)}
+        for w in windows:
             if self._meta.get(w) is not None:
-                kwargs[w] = tuple(self._meta[w])
-        return paper_metrics(self._t, self._signals["u"], self._signals["e"], **kwargs)
+                windows[w] = tuple(self._meta[w])
+        for w, (a, b) in windows.items():
+            n = int(np.count_nonzero((self._t >= a) & (self._t <= b)))
+            if n < 2:
+                span = f"[{self._t[0]:g}, {self._t[-1]:g}] s" if len(self) else "no samples"
+                warnings.warn(
+                    f"metrics: the {w} window [{a:g}, {b:g}] s holds {n} sample(s) of this "
+                    f"run ({span}): its metrics are NaN",
+                    MetricWindowWarning,
+                    stacklevel=2,
+                )
+        return paper_metrics(self._t, self._signals["u"], self._signals["e"], **windows)
 
     def _columns(self) -> dict[str, np.ndarray]:
         cols: dict[str, np.ndarray] = {"t": self._t}
@@ -512,7 +530,9 @@ class Result:
         config = meta.pop("config", None)
         versions = meta.pop("versions", None) or collect_versions()
         try:
-            metrics = self.metrics()
+            with warnings.catch_warnings():  # an empty window is stored as null metrics
+                warnings.simplefilter("ignore", MetricWindowWarning)
+                metrics = self.metrics()
         except KeyError:
             metrics = {}
         return {

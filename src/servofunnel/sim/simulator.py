@@ -47,16 +47,16 @@ from servofunnel.core.blocks import SampleBlock
 from servofunnel.core.feedforward import NewtonFailure
 from servofunnel.core.kernels import backend, compile_functions
 from servofunnel.core.protocols import Controller, expand_names
+from servofunnel.sim.metrics import run_windows
 from servofunnel.sim.results import Event, Result, collect_versions
 from servofunnel.sim.status import STATUSES
 
-__all__ = ["BACKENDS", "SampleLayout", "Simulator", "simulate"]
+__all__ = ["BACKENDS", "SampleLayout", "Simulator", "describe_bench", "simulate"]
 
 BACKENDS: tuple[str, ...] = ("auto", "compiled", "python")
 """How the controller runs: ``"auto"`` (compiled if it has a symbolic sample block, else
 Python), ``"compiled"`` (required), ``"python"`` (its ``step`` method, even if it has a
 block)."""
-
 
 
 _DRIVER_C = r"""
@@ -760,7 +760,11 @@ class Simulator:
             )
         if status not in STATUSES:  # pragma: no cover - a status outside the one table
             raise AssertionError(f"simulator produced status {status!r}, not in sim.status")
+        ref = getattr(self.controller, "reference", None)
+        transient, stationary = run_windows(float(duration), getattr(ref, "tf", None))
         meta = {
+            "transient": list(transient),
+            "stationary": list(stationary),
             "stop_on_exit": self.stop_on_exit,
             "rate": self.rate,
             "dt": self.dt,
@@ -769,10 +773,89 @@ class Simulator:
             "compiled": bool(self.compiled_controller),
             "wall_time": time.perf_counter() - self._t_start,
             "backend": backend(),
-            "bench": getattr(self.bench, "description", {}),
+            "bench": describe_bench(self.bench),
+            "model": getattr(self.model, "name", type(self.model).__name__),
+            "controller": type(self.controller).__name__ if self.controller is not None else None,
             "versions": collect_versions(),
         }
         return Result(t=np.asarray(t), signals=signals, status=status, events=events, meta=meta)
+
+
+_CODE = "given in code"
+
+
+def _plain(v: Any) -> Any:
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return v
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, np.ndarray) and v.size <= 64:
+        return v.tolist()
+    if isinstance(v, (list, tuple)) and len(v) <= 64:
+        items = [_plain(x) for x in v]
+        return items if all(x is not _SKIP for x in items) else _SKIP
+    return _SKIP
+
+
+_SKIP = object()
+
+
+def _values_of(obj: Any, prefix: str, out: dict[str, dict[str, Any]]) -> None:
+    """Every plain public attribute of ``obj`` as ``prefix.name`` (one level of parts)."""
+    attrs = getattr(obj, "__dict__", None)
+    if attrs is None and hasattr(obj, "__dataclass_fields__"):
+        attrs = {k: getattr(obj, k) for k in obj.__dataclass_fields__}
+    for k, v in (attrs or {}).items():
+        if k.startswith("_"):
+            continue
+        pv = _plain(v)
+        if pv is not _SKIP:
+            out[f"{prefix}.{k}"] = {"value": pv, "source": _CODE}
+
+
+def describe_bench(bench: Any) -> dict[str, dict[str, Any]]:
+    """Every value of a bench with its source, for a run's metadata.
+
+    Parameters
+    ----------
+    bench : Bench
+        The simulated bench.
+
+    Returns
+    -------
+    dict
+        ``{name: {"value": ..., "source": ...}}``: the bench's own ``description`` (a
+        preset such as :func:`~servofunnel.sim.bench.torsional_bench` documents every
+        value) if it has one; for a bench composed in code, the model's name and
+        parameters, the plant's integrator, substeps and friction elements, and the plain
+        attributes of actuator and sensor, each with source ``"given in code"``.
+    """
+    own = dict(getattr(bench, "description", None) or {})
+    if own:
+        return own
+    out: dict[str, dict[str, Any]] = {}
+    model = getattr(bench, "model", None)
+    if model is not None:
+        out["model"] = {"value": getattr(model, "name", type(model).__name__), "source": _CODE}
+    plant = getattr(bench, "plant", None)
+    if plant is not None:
+        names = getattr(model, "param_names", ())
+        for name, value in zip(names, np.asarray(getattr(plant, "p", ())).ravel()):
+            out[f"model.{name}"] = {"value": float(value), "source": _CODE}
+        table = getattr(plant, "table", None)  # the integrator, by its name
+        if getattr(table, "name", None):
+            out["plant.method"] = {"value": str(table.name), "source": _CODE}
+        substeps = _plain(getattr(plant, "substeps", None))
+        if substeps is not _SKIP and substeps is not None:
+            out["plant.substeps"] = {"value": substeps, "source": _CODE}
+        for j, fr in enumerate(getattr(plant, "friction", ()) or ()):
+            _values_of(fr, f"plant.friction[{j}]", out)
+    for part in ("actuator", "sensor"):
+        obj = getattr(bench, part, None)
+        if obj is not None:
+            out[part] = {"value": type(obj).__name__, "source": _CODE}
+            _values_of(obj, part, out)
+    return out
 
 
 def _funnel_crossings(t: np.ndarray, signals: dict[str, np.ndarray]) -> list[Event]:
