@@ -602,3 +602,22 @@ def test_constant_decoupling_is_checked_once():
     assert not ff.lie.state_dependent
     lev = ServoConstraintFeedforward(lever(), PolynomialTransition(0, 1, 0, 1), 1e-3)
     assert lev.lie.state_dependent
+
+
+def test_relative_degree_drop_along_the_trajectory_is_reported():
+    """The input reaches the output's second derivative once q2 > 0.5: r drops from 4 to 2."""
+    q, v, u = ca.SX.sym("x", 2), ca.SX.sym("w", 2), ca.SX.sym("F", 1)
+    s = -(q[0] - q[1])
+    gain = ca.fmax(q[1] - 0.5, 0) ** 3
+    model = MultibodyModel(
+        q, v, u, ca.DM.eye(2), ca.vertcat(s, -s), ca.vertcat(1, gain), q[1], name="leak"
+    )
+    ref = PolynomialTransition(0.0, 1.0, 0.0, 2.0)
+    ff = ServoConstraintFeedforward(model, ref, 1e-3)
+    assert ff.relative_degree == (4,)
+    with pytest.raises(IllPosedOutput, match="lower-order input coefficient is non-zero") as info:
+        ff.solve(3.0)
+    err = info.value
+    assert err.q[1] > 0.5 and err.degree == (4,) and err.degree_here == (2,)
+    t_half = 1.0  # y_ref(1) = 0.5 by symmetry of the transition
+    assert t_half < err.t < t_half + 0.2

@@ -274,6 +274,7 @@ class ServoConstraintFeedforward:
         self._sigma0 = float(np.linalg.svd(D0, compute_uv=False)[-1])
         self._det0 = float(np.linalg.det(D0))
         self._det_prev = self._det0
+        self._check_each_step = self.lie.state_dependent
 
         # buffers (shared by both paths)
         self._pbuf = np.zeros(max(1, self.p.size))
@@ -565,7 +566,7 @@ class ServoConstraintFeedforward:
                     self.max_iter,
                     STATUS[status],
                 )
-        if self.lie.state_dependent:
+        if self._check_each_step:
             n = self.n
             why, self._det_prev = self._check_state(
                 self._st[:n], self._st[n : 2 * n], self._det_prev
