@@ -16,14 +16,13 @@ is the one place that reads it.
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import casadi as ca
 import numpy as np
 
-from servofunnel.export.generate import _void_params, c_array, c_number
+from servofunnel.export.generate import c_array, c_number, generate_c, work_sizes
 from servofunnel.export.spec import ExportError
 from servofunnel.sim.files import atomic_write_text
 
@@ -220,21 +219,7 @@ def write_twin(
     names = list(sim.layout.names)
     fm = ca.Function(f"{prefix}_twin_measure_k", meas.mx_in(), meas.call(meas.mx_in()))
     fa = ca.Function(f"{prefix}_twin_advance_k", adv.mx_in(), adv.call(adv.mx_in()))
-    with tempfile.TemporaryDirectory(prefix="sf_twin_") as tmp:
-        cg = ca.CodeGenerator(
-            f"{prefix}_twin_kernels.c",
-            {
-                "with_header": False,
-                "with_export": False,
-                "casadi_real": "double",
-                "casadi_int": "long long int",
-            },
-        )
-        cg.add(fm)
-        cg.add(fa)
-        cg.generate(str(Path(tmp).resolve()) + os.sep)
-        ksrc = Path(tmp, f"{prefix}_twin_kernels.c").read_text()
-    fns = (fm, fa)
+    ksrc = generate_c([fm, fa], f"{prefix}_twin_kernels.c")
     up = prefix.upper()
     n_w = W.shape[1]
     data = "\n".join(
@@ -259,17 +244,14 @@ def write_twin(
         "DT": c_number(dt),
         "DATA": data,
         "LOG_NAMES": ", ".join(f'"{n}"' for n in names),
-        "SZ_ARG": str(max(f.sz_arg() for f in fns)),
-        "SZ_RES": str(max(f.sz_res() for f in fns)),
-        "SZ_IW": str(max(1, *(f.sz_iw() for f in fns))),
-        "SZ_W": str(max(1, *(f.sz_w() for f in fns))),
+        **{k: str(v) for k, v in work_sizes([fm, fa]).items()},
     }
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     files = {
         f"{prefix}_twin.h": _sub(_HEADER, values),
         f"{prefix}_twin.c": _sub(_SOURCE, values),
-        f"{prefix}_twin_kernels.c": _void_params(ksrc),
+        f"{prefix}_twin_kernels.c": ksrc,
     }
     for fname, text in files.items():
         atomic_write_text(out / fname, text)
