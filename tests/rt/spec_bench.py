@@ -55,7 +55,7 @@ class SpecBench(threading.Thread):
     extra status bits at some samples; ``y_at``: measured value overrides (e.g. NaN);
     ``seq_offset_at``: from that sample on, add an offset to seq (a jump);
     ``reply_port``: send from a second socket (another port) than the one listening;
-    ``seq_plus_one``: polled, answer request j with measurement j + 1.
+    ``seq_ahead``: polled, answer request j with measurement j + seq_ahead.
     """
 
     def __init__(
@@ -73,7 +73,7 @@ class SpecBench(threading.Thread):
         y_at=None,
         seq_jump=None,
         reply_port=False,
-        seq_plus_one=False,
+        seq_ahead=0,
         wait=10.0,
     ):
         super().__init__(daemon=True)
@@ -84,7 +84,7 @@ class SpecBench(threading.Thread):
         self.watchdog, self.after_trip, self.broken = watchdog, after_trip, set(broken)
         self.versions, self.end_after = versions, end_after
         self.status_at, self.y_at = status_at or {}, y_at or {}
-        self.seq_jump, self.seq_plus_one, self.wait = seq_jump, seq_plus_one, wait
+        self.seq_jump, self.seq_ahead, self.wait = seq_jump, seq_ahead, wait
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.port = self.sock.getsockname()[1]
@@ -106,11 +106,14 @@ class SpecBench(threading.Thread):
         self.applied: dict[int, list[float]] = {}
         self.trip_time = math.nan
         self.halt = False  # set by the test to end a bench that would run on
+        self.mute = False  # set by the test: the bench goes silent (no END)
         self.status = None
         self.counts = {"hello": 0, "busy": 0, "stop": 0, "late": 0, "requests": 0}
 
     # -- messages ------------------------------------------------------------
     def send_to(self, data, addr):
+        if self.mute:
+            return
         try:
             self.out.sendto(data, addr)
         except OSError:
@@ -165,8 +168,8 @@ class SpecBench(threading.Thread):
         seq = k
         if self.seq_jump is not None and k >= self.seq_jump[0]:
             seq = k + self.seq_jump[1]
-        if self.seq_plus_one:
-            seq = k + 1
+        if self.seq_ahead:
+            seq = k + self.seq_ahead
         y = [self.y_at.get(k, v) for v in self.y]
         echo = [0.0] * self.m if "echo_zero" in self.broken else self.echo
         msg = HDR.pack(MAGIC, V, MEAS, self.m, seq, bits, 0)

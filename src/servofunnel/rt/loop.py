@@ -235,7 +235,8 @@ class _Run:
         cend = time.perf_counter_ns()
         self.ep.send(self.packer.pack(seq, self.safety.u, flags))
         send = time.perf_counter_ns()
-        self.record(seq, t_bench, status, flags, recv, cend, send)
+        if self.safety.accepted:  # a refused jump is an event, not a sample of the log
+            self.record(seq, t_bench, status, flags, recv, cend, send)
         if self.safety.events:
             for ev in self.safety.events:
                 self.log.event(ev)

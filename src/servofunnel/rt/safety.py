@@ -128,6 +128,9 @@ class SafetyLayer:
         The run must end (policy stop, or a hold that reached ``hold_max``).
     computed : bool
         Whether ``ctrl.last`` holds the signals of the last measurement handled.
+    accepted : bool
+        Whether the last measurement handled was taken as a sample (False for a refused
+        sequence jump: it is answered by the fault policy but is not a sample).
     last_seq : int
         Last ``seq`` handled (-1 before the first).
     counts : dict
@@ -147,6 +150,7 @@ class SafetyLayer:
         self.fault_t = math.nan
         self.stop = False
         self.computed = False
+        self.accepted = False
         self.last_seq = -1
         self.window = max(1, round(opts.seq_window / dt))
         self.hold_samples = max(1, round(opts.hold_max / dt))
@@ -256,7 +260,9 @@ class SafetyLayer:
             )
             ok = False
             gap = 0
+            self.accepted = False
         else:
+            self.accepted = True
             self.last_seq = seq
             if gap > 0:
                 self.counts["skipped"] += gap
