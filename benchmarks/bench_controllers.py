@@ -18,7 +18,7 @@ import numpy as np
 
 from servofunnel.core.feedback import (
     FunnelController,
-    FunnelControllerR,
+    HigherOrderFunnelController,
     SampledFunnelController,
     paper_funnel,
 )
@@ -70,20 +70,20 @@ def main() -> None:
             y,
         ),
         (
-            "FunnelControllerR r=1",
-            FunnelControllerR(ref, funnel, relative_degree=1, on_boundary="saturate"),
+            "HigherOrderFunnelController r=1",
+            HigherOrderFunnelController(ref, funnel, relative_degree=1, on_boundary="saturate"),
             y,
         ),
         (
-            "FunnelControllerR r=2 (observer)",
-            FunnelControllerR(
+            "HigherOrderFunnelController r=2 (observer)",
+            HigherOrderFunnelController(
                 ref, funnel, relative_degree=2, bandwidth=100.0, on_boundary="saturate"
             ),
             y,
         ),
         (
-            "FunnelControllerR r=2 (measured)",
-            FunnelControllerR(
+            "HigherOrderFunnelController r=2 (measured)",
+            HigherOrderFunnelController(
                 ref, funnel, relative_degree=2, derivatives="measured", on_boundary="saturate"
             ),
             y2,

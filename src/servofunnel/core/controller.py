@@ -85,6 +85,8 @@ __all__ = [
     "relative_degree_mismatch",
 ]
 
+_F64 = np.dtype(np.float64)
+
 #: The accepted values of ``on_boundary`` (see the module docstring).
 ON_BOUNDARY = ("raise", "saturate")
 
@@ -732,12 +734,7 @@ class SampledController(Controller):
         if not self._ready:
             raise RuntimeError(f"{self.owner}.step called before reset()")
         ybuf = self._y
-        if (
-            type(t) is float
-            and type(y) is np.ndarray
-            and y.shape == ybuf.shape
-            and (y.dtype.char == "d")
-        ):
+        if type(t) is float and type(y) is np.ndarray and y.dtype is _F64 and y.shape == ybuf.shape:
             ybuf[...] = y  # the common case; finiteness is checked in the kernel, or here
             if self._runtime:  # before a stateful signal (an online feedforward) advances
                 if not (math.isfinite(t) and (math.isfinite(y[0]) if self._n1 else _finite(y))):
