@@ -285,3 +285,21 @@ def test_walkthrough_executes(tmp_path, monkeypatch):
     for i, block in enumerate(blocks):
         exec(compile(block, f"add-a-controller.md block {i + 1}", "exec"), ns)
     assert issubclass(ns["SaturatedProportional"], SampledController)
+
+
+def test_block_name_is_checked_and_used_verbatim():
+    class Renamed(FunnelController):
+        block_name = "NAME_NX_NY_NW_NU_OUTSIDE"  # the C template's placeholders, as a name
+
+    a, b = Renamed(REF, FUNNEL), FunnelController(REF, FUNNEL)
+    a.reset(0.0, DT)
+    b.reset(0.0, DT)
+    for k in range(5):
+        y = REF(k * DT) + 0.1
+        np.testing.assert_array_equal(a.step(k * DT, y), b.step(k * DT, y))
+
+    class Bad(FunnelController):
+        block_name = "sat-p"
+
+    with pytest.raises(TypeError, match="block_name must be a C identifier"):
+        Bad(REF, FUNNEL)

@@ -58,6 +58,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+import string
 from abc import abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -94,25 +95,27 @@ ON_BOUNDARY = ("raise", "saturate")
 # t, y and the runtime exogenous entries are finite (bit 4, nothing evaluated), evaluates
 # the law, checks u and x_next (bit 2, state kept), commits x <- x_next and returns the
 # ``outside`` flag (bit 1); -1 on an evaluation error.
-_FAST_C = """
-int NAME_fast(void** ctx, double t) {
+_FAST_C = string.Template(
+    """
+int ${NAME}_fast(void** ctx, double t) {
   const casadi_real** arg = (const casadi_real**)ctx[0];
   casadi_real** res = (casadi_real**)ctx[1];
   casadi_int i;
   int flags = 0;
   if (!isfinite(t)) return 4;
-  for (i = 0; i < NY; ++i) if (!isfinite(arg[2][i])) return 4;
-  for (i = 0; i < NW; ++i) if (!isfinite(arg[3][i])) return 8;
+  for (i = 0; i < $NY; ++i) if (!isfinite(arg[2][i])) return 4;
+  for (i = 0; i < $NW; ++i) if (!isfinite(arg[3][i])) return 8;
   ((casadi_real*)arg[0])[0] = t;
-  if (NAME(arg, res, (casadi_int*)ctx[2], (casadi_real*)ctx[3], 0)) return -1;
-  for (i = 0; i < NU; ++i) if (!isfinite(res[1][i])) flags = 2;
-  for (i = 0; i < NX; ++i) if (!isfinite(res[0][i])) flags = 2;
+  if ($NAME(arg, res, (casadi_int*)ctx[2], (casadi_real*)ctx[3], 0)) return -1;
+  for (i = 0; i < $NU; ++i) if (!isfinite(res[1][i])) flags = 2;
+  for (i = 0; i < $NX; ++i) if (!isfinite(res[0][i])) flags = 2;
   if (flags) return flags;
-  for (i = 0; i < NX; ++i) ((casadi_real*)arg[1])[i] = res[0][i];
-  if (OUTSIDE >= 0 && res[2][OUTSIDE] != 0.0) flags |= 1;
+  for (i = 0; i < $NX; ++i) ((casadi_real*)arg[1])[i] = res[0][i];
+  if ($OUTSIDE >= 0 && res[2][$OUTSIDE] != 0.0) flags |= 1;
   return flags;
 }
 """
+)
 
 
 class FunnelError(UserError):
@@ -418,6 +421,10 @@ class SampledController(Controller):
     relative_degree: int = 1
 
     def __init__(self, *, m: int, on_boundary: str = "raise"):
+        if not (self.block_name.isidentifier() and self.block_name.isascii()):
+            raise TypeError(
+                f"{self.owner}.block_name must be a C identifier, got {self.block_name!r}"
+            )
         if on_boundary not in ON_BOUNDARY:
             raise FunnelError(
                 f"{self.owner}.on_boundary must be one of {ON_BOUNDARY}, got {on_boundary!r}"
@@ -639,13 +646,8 @@ class SampledController(Controller):
         offsets = np.cumsum([0] + [k for _, k in fields])
         where = {b: (int(offsets[i]), int(offsets[i + 1])) for i, (b, _) in enumerate(fields)}
         outside = where["outside"][0] if "outside" in where else -1
-        c_src = (
-            _FAST_C.replace("NAME", name)
-            .replace("NY", str(self.n_in))
-            .replace("NW", str(n_rt))
-            .replace("NU", str(self.m))
-            .replace("NX", str(self.n_x))
-            .replace("OUTSIDE", str(outside))
+        c_src = _FAST_C.substitute(
+            NAME=name, NY=self.n_in, NW=n_rt, NU=self.m, NX=self.n_x, OUTSIDE=outside
         )
         kernel = compile_functions([fn], c_src).kernel(name)
         self._kernel = kernel
