@@ -106,9 +106,18 @@ def cell_table(df: Any, axes: list[tuple[str, list[Any]]]) -> Any:
     return pd.DataFrame(rows)
 
 
-def _fmt(v: Any) -> str:
-    if isinstance(v, float):
-        return f"{v:g}"
+def _fmt(v: Any, digits: int = 4) -> str:
+    """A value for a label or table: integral numbers in full (``1000``, ``20000``, not
+    ``1e+03``), others with ``digits`` significant digits."""
+    if isinstance(v, (bool, np.bool_)):
+        return str(bool(v))
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        x = float(v)
+        if math.isfinite(x) and x.is_integer() and abs(x) < 1e15:
+            return str(int(x))
+        return f"{x:.{digits}g}"
     return str(v)
 
 
@@ -160,20 +169,36 @@ def _panels(cells: Any, x: Any, y: Any, facets: list, value: str, fmt_cell) -> l
                 continue
             grid[i, j] = r[value]
             text[i][j] = fmt_cell(r)
-        title = ", ".join(f"{c.removeprefix('axis:')}={_fmt(v)}"
-                          for (c, _), v in zip(facets, combo, strict=True))
+        parts = [f"{c.removeprefix('axis:')}={_fmt(v)}"
+                 for (c, _), v in zip(facets, combo, strict=True)]
+        title = ("\n" if sum(map(len, parts)) > 40 else ", ").join(parts)
         out.append((title, grid, text))
     return out
 
 
 def _figure(panels: list, x: Any, y: Any, cmap: str, label: str, suptitle: str,
             vmin: float | None, vmax: float | None, ncol: int = 3) -> Any:
+    """Heat-map panels on one colour scale with one colour bar.
+
+    With ``vmin``/``vmax`` None the scale spans the finite values of every panel (so
+    the one bar is true for each of them). Axis labels only on the outer panels, long
+    panel titles on two lines, constrained layout: no label overlaps another.
+    """
     import matplotlib.pyplot as plt
 
+    finite = [g[np.isfinite(g)] for _, g, _ in panels]
+    finite = np.concatenate(finite) if finite else np.array([])
+    if vmin is None and finite.size:
+        vmin = float(finite.min())
+    if vmax is None and finite.size:
+        vmax = float(finite.max())
+    if vmin is not None and vmax is not None and vmax <= vmin:
+        vmin, vmax = vmin - 0.5, vmax + 0.5
     n = len(panels)
     ncol = max(1, min(n, ncol))
     nrow = math.ceil(n / ncol)
-    fig, axs = plt.subplots(nrow, ncol, figsize=(4.6 * ncol, 3.4 * nrow + 0.6), squeeze=False)
+    fig, axs = plt.subplots(nrow, ncol, figsize=(4.6 * ncol + 1.2, 3.6 * nrow + 0.8),
+                            squeeze=False, layout="constrained")
     im = None
     for k, (title, grid, text) in enumerate(panels):
         ax = axs[k // ncol][k % ncol]
@@ -181,6 +206,8 @@ def _figure(panels: list, x: Any, y: Any, cmap: str, label: str, suptitle: str,
         ax.set_title(title, fontsize=8)
         if k % ncol:
             ax.set_ylabel("")
+        if k + ncol < n:  # a panel below carries the x label
+            ax.set_xlabel("")
     for k in range(n, nrow * ncol):
         axs[k // ncol][k % ncol].axis("off")
     if im is not None:
@@ -214,7 +241,8 @@ def _distributions(df: Any, manifest: dict[str, Any], path: Path) -> None:
 
     drawn = [d["path"] for d in manifest["random"]]
     ncol = max(len(METRICS), len(drawn))
-    fig, axs = plt.subplots(2, ncol, figsize=(3.4 * ncol, 6.2), squeeze=False)
+    fig, axs = plt.subplots(2, ncol, figsize=(3.4 * ncol, 6.2), squeeze=False,
+                            layout="constrained")
     held = df[df["status"] == _HELD]
     for j, m in enumerate(METRICS):
         ax = axs[0][j]
@@ -237,7 +265,6 @@ def _distributions(df: Any, manifest: dict[str, Any], path: Path) -> None:
     for j in range(len(drawn), ncol):
         axs[1][j].axis("off")
     fig.suptitle(f"{manifest['name']}: Monte-Carlo distributions", fontsize=10)
-    fig.tight_layout()
     _save(fig, path)
 
 
@@ -274,6 +301,9 @@ def study_report(directory: str | os.PathLike[str]) -> str:
         lines += [man["description"], ""]
     lines.append(f"runs: {len(df)} of {total} done" + ("" if len(df) == total else
                                                       f" ({total - len(df)} missing)"))
+    for path, reason in store.damaged:
+        lines.append(f"damaged: {path} is unreadable ({reason}); its runs count as missing, "
+                     "`servofunnel study` computes them again")
     counts = df["status"].value_counts().to_dict() if len(df) else {}
     lines.append("outcomes: " + (", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
                                  or "none"))
@@ -309,8 +339,7 @@ def study_report(directory: str | os.PathLike[str]) -> str:
         lines.append("| " + " | ".join(show.columns) + " |")
         lines.append("|" + "---|" * len(show.columns))
         for _, r in show.iterrows():
-            lines.append("| " + " | ".join(
-                (f"{v:.3g}" if isinstance(v, float) else str(v)) for v in r) + " |")
+            lines.append("| " + " | ".join(_fmt(v, 3) for v in r) + " |")
         lines.append("")
     if man["random"]:
         _distributions(df, man, figdir / "distributions.png")

@@ -102,7 +102,6 @@ class StudyStore:
         self._schema: Any = None
         self._value_cols: tuple[str, ...] = ()
         self._label_cols: tuple[str, ...] = ()
-        self._by_level: dict[int, list[Path]] | None = None
         self.damaged: list[tuple[Path, str]] = []
         """Damaged files found by the last read: ``(path, reason)``."""
 
@@ -176,7 +175,6 @@ class StudyStore:
             cols[f.name] = [_coerce(r.get(f.name), f.type) for r in rows]
         table = pa.Table.from_pydict(cols, schema=self._schema)
         path = self._write(table, "part", [r["run_id"] for r in rows])
-        self._levels().setdefault(0, []).append(path)
         self.compact(min_files=FANOUT)
         return path
 
@@ -187,11 +185,10 @@ class StudyStore:
         return path
 
     def _levels(self) -> dict[int, list[Path]]:
-        if self._by_level is None:
-            self._by_level = {}
-            for f in self.part_files():
-                self._by_level.setdefault(_level(f), []).append(f)
-        return self._by_level
+        levels: dict[int, list[Path]] = {}
+        for f in self.part_files():
+            levels.setdefault(_level(f), []).append(f)
+        return levels
 
     def compact(self, *, min_files: int = 2) -> int:
         """Merge the files of each level once it holds ``min_files`` or more.
@@ -309,10 +306,6 @@ class StudyStore:
                 bad.mkdir(exist_ok=True)
                 where = bad / f.name
                 os.replace(f, where)
-                if self._by_level is not None:
-                    for files in self._by_level.values():
-                        if f in files:
-                            files.remove(f)
             self.damaged.append((where, reason))
             return None
 
