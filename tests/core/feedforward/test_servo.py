@@ -621,3 +621,10 @@ def test_relative_degree_drop_along_the_trajectory_is_reported():
     assert err.q[1] > 0.5 and err.degree == (4,) and err.degree_here == (2,)
     t_half = 1.0  # y_ref(1) = 0.5 by symmetry of the transition
     assert t_half < err.t < t_half + 0.2
+
+
+def test_last_trajectory_exposes_the_estimate_for_the_run_record():
+    ff = ServoConstraintFeedforward(torsional(), paper_reference(), 1e-3)
+    assert ff.last_trajectory is None
+    tr = ff.solve(1.0)
+    assert ff.last_trajectory is tr and np.isfinite(tr.error_estimate_max)

@@ -6,10 +6,13 @@ BDF2 with a compiled Newton driver, online (one step per control period) or offl
 refuses outputs whose relative degree is not defined along the solution
 (:class:`IllPosedOutput`);
 :class:`FeedforwardTable` reads an offline solution as a lookup table;
+:class:`HeldInputFeedforward` computes, for relative degree 1, the input that held over a
+sample brings the continuous nominal model onto the reference;
 :class:`LearningFeedforward` learns the tuning factors ``f_act``, ``f_fric`` online (RLS),
 safeguarded by a funnel feedback.
 """
 
+from servofunnel.core.feedforward.held import HeldInputFeedforward
 from servofunnel.core.feedforward.initial_values import InconsistentInitialValues
 from servofunnel.core.feedforward.learning import (
     LEARNING_LOG_NAMES,
@@ -26,6 +29,7 @@ __all__ = [
     "LEARNING_LOG_NAMES",
     "FeedforwardTable",
     "FeedforwardTrajectory",
+    "HeldInputFeedforward",
     "IllPosedOutput",
     "InconsistentInitialValues",
     "LearningError",

@@ -313,6 +313,8 @@ class ServoConstraintFeedforward:
         self.any_ill_posed = False
         self.last_well_posed = True
         self._traj_cache: FeedforwardTrajectory | None = None
+        #: The most recent result of :meth:`solve` (with its error estimate), or ``None``.
+        self.last_trajectory: FeedforwardTrajectory | None = None
         self.reset()
 
     # ------------------------------------------------------------ helpers
@@ -705,7 +707,7 @@ class ServoConstraintFeedforward:
             est, est_max = self._step_doubling(u, steps)
         q = np.vstack([self.q0[None, :], Z[:N, :n]])
         v = np.vstack([self.v0[None, :], Z[:N, n : 2 * n]])
-        return FeedforwardTrajectory(
+        self.last_trajectory = FeedforwardTrajectory(
             t=self.t0 + np.arange(N + 1) * self.dt,
             u=u,
             q=q,
@@ -721,6 +723,7 @@ class ServoConstraintFeedforward:
             estimate_exceeds=bool(self.error_tol is not None and est_max > self.error_tol),
             well_posed=well,
         )
+        return self.last_trajectory
 
     def _step_doubling(self, u: np.ndarray, steps: int) -> tuple[np.ndarray, float]:
         """Richardson estimate of the input error from a solve with step ``2 dt``."""
