@@ -77,8 +77,6 @@ def test_readme_realtime_commands_run(tmp_path):
 
     block = re.findall(r"```sh\n(.*?)```", _section("## On a real bench"), flags=re.S)[0]
     env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
-    # no `set -e`: on a loaded machine held samples can end the run early by the safety
-    # policy (rt exits 1), which is a result; `show` must still read the log
     script = "\n".join(line.split("#")[0] for line in block.splitlines())
     p = subprocess.run(
         ["bash", "-c", script], cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120
@@ -87,8 +85,7 @@ def test_readme_realtime_commands_run(tmp_path):
     shown = p.stdout[p.stdout.index("(real-time log)") :]  # what `show` printed
     status = re.search(r"^status: (\w+)", shown, flags=re.M).group(1)
     samples = int(re.search(r"^samples: (\d+)", shown, flags=re.M).group(1))
-    assert status in ("ok", "left_funnel"), p.stdout
-    assert (samples == 3001) if status == "ok" else (samples > 0), p.stdout
+    assert status == "ok" and samples == 3001, p.stdout
 
 
 def test_readme_after_make_demo_commands_run():

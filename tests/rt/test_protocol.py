@@ -16,8 +16,8 @@ from hypothesis import strategies as st
 
 from servofunnel.rt import protocol as P
 from servofunnel.rt.log import ChunkLog, load_log
-from servofunnel.rt.transport import RTRunError, parse_udp_address
 from servofunnel.rt.timing import HIST_EDGES_US, TimingArrays, histogram, summarize, timing_report
+from servofunnel.rt.transport import RTRunError, parse_udp_address
 
 floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
 

@@ -257,6 +257,7 @@ def cmd_bench(a: argparse.Namespace) -> int:
     def ready(addr):
         url = f"udp://{addr[0]}:{addr[1]}"
         if a.port_file is not None:
+            a.port_file.parent.mkdir(parents=True, exist_ok=True)
             atomic_write_text(a.port_file, url + "\n")
         print(f"listening on {url}", flush=True)
 
