@@ -239,8 +239,9 @@ def test_compaction_bounds_the_file_count_and_keeps_every_row(tmp_path):
 
 # ------------------------------------------------------------------ run_configs
 def test_run_configs_rows_equal_single_runs_and_resume(tmp_path):
-    cfgs = [load_experiment("fb_P1_2kHz", ["duration=1.0", f"seed={s}", "transient=[0.0, 0.5]",
-                                           "stationary=[0.5, 1.0]"]).config for s in (0, 1)]
+    sets = [["duration=1.0", f"seed={s}", "transient=[0.0, 0.5]", "stationary=[0.5, 1.0]"]
+            for s in (0, 1)]
+    cfgs = [load_experiment("fb_P1_2kHz", ov).config for ov in sets]
     bad = dict(cfgs[0], rate=-1.0)
     out = tmp_path / "o"
     s = run_configs([*cfgs, bad], out, values=[{"cand": 0}, {"cand": 1}, {"cand": 2}],
@@ -249,8 +250,8 @@ def test_run_configs_rows_equal_single_runs_and_resume(tmp_path):
     df = StudyStore(out).read()
     assert list(df["cand"]) == [0, 1, 2]
     assert df["status"].iloc[2] == "invalid" and "rate" in df["error"].iloc[2]
-    for i, cfg in enumerate(cfgs):
-        ref = simulate_experiment(load_experiment(cfg)).metrics()
+    for i in range(len(cfgs)):
+        ref = simulate_experiment(load_experiment("fb_P1_2kHz", sets[i])).metrics()
         for m in METRICS:
             assert df[m].iloc[i] == ref[m] or (math.isnan(ref[m]) and math.isnan(df[m].iloc[i]))
     again = run_configs([*cfgs, bad], out, workers=1, progress=None)

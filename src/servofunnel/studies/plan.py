@@ -401,6 +401,12 @@ def _expand_point_slowly(study: Study, base: dict, base_doc: dict, unset: list[s
     return out
 
 
+def _without_none(doc: dict[str, Any]) -> dict[str, Any]:
+    """A resolved config as a document: TOML has no null, an absent key is its default."""
+    return {k: _without_none(v) if isinstance(v, dict) else v for k, v in doc.items()
+            if v is not None}
+
+
 def plan_configs(configs: Sequence[Mapping[str, Any]], *,
                  values: Sequence[Mapping[str, Any]] | None = None,
                  ids: Sequence[str] | None = None, name: str = "configs",
@@ -411,7 +417,8 @@ def plan_configs(configs: Sequence[Mapping[str, Any]], *,
     ----------
     configs : sequence of mapping
         Resolved experiment configs or experiment documents (validated here; an invalid
-        one becomes a run recorded with status ``invalid``).
+        one becomes a run recorded with status ``invalid``). Keys whose value is
+        ``None`` are left out (an absent optional field or table).
     values : sequence of mapping, optional
         Per run, extra result columns.
     ids : sequence of str, optional
@@ -439,7 +446,7 @@ def plan_configs(configs: Sequence[Mapping[str, Any]], *,
         cols += [k for k in v if k not in cols]
     runs = []
     for i, c in enumerate(configs):
-        doc = json.loads(json.dumps(dict(c)))
+        doc = _without_none(json.loads(json.dumps(dict(c))))
         rid = str(ids[i]) if ids is not None else hashlib.sha256(
             _canonical(doc).encode()).hexdigest()[:16]
         error, key, cost = "", "", 0.0
