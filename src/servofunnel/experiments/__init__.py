@@ -5,7 +5,13 @@
   writing, Markdown reference);
 * :mod:`~servofunnel.experiments.schema` -- the experiment file's schema built on it;
 * :mod:`~servofunnel.experiments.build` -- from a validated file to a bench, a controller,
-  a run and its files.
+  a run and its files (registries by name; :mod:`~servofunnel.experiments.feedbacks` holds
+  the feedback and funnel builders);
+* :mod:`~servofunnel.experiments.custom` -- your own system: a ``[model]`` section and a
+  bench composed in the file;
+* :mod:`~servofunnel.experiments.runs` -- run directories: the ``--out`` policy, atomic
+  replacement, ``show``, the memory and disk estimates;
+* :mod:`~servofunnel.experiments.catalog` -- the shipped experiment files.
 
 The config framework is imported eagerly (it is light); the names of ``build`` (which
 pulls in the simulator and everything below it) are loaded on first access, so importing
@@ -38,6 +44,8 @@ _LAZY = {
     "build_bench": "build",
     "build_controller": "build",
     "build_reference": "build",
+    "check_experiment": "build",
+    "estimate_run_size": "runs",
     "dump_experiment": "build",
     "experiment_path": "build",
     "experiment_text": "build",

@@ -16,21 +16,12 @@ fails, a sampling time above the design's bound) becomes a
 from __future__ import annotations
 
 import dataclasses
-import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from servofunnel.config.schema import ConfigError, apply_overrides, dump_toml, load_toml, validate
-from servofunnel.core.feedback import (
-    ConstantFunnel,
-    ExponentialFunnel,
-    FunnelController,
-    HigherOrderFunnelController,
-    SampledFunnelController,
-    sampled_funnel_design,
-)
 from servofunnel.core.feedforward import (
     FeedforwardTable,
     InconsistentInitialValues,
@@ -50,6 +41,13 @@ from servofunnel.experiments.catalog import (
     experiment_text,
     list_experiments,
 )
+from servofunnel.experiments.custom import (
+    build_custom_bench,
+    nominal_model,
+    resolve_custom,
+    split_custom,
+)
+from servofunnel.experiments.feedbacks import FEEDBACKS, FUNNELS, build_feedback
 from servofunnel.experiments.runs import (
     DEFAULT_MAX_MEMORY,
     check_disk,
@@ -158,7 +156,9 @@ def load_experiment(
             path = experiment_path(path.name)
         data, label, stem = load_toml(path), str(path), path.stem
     try:
-        cfg = validate(EXPERIMENT, apply_overrides(data, list(overrides), EXPERIMENT))
+        data, parts, overrides = split_custom(data, list(overrides))
+        cfg = validate(EXPERIMENT, apply_overrides(data, overrides, EXPERIMENT))
+        resolve_custom(cfg, data, parts)
         _cross_check(cfg, max_memory)
     except ConfigError as exc:
         raise (exc.with_file(label) if label != "<dict>" else exc) from None
@@ -219,12 +219,19 @@ def _cross_check(cfg: dict, max_memory: float = DEFAULT_MAX_MEMORY) -> None:
                 "controller.feedback.design.g_max",
                 f"must be >= g_min = {d['g_min']}, got {d['g_max']}",
             )
-    if output_kind(cfg) == "angle" and cfg["bench"]["sensor"] != "ideal":
-        raise ConfigError(
-            "bench.sensor",
-            "the angle output (feedback relative_degree = 2) needs 'ideal' (the encoder chain "
-            f"models a velocity measurement), got {cfg['bench']['sensor']!r}",
-        )
+    if cfg.get("model") is None:
+        if fb is not None and fb.get("relative_degree", 1) > 2:
+            raise ConfigError(
+                "controller.feedback.relative_degree",
+                f"the torsional preset has outputs of relative degree 1 and 2, got "
+                f"{fb['relative_degree']} (a [model] section allows any)",
+            )
+        if output_kind(cfg) == "angle" and cfg["bench"]["sensor"] != "ideal":
+            raise ConfigError(
+                "bench.sensor",
+                "the angle output (feedback relative_degree = 2) needs 'ideal' (the encoder "
+                f"chain models a velocity measurement), got {cfg['bench']['sensor']!r}",
+            )
 
 
 def check_experiment(exp: Experiment) -> tuple[Any, Controller]:
@@ -346,7 +353,10 @@ def _torsional_bench(cfg: dict):
     return dataclasses.replace(bench, model=model, plant=plant, description=description)
 
 
-BENCH_PRESETS: dict[str, Callable[[dict], Any]] = {"torsional": _torsional_bench}
+BENCH_PRESETS: dict[str, Callable[[dict], Any]] = {
+    "torsional": _torsional_bench,
+    "custom": build_custom_bench,
+}
 """Bench ``preset`` -> builder from the resolved config."""
 
 
@@ -367,75 +377,17 @@ def build_bench(cfg: dict):
     ConfigError
         If the values give no valid bench (naming the field where one was changed).
     """
-    if output_kind(cfg) == "angle" and cfg["bench"]["sensor"] != "ideal":
+    if (
+        cfg.get("model") is None
+        and output_kind(cfg) == "angle"
+        and cfg["bench"]["sensor"] != "ideal"
+    ):
         raise ConfigError(
             "bench.sensor",
             "the angle output (feedback relative_degree = 2) needs 'ideal' (the encoder chain "
             f"models a velocity measurement), got {cfg['bench']['sensor']!r}",
         )
     return BENCH_PRESETS[cfg["bench"]["preset"]](cfg)
-
-
-FUNNELS: dict[str, Callable[[dict], Any]] = {
-    "exponential": lambda f: ExponentialFunnel(f["s"], f["q"], f["c"]),
-    "constant": lambda f: ConstantFunnel(f["c"]),
-}
-"""Funnel ``type`` -> builder from the resolved ``funnel`` table."""
-
-
-def _bandwidth(fb: dict) -> float:
-    return math.inf if fb["bandwidth"] is None else fb["bandwidth"]
-
-
-def _funnel_fb(fb: dict, ref: Reference, funnel: Any) -> Controller:
-    return FunnelController(ref, funnel, on_boundary=fb["on_boundary"], max_gain=fb["max_gain"])
-
-
-def _funnel_r_fb(fb: dict, ref: Reference, funnel: Any) -> Controller:
-    return HigherOrderFunnelController(
-        ref,
-        funnel,
-        relative_degree=fb["relative_degree"],
-        bandwidth=_bandwidth(fb),
-        scale=fb["scale"],
-        on_boundary=fb["on_boundary"],
-        max_gain=fb["max_gain"],
-    )
-
-
-def _sampled_fb(fb: dict, ref: Reference, funnel: Any) -> Controller:
-    d = fb["design"]
-    design = None
-    if d is not None:
-        design = sampled_funnel_design(d["kappa0"], d["g_min"], d["g_max"], funnel, fb["lam"])
-    try:
-        return SampledFunnelController(
-            ref,
-            funnel,
-            lam=fb["lam"],
-            beta=fb["beta"],
-            design=design,
-            relative_degree=fb["relative_degree"],
-            bandwidth=_bandwidth(fb),
-            on_tau_violation=d["on_tau_violation"] if d is not None else "warn",
-            on_boundary=fb["on_boundary"],
-            max_gain=fb["max_gain"],
-        )
-    except UserError as exc:
-        path = "controller.feedback.design" if d is not None else "controller.feedback"
-        raise ConfigError(path, str(exc)) from None
-
-
-FEEDBACKS: dict[str, Callable[[dict, Reference, Any], Controller]] = {
-    "funnel": _funnel_fb,
-    "funnel_r": _funnel_r_fb,
-    "sampled_funnel": _sampled_fb,
-}
-"""Feedback ``type`` -> builder ``(section, reference, funnel) -> controller``."""
-
-
-def _feedback(fb: dict, ref: Reference) -> Controller:
-    return FEEDBACKS[fb["type"]](fb, ref, FUNNELS[fb["funnel"]["type"]](fb["funnel"]))
 
 
 def _solver(f: dict, nominal: Any, ref: Reference, rate: float) -> ServoConstraintFeedforward:
@@ -501,10 +453,13 @@ def build_controller(cfg: dict, reference: Reference | None = None) -> Controlle
     ffw_part = None
     f = c["feedforward"]
     if f is not None:
-        nominal = torsional_oscillator(**f["model"], output=output_kind(cfg))
+        if cfg.get("model") is not None:
+            nominal = nominal_model(cfg)
+        else:
+            nominal = torsional_oscillator(**f["model"], output=output_kind(cfg))
         ffw_part = FEEDFORWARD_MODES[f["mode"]](f, nominal, ref, cfg)
     fb = c["feedback"]
-    fb_part = _feedback(fb, ref) if fb is not None else None
+    fb_part = build_feedback(fb, ref) if fb is not None else None
     learn = f["learning"] if f is not None else None
     if learn is not None:
         if fb_part is None:
@@ -522,7 +477,7 @@ def build_controller(cfg: dict, reference: Reference | None = None) -> Controlle
                 p_max=learn["p_max"],
                 lower=learn["lower"],
                 upper=learn["upper"],
-                direction_order=0 if output_kind(cfg) == "velocity" else 1,
+                direction_order=(c["feedback"] or {}).get("relative_degree", 1) - 1,
                 v_eps=learn["v_eps"],
                 reference=ref,
             )

@@ -51,7 +51,16 @@ def _bench_section() -> Section:
 
     return Section(
         {
-            "preset": Field(str, "torsional", choices=("torsional",), doc="bench preset"),
+            "preset": Field(
+                str,
+                "torsional",
+                choices=("torsional", "custom"),
+                doc="bench preset; 'custom': composed from [model] and the keys below "
+                "(servofunnel.experiments.custom)",
+            ),
+            "sensor_coordinate": Field(
+                str, None, doc="custom bench: the coordinate the encoder reads (default: the first)"
+            ),
             "I1": num("I1", gt=0),
             "I2": num("I2", gt=0),
             "k": num("k", gt=0),
@@ -193,8 +202,9 @@ def _relative_degree(default: int) -> Field:
         int,
         default,
         ge=1,
-        le=2,
-        doc="1: output phi1' (the paper's); 2: output phi1 (needs sensor = 'ideal')",
+        le=12,
+        doc="torsional preset: 1 output phi1' (the paper's), 2 output phi1 (needs sensor = "
+        "'ideal'); a custom [model]: the relative degree of its output",
     )
 
 
