@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 PIP := $(BIN)/python -m pip
 
-.PHONY: demo test bench lint clean
+.PHONY: demo test bench lint mutants clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -28,6 +28,10 @@ test: $(VENV)/.installed-test
 
 bench: $(VENV)/.installed-test
 	$(BIN)/python benchmarks/run_all.py
+
+# deliberate bugs in the safety layer and the core, each in a copy of the tree; not in `test`
+mutants: $(VENV)/.installed-test
+	$(BIN)/python tests/mutants.py
 
 lint: $(VENV)/.installed-test
 	$(BIN)/ruff check src tests benchmarks

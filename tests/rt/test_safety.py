@@ -15,6 +15,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from servofunnel.core.controller import NonFiniteOutput
 from servofunnel.core.feedback import FunnelViolation
 from servofunnel.core.feedback.higher_order import ErrorVariableViolation
 from servofunnel.core.feedforward import NewtonFailure
@@ -166,6 +167,7 @@ def test_outside_flag_is_a_fault():
         (FunnelViolation(0.001, np.array([1.0]), 0.5), "left_funnel"),
         (ErrorVariableViolation(0.001, np.array([1.0]), 0.5, [1.0]), "left_funnel"),
         (NewtonFailure(0.001, DT, 10, 1.0, 1e-10, 10, "singular Jacobian"), "newton_failed"),
+        (NonFiniteOutput("u = [nan]", 0.001), "nonfinite"),
     ],
 )
 def test_controller_exceptions_are_faults_by_type(exc, kind):

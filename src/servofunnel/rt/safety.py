@@ -12,8 +12,8 @@
    :class:`~servofunnel.core.feedforward.NewtonFailure`, the error leaving the funnel
    (``controller.last["outside"]`` or a
    :class:`~servofunnel.core.feedback.FunnelViolation`, including its subclass
-   ``ErrorVariableViolation``; handled by type) or a non-finite controller output is a
-   fault. The first fault latches and applies the policy: ``"hold"`` the last good
+   ``ErrorVariableViolation``; handled by type) or a non-finite controller output
+   (returned, or raised as ``NonFiniteOutput``) is a fault. The first fault latches and applies the policy: ``"hold"`` the last good
    command (flag ``CMD_HOLD``), ``"zero"`` (``CMD_ZERO``), or ``"stop"`` (``CMD_STOP |
    CMD_ZERO``, the run ends). Hold and zero are **bounded**: ``hold_max`` seconds after the
    fault the run stops. Every new kind of fault is an event with its time and values.
@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from servofunnel.core.controller import NonFiniteMeasurement, NonFiniteOutput
 from servofunnel.core.feedback import FunnelViolation
 from servofunnel.core.feedforward import NewtonFailure
 from servofunnel.rt import protocol as P
@@ -203,6 +204,9 @@ class SafetyLayer:
             return False
         except NewtonFailure as exc:
             self._fault("newton_failed", t, str(exc))
+            return False
+        except (NonFiniteMeasurement, NonFiniteOutput) as exc:  # the controller's own checks
+            self._fault("nonfinite", t, str(exc))
             return False
         self.computed = True
         last = self.ctrl.last
