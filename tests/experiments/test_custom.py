@@ -210,3 +210,19 @@ def test_cli_run_records_the_model_and_every_bench_value_with_its_source(tmp_pat
     # the resolved file is itself a valid experiment file
     assert main(["validate", str(f), "--quiet"]) == 0
     capsys.readouterr()
+
+
+def test_overrides_reach_the_custom_parts_for_studies():
+    from servofunnel.experiments.custom import apply_experiment_overrides
+
+    doc = apply_experiment_overrides(
+        CHAIN, ["model.params.damping=[0.05, 0.05]", "bench.friction=[]", "rate=500.0"]
+    )
+    assert CHAIN["model"]["params"]["damping"] == [0.02, 0.02]  # the input is not changed
+    cfg = load_experiment(doc).config
+    assert cfg["model"]["params"]["damping"] == [0.05, 0.05]
+    assert cfg["bench"]["friction"] == [] and cfg["rate"] == 500.0
+    with pytest.raises(ConfigError, match=r"model\.params\.nosuch: not a parameter"):
+        load_experiment(apply_experiment_overrides(CHAIN, ["model.params.nosuch=1"]))
+    with pytest.raises(ConfigError, match="nosuch"):
+        apply_experiment_overrides(CHAIN, ["nosuch=1"])

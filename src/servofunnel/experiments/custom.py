@@ -45,6 +45,7 @@ from servofunnel.core.systems import mass_spring_chain, torsional_oscillator
 __all__ = [
     "CUSTOM_BENCH_KEYS",
     "SYSTEMS",
+    "apply_experiment_overrides",
     "build_custom_bench",
     "build_model",
     "check_model_section",
@@ -427,3 +428,45 @@ def resolve_custom(cfg: dict[str, Any], data: Mapping[str, Any], parts: Mapping[
         _, fn = _factory(section)
         ffw["model"] = _check_params(fn, parts["ffw_model"], "controller.feedforward.model")
         nominal_model(cfg)  # builds, or names the field
+
+
+def apply_experiment_overrides(doc: Mapping[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """``dotted.key=value`` overrides on an experiment document, custom parts included.
+
+    Like :func:`servofunnel.config.schema.apply_overrides` with the experiment schema, and
+    also for the paths the schema does not describe (``model.*``, ``bench.friction``,
+    ``controller.feedforward.model.*`` of a custom model), which are set as given and
+    checked when the document is loaded (:func:`~servofunnel.experiments.build.
+    load_experiment`). Studies use it to sweep a custom model's parameters.
+
+    Parameters
+    ----------
+    doc : mapping
+        An experiment document (parsed TOML or a resolved config).
+    overrides : list of str
+        ``dotted.key=value`` items (values in TOML syntax).
+
+    Returns
+    -------
+    dict
+        A new document.
+
+    Raises
+    ------
+    ConfigError
+        For an override of a path the schema does not know (outside the custom parts).
+    """
+    from servofunnel.config.schema import apply_overrides
+    from servofunnel.experiments.schema import EXPERIMENT
+
+    custom, rest = [], []
+    for item in overrides:
+        key = item.partition("=")[0].strip()
+        (custom if key.startswith(_CUSTOM_PREFIXES) else rest).append(item)
+    out = copy.deepcopy(dict(apply_overrides(dict(doc), rest, EXPERIMENT)))
+    for item in custom:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            raise ConfigError(item, "override must have the form dotted.key=value")
+        _set(out, key.strip().split("."), _literal(raw.strip()), item)
+    return out
