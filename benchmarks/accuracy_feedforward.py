@@ -13,10 +13,16 @@ estimate the solver reports at 1 kHz (``FeedforwardTrajectory.error_estimate_max
 * r = (4, 4): planar crane with cart force and winch tension (flat), load (0, -0.5) ->
   (1, -0.3) m in 3 s (4 s), its flat inverse.
 
-The exact inverses are the tests' (``tests/core/feedforward/test_servo.py``) and
+The exact inverses are the tests' (``tests/core/feedforward/test_servo.py``, imported) and
 :func:`servofunnel.core.systems.planar_crane_flat`. Each row says which formulation ran
 (``direct``: the paper's scheme, differencing ``y_ref`` r times; ``projected``: index
 reduction with the reference's exact derivatives).
+
+A second table gives what a sampled loop sees: the input held over each sample, applied to
+the continuous nominal model (propagated exactly by the zero-order-hold matrix exponential;
+the models there are linear), and the error ``max_k |y(t_k) - y_ref(t_k)|`` at the sample
+instants, for the pointwise schemes and
+:class:`~servofunnel.core.feedforward.held.HeldInputFeedforward`.
 """
 
 from __future__ import annotations
@@ -29,9 +35,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests" / "core" / "feedforward"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from test_servo import (  # the tests' exact inverses, not a copy
+from tests.core.feedforward.test_held import held_tracking_error
+from tests.core.feedforward.test_servo import (  # the tests' exact inverses, not a copy
     chain,
     chain3,
     exact_angle_output,
@@ -41,7 +48,7 @@ from test_servo import (  # the tests' exact inverses, not a copy
     torsional,
 )
 
-from servofunnel.core.feedforward import ServoConstraintFeedforward
+from servofunnel.core.feedforward import HeldInputFeedforward, ServoConstraintFeedforward
 from servofunnel.core.reference import PolynomialTransition, paper_reference
 from servofunnel.core.systems import planar_crane, planar_crane_flat
 
@@ -104,6 +111,35 @@ def main() -> None:
                     f"| {label} | {method} | {form} | {peak:.3g} | {cells} | {ratio:.2f} | "
                     f"{est:.2g} | {iters} |"
                 )
+    print(
+        "\n| held-input tracking at the samples, system | feedforward | peak y | "
+        f"{head} | ratio per halving |"
+    )
+    print("|---" * (4 + len(dts)) + "|")
+    step = PolynomialTransition(0.0, 1.0, 0.0, 2.0)
+    fast = PolynomialTransition(0.0, 4 * np.pi, 0.0, 2.0)
+    rows = [
+        ("1, torsional y = phi1', 0 -> 4 pi rad/s in 2 s", torsional(), fast, 2.2,
+         ("euler", "bdf2", "held")),
+        ("2, torsional y = phi1", torsional("angle"), step, 3.0, ("euler", "bdf2")),
+        ("4, three-mass chain, middle", chain3(), step, 3.0, ("euler", "bdf2")),
+    ]
+    for label, model, ref, t_end, kinds in rows:
+        peak = float(np.abs(ref(np.linspace(0.0, t_end, 1001))).max())
+        for kind in kinds:
+            errs = []
+            for dt in dts:
+                if kind == "held":
+                    tr = HeldInputFeedforward(model, ref, dt).solve(t_end)
+                else:
+                    tr = ServoConstraintFeedforward(model, ref, dt, method=kind).solve(
+                        t_end, estimate_error=False
+                    )
+                errs.append(held_tracking_error(tr, model, ref, t_end))
+            ratio = (errs[0] / errs[-1]) ** (1.0 / (len(errs) - 1))
+            name = "HeldInputFeedforward" if kind == "held" else f"{kind}, {tr.formulation}"
+            cells = " | ".join(f"{e:.2g}" for e in errs)
+            print(f"| {label} | {name} | {peak:.3g} | {cells} | {ratio:.2f} |")
     print(f"\n({time.perf_counter() - t_start:.0f} s)")
 
 

@@ -23,8 +23,8 @@ REF = PolynomialTransition(0.0, 4 * np.pi, 0.0, 2.0)
 T_END = 2.2
 
 
-def held_tracking_error(tr, model) -> float:
-    """max_k |y(t_{k+1}) - y_ref(t_{k+1})| of the continuous model under the held input."""
+def held_tracking_error(tr, model, ref=REF, t_end=T_END) -> float:
+    """max_k |y(t_{k+1}) - y_ref(t_{k+1})| of the continuous (linear) model, input held."""
     lin = model.linearize()
     n, m = lin.n, lin.m
     aug = np.zeros((n + m, n + m))
@@ -32,11 +32,11 @@ def held_tracking_error(tr, model) -> float:
     E = expm(aug * tr.dt)
     Ad, Bd = E[:n, :n], E[:n, n:]
     x = np.concatenate([tr.q[0], tr.v[0]])
-    steps = round(T_END / tr.dt)
+    steps = round(t_end / tr.dt)
     errs = np.empty(steps)
     for k in range(steps):
         x = Ad @ x + Bd @ tr.u[k]
-        errs[k] = abs(lin.C[0] @ x - REF(tr.t[k] + tr.dt)[0])
+        errs[k] = abs(lin.C[0] @ x - ref(tr.t[k] + tr.dt)[0])
     return float(errs.max())
 
 
