@@ -47,6 +47,7 @@ from servofunnel.experiments.custom import (
     resolve_custom,
     split_custom,
 )
+from servofunnel.experiments.excitation import SIGNAL_BUILDERS, OpenLoopInput, build_signal
 from servofunnel.experiments.feedbacks import FEEDBACKS, FUNNELS, build_feedback
 from servofunnel.experiments.runs import (
     DEFAULT_MAX_MEMORY,
@@ -204,8 +205,11 @@ def _cross_check(cfg: dict, max_memory: float = DEFAULT_MAX_MEMORY) -> None:
     ffw = cfg["controller"]["feedforward"]
     if ffw is not None and ffw["mode"] == "online" and ffw["table_rate"] is not None:
         raise ConfigError("controller.feedforward.table_rate", "applies to mode = 'table' only")
-    if ffw is None and cfg["controller"]["feedback"] is None:
-        raise ConfigError("controller", "needs a feedforward, a feedback, or both")
+    if cfg["controller"].get("open_loop") is not None:  # excitation: nothing else may act
+        if ffw is not None or cfg["controller"]["feedback"] is not None:
+            raise ConfigError("controller.open_loop", "excludes feedforward and feedback")
+    elif ffw is None and cfg["controller"]["feedback"] is None:
+        raise ConfigError("controller", "needs a feedforward, a feedback, both, or open_loop")
     if ffw is not None and ffw["learning"] is not None and cfg["controller"]["feedback"] is None:
         raise ConfigError(
             "controller.feedforward.learning",
@@ -294,6 +298,7 @@ REFERENCES: dict[str, Callable[[dict], Reference]] = {
         r["y0"], r["yf"], r["t0"], r["tf"], smoothness=r["smoothness"]
     ),
     "constant": lambda r: ConstantReference(r["value"]),
+    **SIGNAL_BUILDERS,  # sine, multisine, chirp, spline (servofunnel.experiments.excitation)
 }
 """Reference ``type`` -> builder from the resolved ``[reference]`` section."""
 
@@ -448,8 +453,10 @@ def build_controller(cfg: dict, reference: Reference | None = None) -> Controlle
     ConfigError
         Naming the config path whose value makes a part fail to build.
     """
-    ref = reference or build_reference(cfg)
     c = cfg["controller"]
+    if c.get("open_loop") is not None:
+        return OpenLoopInput(build_signal(c["open_loop"]))
+    ref = reference or build_reference(cfg)
     ffw_part = None
     f = c["feedforward"]
     if f is not None:

@@ -37,6 +37,7 @@ from __future__ import annotations
 import math
 
 from servofunnel.config.schema import Field, ListOf, Section, Variant
+from servofunnel.experiments.excitation import OPEN_LOOP, SIGNAL_SECTIONS
 from servofunnel.sim.bench.presets import TORSIONAL_DEFAULTS
 
 __all__ = ["EXPERIMENT"]
@@ -113,6 +114,7 @@ _REFERENCE = Variant(
             doc="smooth polynomial transition (the paper's: smoothness 7, degree 15)",
         ),
         "constant": Section({"value": Field(float, 0.0)}, doc="constant reference"),
+        **SIGNAL_SECTIONS,  # sine, multisine, chirp, spline (servofunnel.experiments.excitation)
     },
     default="polynomial",
     doc="the output reference y_ref(t)",
@@ -300,8 +302,8 @@ EXPERIMENT = Section(
         "reference": _REFERENCE,
         "bench": _bench_section(),
         "controller": Section(
-            {"feedforward": _FEEDFORWARD, "feedback": _FEEDBACK},
-            doc="u = f_act u_ffw + f_fric + u_fb",
+            {"feedforward": _FEEDFORWARD, "feedback": _FEEDBACK, "open_loop": OPEN_LOOP},
+            doc="u = f_act u_ffw + f_fric + u_fb, or an open-loop command u(t)",
         ),
     },
     doc="one run on the simulated bench",
