@@ -435,8 +435,12 @@ def test_ctrl_c_while_the_package_loads_is_one_line():
     rng = np.random.default_rng(7)
     seen = set()
     for moment in rng.uniform(0.15, 1.2, size=8):
-        p = subprocess.Popen([str(exe), "validate", "combined_P6_1kHz", "--quiet"],
-                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        p = subprocess.Popen(
+            [str(exe), "validate", "combined_P6_1kHz", "--quiet"],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         time.sleep(moment)
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=120)
@@ -446,3 +450,28 @@ def test_ctrl_c_while_the_package_loads_is_one_line():
             assert err == "servofunnel: interrupted\n"
         seen.add(p.returncode)
     assert 130 in seen  # at least one interrupt landed while it was working
+
+
+def test_warnings_are_one_line(tmp_path):
+    """A warning (here: an empty metric window of an rt log) is one line, no source."""
+    from servofunnel.rt.log import ChunkLog
+
+    log = ChunkLog(
+        tmp_path / "rt",
+        ["t", "y", "u", "e", "psi"],
+        chunk=10,
+        meta={"transient": [0.0, 1.0], "stationary": [5.0, 6.0]},
+    )
+    for k in range(30):
+        log.buf[log.i] = [k * 1e-3, 0.0, 0.0, 0.0, 1.0]
+        log.commit()
+    log.flush()
+    p = subprocess.run(
+        [sys.executable, "-m", "servofunnel.cli", "show", str(tmp_path / "rt")],
+        capture_output=True,
+        text=True,
+    )
+    assert p.returncode == 0, p.stderr
+    lines = p.stderr.splitlines()
+    assert lines and all(ln.startswith("servofunnel: warning: ") for ln in lines), p.stderr
+    assert any("stationary window [5, 6]" in ln for ln in lines)

@@ -99,6 +99,9 @@ def _parser() -> argparse.ArgumentParser:
 
     add_rt_commands(sub)
     add_study_commands(sub)
+    from servofunnel.cli.identify import add_identify_command
+
+    add_identify_command(sub)
     from servofunnel.cli.export import add_export_command
 
     add_export_command(sub)
@@ -113,18 +116,12 @@ def _load(a):
 
 
 def _cmd_run(a) -> int:
-    import warnings
-
     from servofunnel.experiments.build import run_experiment
     from servofunnel.sim.status import exit_code
 
     exp = _load(a)
     res = run_experiment(exp, a.out, figure=not a.no_figure)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        m = res.metrics()
-    for w in caught:
-        print(f"servofunnel: warning: {w.message}", file=sys.stderr)
+    m = res.metrics()
     print(f"{exp.name}: status {res.status}, " + ", ".join(f"{k} {v:.6g}" for k, v in m.items()))
     for ev in res.events[:3]:
         print(f"event: {ev.kind} at t = {ev.t:.6g} s: {ev.message}")
@@ -189,8 +186,16 @@ def _cmd_experiments(a) -> int:
     return 0
 
 
+def _warning_line(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings reach the user as one line each (no source location, no code line)."""
+    print(f"servofunnel: warning: {message}", file=sys.stderr if file is None else file)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``servofunnel`` command."""
+    import warnings
+
+    warnings.showwarning = _warning_line
     try:
         args = _parser().parse_args(argv)
     except KeyboardInterrupt:  # Ctrl-C while the sub-command modules load
