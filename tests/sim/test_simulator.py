@@ -374,3 +374,21 @@ def test_a_bench_composed_in_code_is_described_value_by_value(tmp_path):
     # a preset keeps its own documented sources
     preset = simulate(torsional_bench(), _ffw_only(1000.0), 1000.0, 0.1).meta["bench"]
     assert preset["I1"]["source"] != "given in code"
+
+
+@pytest.mark.parametrize(
+    ("kw", "needle"),
+    [
+        ({"duration": "x"}, "duration must be a number, got 'x'"),
+        ({"duration": True}, "duration must be a number"),
+        ({"duration": 1.0, "seed": "s"}, "seed must be an integer >= 0, got 's'"),
+        ({"duration": 1.0, "seed": -1}, "seed must be an integer >= 0"),
+        ({"duration": 1.0, "q0": "ab"}, "q0 must be a sequence of numbers"),
+        ({"duration": 1.0, "v0": [[0.0], "x"]}, "v0 must be a sequence of numbers"),
+    ],
+)
+def test_bad_run_arguments_are_clear_errors_not_numpy_messages(kw, needle):
+    sim = Simulator(torsional_bench(), _ffw_only(1000.0), 1000.0)
+    with pytest.raises(ValueError, match=None) as info:
+        sim.run(**kw)
+    assert needle in str(info.value)

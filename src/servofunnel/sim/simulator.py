@@ -559,10 +559,16 @@ class Simulator:
         Raises
         ------
         ValueError
-            If ``duration`` is not finite and > 0.
+            If ``duration`` is not a finite number > 0, ``seed`` not an integer >= 0, or
+            ``q0`` / ``v0`` not numbers (their shape and finiteness are checked by the
+            plant, :class:`~servofunnel.sim.bench.integrators.BenchError`).
         """
+        duration = _real(duration, "duration")
         if not np.isfinite(duration) or duration <= 0:
             raise ValueError(f"duration must be > 0 s, got {duration}")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+            raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+        q0, v0 = _vector(q0, "q0"), _vector(v0, "v0")
         self._t_start = time.perf_counter()
         lay = self._layout
         N = round(duration / self.dt) + 1
@@ -856,6 +862,22 @@ def describe_bench(bench: Any) -> dict[str, dict[str, Any]]:
             out[part] = {"value": type(obj).__name__, "source": _CODE}
             _values_of(obj, part, out)
     return out
+
+
+def _real(value: Any, name: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    return float(value)
+
+
+def _vector(value: Any, name: str) -> np.ndarray | None:
+    if value is None:
+        return None
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a sequence of numbers, got {value!r}") from None
+    return arr
 
 
 def _funnel_crossings(t: np.ndarray, signals: dict[str, np.ndarray]) -> list[Event]:
