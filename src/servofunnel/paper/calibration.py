@@ -39,12 +39,14 @@ import multiprocessing as mp
 import os
 import sys
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+from servofunnel.errors import UserError
 from servofunnel.paper.calibration_space import (
     CalibrationError,
     CalibrationStudy,
@@ -64,6 +66,7 @@ __all__ = [
     "evaluate_bench",
     "run_calibration",
     "score",
+    "simulate_paper_runs",
 ]
 
 FINDING_IDS: tuple[str, ...] = tuple(f"F{i + 1}" for i in range(len(FINDINGS)))
@@ -81,9 +84,15 @@ class _Run(Result):
     _cached: dict[str, float] | None = None
 
     def metrics(self) -> dict[str, float]:
-        """The paper's metrics (:meth:`Result.metrics`), computed on first use."""
+        """The paper's metrics (:meth:`Result.metrics`), computed on first use.
+
+        A run that ended before the stationary window has NaN stationary metrics (the
+        findings count NaN as worst); the warning about it is not repeated per bench.
+        """
         if self._cached is None:
-            self._cached = super().metrics()
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message="metrics: the stationary window")
+                self._cached = super().metrics()
         return dict(self._cached)
 
 
@@ -132,6 +141,31 @@ def _run_one(name: str, bench: Any, skey: tuple, seed: int) -> Result:
     return _Run(res.t, sig, status=res.status, events=list(res.events), meta=meta)
 
 
+def simulate_paper_runs(values: Mapping[str, Any], seed: int = 0) -> dict[str, Result]:
+    """Every run of the paper on the bench ``torsional_bench(**values)``.
+
+    The controllers are the shipped experiments' (nominal model, the paper's tunings);
+    only the twin differs. Simulators are kept per structure and rebound to new benches.
+
+    Parameters
+    ----------
+    values : mapping
+        ``torsional_bench`` keyword arguments.
+    seed : int
+        Noise seed of every run.
+
+    Returns
+    -------
+    dict of str to Result
+        By run name (:data:`.findings.PAPER_RUNS`), with the signals the findings read.
+    """
+    from servofunnel.sim.bench.presets import torsional_bench
+
+    bench = torsional_bench(**values)
+    skey = _structure(values)
+    return {n: _run_one(n, bench, skey, seed) for n in PAPER_RUNS}
+
+
 def evaluate_bench(values: Mapping[str, Any], seed: int) -> dict[str, Any]:
     """Every paper run on one bench with one noise seed, and every finding on them.
 
@@ -150,15 +184,11 @@ def evaluate_bench(values: Mapping[str, Any], seed: int) -> dict[str, Any]:
         ``error`` (None, or the one-line reason the bench could not be simulated),
         ``seconds``.
     """
-    from servofunnel.sim.bench.presets import torsional_bench
-
     t0 = time.perf_counter()
     try:
-        bench = torsional_bench(**values)
-        skey = _structure(values)
-        runs = {n: _run_one(n, bench, skey, seed) for n in PAPER_RUNS}
+        runs = simulate_paper_runs(values, seed)
         found = evaluate_findings(runs)
-    except Exception as exc:  # a bench the twin rejects is a result, reported as such
+    except UserError as exc:  # a bench the twin rejects (out of range) is a result
         return {
             "holds": {},
             "t_exit": {},
@@ -442,10 +472,12 @@ def run_calibration(
         t0 = time.perf_counter()
         pts = unit_points(st.screen, len(space.axes), st.seed)
         screened = []
+        mine: set[str] = set()
         for x in pts:
             point = space.point(x)
             values = space.bench_values(point)
             screened.append(store.add(bench_id(values), "screen", point, values))
+            mine.add(screened[-1].id)
         computed += _evaluate(store, pool, [(ev, 0) for ev in screened], "screen", log)
         seconds["screen"] = time.perf_counter() - t0
         # 2. confirm
@@ -480,6 +512,7 @@ def run_calibration(
                         point[space.axes[i].key] = space.axes[i].value(float(xi))
                     values = space.bench_values(point)
                     cands.append(store.add(bench_id(values), "refine", point, values))
+                    mine.add(cands[-1].id)
                 computed += _evaluate(
                     store,
                     pool,
@@ -491,7 +524,8 @@ def run_calibration(
         seconds["refine"] = time.perf_counter() - t0
     finally:
         pool.close()
-    benches = sorted(store.benches.values(), key=lambda e: e.score, reverse=True)
+    # only this study's candidates (the directory may hold those of a larger variant)
+    benches = sorted((store.benches[i] for i in mine), key=lambda e: e.score, reverse=True)
     confirmed = sorted((e for e in benches if len(e.seeds) >= st.seeds), key=_rank, reverse=True)
     return CalibrationResult(
         study=st,

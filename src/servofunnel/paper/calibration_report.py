@@ -30,7 +30,7 @@ from servofunnel.paper.calibration import FINDING_IDS, TIMING_TARGETS, Calibrati
 from servofunnel.paper.findings import FB6_RUNS, FINDINGS
 from servofunnel.sim.files import atomic_write_text, write_json_atomic
 
-__all__ = ["MECHANISM", "N_BINS", "analyse", "write_report"]
+__all__ = ["MECHANISM", "N_BINS", "analyse", "bench_record", "write_report"]
 
 N_BINS = 4
 """Bins per axis of the marginals and maps (quarters of the unit-cube coordinate)."""
@@ -101,9 +101,9 @@ def analyse(res: CalibrationResult) -> dict[str, Any]:
     errors = [e for e in res.benches if any(r.get("error") for r in e.seeds.values())]
     recs = [e.seeds[0] for e in screened]
     n = len(recs)
-    H = np.array([[bool(r["holds"].get(f)) for f in FINDING_IDS] for r in recs]).reshape(
-        n, len(FINDING_IDS)
-    )
+    H = np.array(
+        [[bool(r["holds"].get(f)) for f in FINDING_IDS] for r in recs], dtype=bool
+    ).reshape(n, len(FINDING_IDS))
     mech = np.array([_mechanism(r) for r in recs], dtype=bool)
     timed = np.array([_timed(r) for r in recs], dtype=bool)
     X = _coords(res, [e.point for e in screened]) if n else np.zeros((0, len(axes)))
@@ -382,6 +382,46 @@ def _markdown(a: Mapping[str, Any], figures: Sequence[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def bench_record(a: Mapping[str, Any]) -> dict[str, Any]:
+    """The best bench of an analysis as the record ``servofunnel reproduce`` runs.
+
+    Parameters
+    ----------
+    a : mapping
+        From :func:`analyse` (with a best bench).
+
+    Returns
+    -------
+    dict
+        ``label`` (``"calibrated"`` if every finding holds robustly, else ``"closest"``),
+        ``study``, ``seed``, ``id``, ``values`` (``torsional_bench`` keywords), ``source``
+        (the text each value's source reads), ``robust`` (finding id -> bool in the study),
+        ``t_exit`` (per seed).
+
+    Raises
+    ------
+    ValueError
+        If the analysis has no best bench.
+    """
+    b = a.get("best")
+    if not b:
+        raise ValueError("analysis: no confirmed bench to ship")
+    st = a["study"]
+    return {
+        "label": "calibrated" if a["all_hold"] else "closest",
+        "study": st["path"],
+        "seed": st["seed"],
+        "id": b["id"],
+        "values": b["values"],
+        "source": f"calibrated to the paper's findings by study {Path(st['path']).name}, "
+        f"seed {st['seed']}",
+        "robust": b["robust"],
+        "n_holds": b["n_holds"],
+        "seeds": b["seeds"],
+        "t_exit": b["t_exit"],
+    }
+
+
 def write_report(res: CalibrationResult, out: str | os.PathLike[str]) -> str:
     """Write ``calibration.json``, ``calibration.md`` and the figures under ``out``.
 
@@ -399,6 +439,8 @@ def write_report(res: CalibrationResult, out: str | os.PathLike[str]) -> str:
     outp = Path(out)
     a = analyse(res)
     write_json_atomic(a, outp / "calibration.json")
+    if a["best"] is not None:
+        write_json_atomic(bench_record(a), outp / "best_bench.json")
     figs = _figures(a, outp / "figures") if a["screen"]["benches"] else []
     path = outp / "calibration.md"
     atomic_write_text(path, _markdown(a, figs))

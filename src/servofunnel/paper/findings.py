@@ -62,6 +62,7 @@ __all__ = [
     "required_runs",
     "robust",
     "robust_findings",
+    "robust_from_findings",
 ]
 
 FFW_RUNS: tuple[str, ...] = tuple(f"ffw_P{i}_1kHz" for i in range(1, 6))
@@ -1185,10 +1186,33 @@ def robust_findings(per_seed: Sequence[Mapping[str, Result]]) -> list[RobustFind
     """
     if not per_seed:
         raise FindingsError("per_seed: need the runs of at least one seed")
-    evaluated = [evaluate_findings(r) for r in per_seed]
+    return robust_from_findings([evaluate_findings(r) for r in per_seed])
+
+
+def robust_from_findings(evaluated: Sequence[Sequence[Finding]]) -> list[RobustFinding]:
+    """Robust findings from the findings already evaluated on each seed.
+
+    Parameters
+    ----------
+    evaluated : sequence of sequence of Finding
+        :func:`evaluate_findings` of each seed's runs.
+
+    Returns
+    -------
+    list of RobustFinding
+
+    Raises
+    ------
+    FindingsError
+        Without any seed, or if the seeds' findings differ in order.
+    """
+    if not evaluated:
+        raise FindingsError("evaluated: need the findings of at least one seed")
     out = []
     for i, first in enumerate(evaluated[0]):
         fs = tuple(ev[i] for ev in evaluated)
+        if any(f.id != first.id for f in fs):
+            raise FindingsError(f"evaluated: seed findings out of order at {first.id}")
         out.append(RobustFinding(first.id, first.statement, sum(f.holds for f in fs), len(fs), fs))
     return out
 

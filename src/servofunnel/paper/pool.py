@@ -5,8 +5,9 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
+from typing import Any
 
 from servofunnel.errors import UserError
 from servofunnel.paper.progress import Progress
@@ -63,6 +64,17 @@ class RunPool:
         fut: Future = Future()
         try:
             fut.set_result(_work(task))
+        except BaseException as exc:  # handed to the caller through the future
+            fut.set_exception(exc)
+        return fut
+
+    def submit_call(self, fn: Callable[..., Any], *args: Any) -> Future:
+        """Run ``fn(*args)`` (a module-level function) on a worker, or here for one job."""
+        if self._ex is not None:
+            return self._ex.submit(fn, *args)
+        fut: Future = Future()
+        try:
+            fut.set_result(fn(*args))
         except BaseException as exc:  # handed to the caller through the future
             fut.set_exception(exc)
         return fut

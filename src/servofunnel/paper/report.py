@@ -242,6 +242,11 @@ def render_report(
             )
         h.append("</table>")
 
+    if summary.side is not None:
+        from servofunnel.paper.benches import side_by_side_html
+
+        h.append(side_by_side_html(summary.side, figures))
+
     if summary.cells:
         cm = _cell_map(summary.cells)
         h.append("<h2>The paper's qualitative comparison, rebuilt from the runs</h2>")
@@ -272,10 +277,7 @@ def render_report(
         h.append(
             f"<tr><td>{_e(r.name)}</td><td>{_e(r.group)}</td><td>{_e(r.controller)}</td>"
             f'<td>{r.rate:g}</td><td class="{_verdict_class(r.status == "ok")}">{_e(r.status)}</td>'
-            + "".join(
-                f"<td>{_num(r.metrics[k])}</td>"
-                for k in PAPER_METRICS
-            )
+            + "".join(f"<td>{_num(r.metrics[k])}</td>" for k in PAPER_METRICS)
             + f"<td>{_num(r.t_left_funnel)}</td>"
             + f"<td>{'the paper' if r.paper else 'beyond the paper'}</td></tr>"
         )
@@ -358,6 +360,12 @@ def render_report(
     return "\n".join(h) + "\n"
 
 
+def _side_rows(side: Any) -> list[tuple[str, str, str, str]]:
+    from servofunnel.paper.benches import side_by_side_rows
+
+    return side_by_side_rows(side)
+
+
 def summary_text(summary: ReproduceSummary) -> str:
     """The short summary printed at the end of ``servofunnel reproduce``.
 
@@ -398,6 +406,14 @@ def summary_text(summary: ReproduceSummary) -> str:
             + ", ".join(f"{c.rate} {c.column}: {c.agreement}" for c in summary.cells)
             + ")"
         )
+    if summary.side is not None:
+        side = summary.side
+        lines.append("")
+        lines.append(
+            f"{'robust (4 of 5 seeds)':22s} {'documented':>16s} {side.label + ' bench':>16s}"
+        )
+        for fid, _, a, b in _side_rows(side):
+            lines.append(f"{fid:22s} {a:>16s} {b:>16s}")
     lines.append("")
     lines.append(
         f"main runs: {len(summary.runs)} in {summary.wall_main:.2f} s wall "

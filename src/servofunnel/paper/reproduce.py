@@ -26,6 +26,12 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from servofunnel.errors import UserError
+from servofunnel.paper.benches import (
+    draw_side_figures,
+    load_shipped_bench,
+    run_side_by_side,
+    side_by_side_markdown,
+)
 from servofunnel.paper.figures import draw_figures
 from servofunnel.paper.findings import PAPER_RUNS, Finding, compare_table, evaluate_findings
 from servofunnel.paper.pool import RunPool, gather, resolve_jobs, with_progress
@@ -74,6 +80,7 @@ def reproduce(
     sensitivity_grid: Mapping[str, Sequence[Any]] | None = None,
     progress: bool = True,
     stream: TextIO | None = None,
+    second_bench: bool = True,
 ) -> ReproduceSummary:
     """Run every shipped experiment, draw the figures, evaluate the findings, write the report.
 
@@ -94,6 +101,10 @@ def reproduce(
         Draw progress bars on stderr.
     stream : text stream, optional
         Where the summary is printed (default ``sys.stdout``).
+    second_bench : bool
+        Also run the paper's runs on the shipped calibrated (or closest) bench of the
+        calibration study, 5 noise seeds on both benches (:mod:`.benches`), and show the
+        two side by side. Needs all paper runs; skipped if no record is shipped.
 
     Returns
     -------
@@ -156,6 +167,11 @@ def reproduce(
                 sfuts.append(fs)
         pngs = draw_figures(results, figdir)
         findings = evaluate_findings(results) if complete else []
+        side = None
+        record = load_shipped_bench() if second_bench and complete else None
+        if record is not None:  # on the workers, queued behind the sensitivity runs
+            side = run_side_by_side(record, documented=[results], pool=pool)
+            pngs.update(draw_side_figures(side, figdir))
         cells = compare_table(results) if complete else []
 
         study = None
@@ -196,6 +212,8 @@ def reproduce(
         files.append(_write(out / "comparison.md", comparison_markdown(cells, findings, rows)))
     if study is not None:
         files.append(write_sensitivity_csv(study, out / "sensitivity.csv"))
+    if side is not None:
+        files.append(_write(out / "benches.md", side_by_side_markdown(side)))
     summary = ReproduceSummary(
         out=out,
         runs=rows,
@@ -206,6 +224,7 @@ def reproduce(
         sim_main=sum(r.wall for r in rows),
         wall_total=0.0,
         jobs=pool.jobs,
+        side=side,
     )
     # the bench table shows the bench of the paper's runs (all use the documented defaults)
     ref = next((r for n, r in results.items() if n in PAPER_RUNS), None)

@@ -7,8 +7,13 @@ from typing import Any
 
 from servofunnel.errors import UserError
 
-__all__ = ["SENSITIVITY_GRID", "SENSITIVITY_RATIONALE", "bench_table", "override_literal",
-           "sensitivity_settings"]
+__all__ = [
+    "SENSITIVITY_GRID",
+    "SENSITIVITY_RATIONALE",
+    "bench_table",
+    "override_literal",
+    "sensitivity_settings",
+]
 
 SENSITIVITY_GRID: dict[str, tuple[float, ...]] = {
     "counts_per_rev": (2500.0, 5000.0, 10000.0, 20000.0, 40000.0),

@@ -111,7 +111,7 @@ class ReproduceSummary:
     runs : list of RunRow
         One per experiment, in name order.
     findings : list of Finding
-        F1 ... F6 on the main runs.
+        F1 ... F14 on the main runs.
     cells : list of Cell
         The paper's table rebuilt from the runs.
     sensitivity : SensitivityStudy or None
@@ -126,6 +126,9 @@ class ReproduceSummary:
         Worker processes used (1: in-process).
     files : list of Path
         Files written (besides the run directories).
+    side : SideBySide or None
+        The paper's runs on the documented and the shipped calibrated (or closest) bench,
+        robust findings on both (:mod:`.benches`), if a calibration record is shipped.
     """
 
     out: Path
@@ -138,6 +141,7 @@ class ReproduceSummary:
     wall_total: float
     jobs: int
     files: list[Path] = field(default_factory=list)
+    side: Any = None
 
 
 def run_row(name: str, res: Result, wall: float) -> RunRow:
