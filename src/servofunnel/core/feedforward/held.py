@@ -32,6 +32,7 @@ import math
 import casadi as ca
 import numpy as np
 
+from servofunnel.core.feedforward.arguments import check_parameters, positive
 from servofunnel.core.feedforward.initial_values import InitialValueProblem
 from servofunnel.core.feedforward.newton import NewtonFailure
 from servofunnel.core.feedforward.residual import lie_structure
@@ -105,8 +106,6 @@ class HeldInputFeedforward:
         x0=None,
         t0: float = 0.0,
     ):
-        from servofunnel.core.feedforward.servo import _check_parameters, _positive
-
         if model.n_out != model.m:
             raise ValueError(
                 f"model {model.name}: need as many outputs as inputs, got n_out = "
@@ -116,8 +115,8 @@ class HeldInputFeedforward:
             raise ValueError(
                 f"reference must have m = {model.m} components, got {getattr(reference, 'm', None)}"
             )
-        self.dt = _positive(dt, "dt")
-        self.tol = _positive(tol, "tol")
+        self.dt = positive(dt, "dt")
+        self.tol = positive(tol, "tol")
         for name, val in (("substeps", substeps), ("max_iter", max_iter)):
             if isinstance(val, bool) or not isinstance(val, int | np.integer) or val < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {val!r}")
@@ -126,7 +125,7 @@ class HeldInputFeedforward:
             raise ValueError(f"t0 must be finite, got {t0}")
         self.model, self.reference = model, reference
         self.substeps, self.max_iter = int(substeps), int(max_iter)
-        self.p = _check_parameters(model, p)
+        self.p = check_parameters(model, p)
         lie = lie_structure(model, model.q0, model.v0, self.p)
         if max(lie.relative_degree) != 1:
             raise ValueError(

@@ -37,9 +37,18 @@ from pathlib import Path
 
 import numpy as np
 
-from servofunnel.core.kernels import Kernel
+from servofunnel.core.kernels import Kernel, KernelLibrary
 
-__all__ = ["COEF", "STATUS", "Ctx", "NewtonFailure", "c_source", "py_newton", "ruiz"]
+__all__ = [
+    "COEF",
+    "STATUS",
+    "Ctx",
+    "NewtonFailure",
+    "bind_driver",
+    "c_source",
+    "py_newton",
+    "ruiz",
+]
 
 D_PTR = ctypes.POINTER(ctypes.c_double)
 
@@ -138,6 +147,30 @@ class Ctx(ctypes.Structure):
 def c_source() -> str:
     """The C text of the Newton driver (``newton.c``)."""
     return Path(__file__).with_name("newton.c").read_text()
+
+
+def bind_driver(library: KernelLibrary) -> tuple:
+    """The C driver's online step ``sf_ffw_step(ctx)`` and offline loop ``sf_ffw_solve``.
+
+    Parameters
+    ----------
+    library : KernelLibrary
+        A compiled library holding ``newton.c``.
+
+    Returns
+    -------
+    step, solve : ctypes functions
+        ``step(byref(ctx)) -> status``; ``solve(byref(ctx), nsteps, yr_tab, stride, Z,
+        iters, rnorm, status) -> steps written`` (see ``newton.c``).
+    """
+    step = library.symbol("sf_ffw_step")
+    step.restype = ctypes.c_int
+    step.argtypes = [ctypes.c_void_p]
+    solve = library.symbol("sf_ffw_solve")
+    solve.restype = ctypes.c_int
+    ip = ctypes.POINTER(ctypes.c_int)
+    solve.argtypes = [ctypes.c_void_p, ctypes.c_int, D_PTR, ctypes.c_int, D_PTR, ip, D_PTR, ip]
+    return step, solve
 
 
 def ruiz(J: np.ndarray, sweeps: int = 30) -> tuple[np.ndarray, np.ndarray]:

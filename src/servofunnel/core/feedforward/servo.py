@@ -1,5 +1,9 @@
 """Feedforward from servo-constraints: the online/offline API of the inverse-model solve.
 
+One job, one class (:class:`ServoConstraintFeedforward`, about half of it documentation);
+what it is built from lives next to it: residual, initial values, Newton backends,
+well-posedness monitor, trajectory, argument checks.
+
 The servo-constraint DAE (equations of motion plus ``h(q, v) = y_ref(t)``) is discretised
 by implicit Euler or BDF2 (:mod:`servofunnel.core.feedforward.residual`, where the two
 formulations are defined) and solved one Newton step per control period
@@ -49,6 +53,7 @@ import os
 
 import numpy as np
 
+from servofunnel.core.feedforward.arguments import check_parameters, positive
 from servofunnel.core.feedforward.initial_values import (
     InconsistentInitialValues,
     InitialValueProblem,
@@ -59,6 +64,7 @@ from servofunnel.core.feedforward.newton import (
     STATUS,
     Ctx,
     NewtonFailure,
+    bind_driver,
     c_source,
     py_newton,
     ruiz,
@@ -69,8 +75,9 @@ from servofunnel.core.feedforward.residual import (
     compile_residual,
     lie_structure,
 )
-from servofunnel.core.feedforward.trajectory import FeedforwardTrajectory
-from servofunnel.core.model import ModelError, MultibodyModel
+from servofunnel.core.feedforward.trajectory import FeedforwardTrajectory, step_doubling
+from servofunnel.core.feedforward.wellposed import WellPosedness
+from servofunnel.core.model import MultibodyModel
 
 __all__ = [
     "FeedforwardTrajectory",
@@ -174,12 +181,12 @@ class ServoConstraintFeedforward:
                 f"reference must have m = {model.m} components (model {model.name}), "
                 f"got {getattr(reference, 'm', None)}"
             )
-        dt = _positive(dt, "dt")
+        dt = positive(dt, "dt")
         if method not in COEF:
             raise ValueError(f"method must be 'euler' or 'bdf2', got {method!r}")
         if isinstance(max_iter, bool) or not isinstance(max_iter, int | np.integer) or max_iter < 1:
             raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
-        tol = _positive(tol, "tol")
+        tol = positive(tol, "tol")
         if on_failure not in ("raise", "flag"):
             raise ValueError(f"on_failure must be 'raise' or 'flag', got {on_failure!r}")
         if backend not in (None, "c", "python"):
@@ -190,11 +197,11 @@ class ServoConstraintFeedforward:
             )
         if on_ill_posed not in ("raise", "flag"):
             raise ValueError(f"on_ill_posed must be 'raise' or 'flag', got {on_ill_posed!r}")
-        singular_tol = _positive(singular_tol, "singular_tol")
+        singular_tol = positive(singular_tol, "singular_tol")
         if singular_tol >= 1:
             raise ValueError(f"singular_tol must be in (0, 1), got {singular_tol}")
         if error_tol is not None:
-            error_tol = _positive(error_tol, "error_tol")
+            error_tol = positive(error_tol, "error_tol")
         t0 = float(t0)
         if not math.isfinite(t0):
             raise ValueError(f"t0 must be finite, got {t0}")
@@ -210,7 +217,7 @@ class ServoConstraintFeedforward:
         self.singular_tol = singular_tol
         self.error_tol = error_tol
         self.t0 = t0
-        self.p = _check_parameters(model, p)
+        self.p = check_parameters(model, p)
         n, m = model.n, model.m
         self.n, self.m = n, m
 
@@ -268,12 +275,8 @@ class ServoConstraintFeedforward:
             )
         self.backend = "c" if use_c else "python"
 
-        # decoupling matrix at the initial point (the scale of the singularity test)
-        D0, _ = self.lie.check(self.q0, self.v0, self.p)
-        D0 = np.atleast_2d(np.asarray(D0, dtype=float))
-        self._sigma0 = float(np.linalg.svd(D0, compute_uv=False)[-1])
-        self._det0 = float(np.linalg.det(D0))
-        self._det_prev = self._det0
+        self._monitor = WellPosedness(model, self.lie, self.p, self.q0, self.v0, singular_tol)
+        self._det_prev = self._monitor.det0
         self._check_each_step = self.lie.state_dependent
 
         # buffers (shared by both paths)
@@ -288,23 +291,7 @@ class ServoConstraintFeedforward:
         if use_c:
             self._ctx = self._new_ctx(self._st, self._z, self._yr, self.dt)
             self._ctx_ref = ctypes.byref(self._ctx)
-            fn = self._library.symbol("sf_ffw_step")
-            fn.restype = ctypes.c_int
-            fn.argtypes = [ctypes.c_void_p]
-            self._c_step = fn
-            sol = self._library.symbol("sf_ffw_solve")
-            sol.restype = ctypes.c_int
-            sol.argtypes = [
-                ctypes.c_void_p,
-                ctypes.c_int,
-                D_PTR,
-                ctypes.c_int,
-                D_PTR,
-                ctypes.POINTER(ctypes.c_int),
-                D_PTR,
-                ctypes.POINTER(ctypes.c_int),
-            ]
-            self._c_solve = sol
+            self._c_step, self._c_solve = bind_driver(self._library)
         self._py_n = 0
         self._py_iters = 0
         self._py_rnorm = 0.0
@@ -345,55 +332,6 @@ class ServoConstraintFeedforward:
         J = self._jacobian_at(self.q0, self.v0, self.u0)
         Js = self.row_scale[:, None] * J * self.col_scale[None, :]
         return float(np.linalg.cond(J)), float(np.linalg.cond(Js))
-
-    def _ill_posed(self, D: np.ndarray, low: np.ndarray, det_prev: float) -> str | None:
-        """Why the relative degree does not hold for the decoupling matrix ``D`` and the
-        lower-order coefficients ``low`` (``det_prev``: ``det D`` at the previous state)."""
-        if not (np.all(np.isfinite(D)) and np.all(np.isfinite(low))):
-            return "the decoupling matrix is not finite"
-        scale = max(1.0, float(np.max(np.abs(D), initial=0.0)))
-        if low.size and not np.max(np.abs(low)) <= 1e-9 * scale:
-            return (
-                f"a lower-order input coefficient is non-zero ({np.max(np.abs(low)):.3g}): "
-                "the relative degree dropped"
-            )
-        smin = float(np.linalg.svd(D, compute_uv=False)[-1])
-        if not smin > self.singular_tol * self._sigma0:
-            return (
-                f"the decoupling matrix is near-singular (smallest singular value {smin:.3g}, "
-                f"{self._sigma0:.3g} at t0; singular_tol = {self.singular_tol:g})"
-            )
-        if np.sign(np.linalg.det(D)) != np.sign(det_prev):
-            return (
-                "the decoupling matrix changed the sign of its determinant since the previous "
-                "step: it was singular in between"
-            )
-        return None
-
-    def _check_state(
-        self, q: np.ndarray, v: np.ndarray, det_prev: float
-    ) -> tuple[str | None, float]:
-        D, low = self.lie.check(q, v, self.p)
-        D = np.atleast_2d(np.asarray(D, dtype=float))
-        low = np.asarray(low, dtype=float).reshape(-1)
-        why = self._ill_posed(D, low, det_prev)
-        return why, float(np.linalg.det(D)) if np.all(np.isfinite(D)) else det_prev
-
-    def _ill_posed_error(self, t: float, q: np.ndarray, v: np.ndarray, why: str):
-        try:
-            here = self.model.relative_degree(q, v, self.p)
-        except ModelError:
-            here = ()
-        return IllPosedOutput(
-            f"servo-constraint problem of model {self.model.name} is ill-posed at t = {t:.9g} s "
-            f"(q = {np.asarray(q).tolist()}, v = {np.asarray(v).tolist()}): {why}; relative "
-            f"degree {self.relative_degree} at t0 = {self.t0:g}, {here or 'undefined'} here",
-            t=t,
-            q=q,
-            v=v,
-            degree=self.relative_degree,
-            degree_here=here,
-        )
 
     # ------------------------------------------------------------------- C glue
     def _new_ctx(self, st: np.ndarray, z: np.ndarray, yr: np.ndarray, dt: float) -> Ctx:
@@ -465,7 +403,7 @@ class ServoConstraintFeedforward:
         self._z[2 * self.n : 2 * self.n + self.m] = self.u0
         self.any_failed = False
         self.any_ill_posed = False
-        self._det_prev = self._det0
+        self._det_prev = self._monitor.det0
         self.last_converged = True
         self.last_well_posed = True
         if self._ctx is not None:
@@ -570,15 +508,19 @@ class ServoConstraintFeedforward:
                 )
         if self._check_each_step:
             n = self.n
-            why, self._det_prev = self._check_state(
+            why, self._det_prev = self._monitor.check_state(
                 self._st[:n], self._st[n : 2 * n], self._det_prev
             )
             self.last_well_posed = why is None
             if why is not None:
                 self.any_ill_posed = True
                 if self.on_ill_posed == "raise":
-                    raise self._ill_posed_error(
-                        self.t0 + (k + 1) * self.dt, self._st[:n], self._st[n : 2 * n], why
+                    raise self._monitor.error(
+                        self.t0 + (k + 1) * self.dt,
+                        self._st[:n],
+                        self._st[n : 2 * n],
+                        why,
+                        self.t0,
                     )
         return self._u
 
@@ -632,30 +574,6 @@ class ServoConstraintFeedforward:
                     break
         return Z, iters, rn, status, int(done)
 
-    def _check_trajectory(self, Z: np.ndarray, done: int, dt: float) -> np.ndarray:
-        """Well-posedness at the states ``Z[:done]``; raises at the first bad one."""
-        ok = np.ones(Z.shape[0], dtype=bool)
-        if not self.lie.state_dependent:
-            return ok
-        n = self.n
-        fn = self.lie.check.map(done)
-        D, low = fn(Z[:done, :n].T, Z[:done, n : 2 * n].T, np.tile(self.p[:, None], done))
-        D = np.asarray(D, dtype=float).reshape(self.m, self.m, done, order="F")
-        low = np.asarray(low, dtype=float).reshape(-1, done, order="F")
-        det_prev = self._det0
-        for k in range(done):
-            Dk = D[:, :, k]
-            why = self._ill_posed(Dk, low[:, k], det_prev)
-            if np.all(np.isfinite(Dk)):
-                det_prev = float(np.linalg.det(Dk))
-            if why is not None:
-                ok[k] = False
-                if self.on_ill_posed == "raise":
-                    raise self._ill_posed_error(
-                        self.t0 + (k + 1) * dt, Z[k, :n], Z[k, n : 2 * n], why
-                    )
-        return ok
-
     def _newton_error(self, k: int, dt: float, iters, rn, status) -> NewtonFailure:
         return NewtonFailure(
             self.t0 + (k + 1) * dt,
@@ -698,7 +616,9 @@ class ServoConstraintFeedforward:
         Z, iters, rn, status, done = self._integrate(steps, self.dt)
         failed = np.flatnonzero(status[:done])
         upto = int(failed[0]) if failed.size and self.on_failure == "raise" else done
-        well = self._check_trajectory(Z, upto, self.dt)
+        well = self._monitor.check_trajectory(
+            Z[:, : 2 * self.n], upto, self.t0, self.dt, self.on_ill_posed == "raise"
+        )
         if failed.size and self.on_failure == "raise":
             raise self._newton_error(int(failed[0]), self.dt, iters, rn, status)
         u = Z[:, 2 * n : 2 * n + m].copy()
@@ -727,18 +647,9 @@ class ServoConstraintFeedforward:
 
     def _step_doubling(self, u: np.ndarray, steps: int) -> tuple[np.ndarray, float]:
         """Richardson estimate of the input error from a solve with step ``2 dt``."""
-        coarse = steps // 2
-        Zc, _, _, status, done = self._integrate(coarse, 2.0 * self.dt)
+        Zc, _, _, status, done = self._integrate(steps // 2, 2.0 * self.dt)
         uc = Zc[:done, 2 * self.n : 2 * self.n + self.m]
-        ok = status[:done] == 0
-        # coarse u[j] approximates u(t0 + (j + 1) 2 dt) = fine u[2 j + 1]
-        diff = np.abs(u[1 : 2 * done : 2] - uc) / (2.0 ** _ORDER[self.method] - 1.0)
-        diff[~ok] = np.nan
-        est = np.full(u.shape, np.nan)
-        est[0 : 2 * done : 2] = diff
-        est[1 : 2 * done : 2] = diff
-        est[2 * done :] = diff[-1] if done else np.nan
-        return est, float(np.nanmax(est)) if np.any(np.isfinite(est)) else float("nan")
+        return step_doubling(u, uc, status[:done] == 0, _ORDER[self.method])
 
     def table(self, t_grid) -> np.ndarray:
         """Feedforward inputs for a sampling grid with this ``dt``.
@@ -775,51 +686,3 @@ class ServoConstraintFeedforward:
             traj = self.solve(self.t0 + N_end * self.dt, estimate_error=False)
             self._traj_cache = traj
         return traj.u[k0 : k0 + tg.size].copy()
-
-
-def _positive(value, name: str) -> float:
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}") from None
-    if not (math.isfinite(x) and x > 0):
-        raise ValueError(f"{name} must be a finite number > 0, got {x}")
-    return x
-
-
-def _check_parameters(model: MultibodyModel, p) -> np.ndarray:
-    """``p`` validated like the model's own values (finite; ``M(q0)`` positive definite).
-
-    A parameter that makes ``M(q0)`` indefinite is named: each parameter whose return to
-    its default value restores a positive definite ``M(q0)`` is reported.
-    """
-    if p is None:
-        return model.p_default.copy()
-    try:
-        pv = np.asarray(p, dtype=float).reshape(-1)
-    except (TypeError, ValueError):
-        raise ModelError(
-            f"parameter vector p of model {model.name} must hold {model.p_default.size} "
-            f"numbers ({list(model.param_names)}), got {p!r}"
-        ) from None
-    pv = model._p(pv).copy()
-    for name, val in zip(model.param_names, pv, strict=True):
-        if not math.isfinite(val):
-            raise ModelError(f"parameter {name} of model {model.name} must be finite, got {val}")
-    try:
-        model.check_mass_matrix(model.q0, pv)
-    except ModelError as exc:
-        culprits = []
-        for i, name in enumerate(model.param_names):
-            if pv[i] == model.p_default[i]:
-                continue
-            trial = pv.copy()
-            trial[i] = model.p_default[i]
-            try:
-                model.check_mass_matrix(model.q0, trial)
-            except ModelError:
-                continue
-            culprits.append(f"{name} = {pv[i]:g}")
-        who = f" (caused by {', '.join(culprits)})" if culprits else ""
-        raise ModelError(f"invalid parameter vector p{who}: {exc}") from None
-    return pv

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["FeedforwardTrajectory"]
+__all__ = ["FeedforwardTrajectory", "step_doubling"]
 
 
 @dataclass(frozen=True)
@@ -64,3 +64,37 @@ class FeedforwardTrajectory:
     error_estimate_max: float = float("nan")
     estimate_exceeds: bool = False
     well_posed: np.ndarray | None = None
+
+
+def step_doubling(
+    u: np.ndarray, u_coarse: np.ndarray, ok: np.ndarray, order: int
+) -> tuple[np.ndarray, float]:
+    """Richardson estimate of the input error from a solve with twice the step.
+
+    Parameters
+    ----------
+    u : numpy.ndarray, shape (K, m)
+        Fine solution: ``u[k]`` approximates the input at ``t0 + (k + 1) dt``.
+    u_coarse : numpy.ndarray, shape (J, m)
+        Coarse solution (step ``2 dt``): ``u_coarse[j]`` approximates it at
+        ``t0 + (j + 1) 2 dt``, i.e. at the instant of ``u[2 j + 1]``.
+    ok : numpy.ndarray of bool, shape (J,)
+        Which coarse steps converged (the others give NaN).
+    order : int
+        The method's order ``p``: the estimate is ``|u - u_coarse| / (2^p - 1)``.
+
+    Returns
+    -------
+    estimate : numpy.ndarray, shape (K, m)
+        Held over both fine steps of each coarse step (the last value beyond).
+    maximum : float
+        Its maximum over the finite entries (NaN if none).
+    """
+    done = u_coarse.shape[0]
+    diff = np.abs(u[1 : 2 * done : 2] - u_coarse) / (2.0**order - 1.0)
+    diff[~ok] = np.nan
+    est = np.full(u.shape, np.nan)
+    est[0 : 2 * done : 2] = diff
+    est[1 : 2 * done : 2] = diff
+    est[2 * done :] = diff[-1] if done else np.nan
+    return est, float(np.nanmax(est)) if np.any(np.isfinite(est)) else float("nan")
