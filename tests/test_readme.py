@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 
@@ -103,3 +104,26 @@ def test_readme_after_make_demo_commands_run():
     assert p.returncode == 0, p.stderr
     assert "combined_P6_1kHz" in p.stdout  # the listing by path
     assert "usage: servofunnel" in p.stdout  # --help after activating
+
+
+def test_readme_own_system_file_runs(tmp_path):
+    """The custom-model file of the README validates and runs with status ok."""
+    import os
+    import subprocess
+    import sys
+
+    sec = _section("## Your own system in an experiment file")
+    (tmp_path / "chain2.toml").write_text(re.findall(r"```toml\n(.*?)```", sec, flags=re.S)[0])
+    block = re.findall(r"```sh\n(.*?)```", sec, flags=re.S)[0]
+    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
+    for line in block.splitlines():
+        cmd = line.split("#")[0].strip()
+        if cmd:
+            p = subprocess.run(
+                cmd, shell=True, cwd=tmp_path, env=env, capture_output=True, text=True
+            )
+            assert p.returncode == 0, f"{cmd}: {p.stderr}"
+    run = json.loads((tmp_path / "runs" / "chain2" / "run.json").read_text())
+    assert run["status"] == "ok"
+    assert run["config"]["model"]["params"]["damping"] == [0.03, 0.03]
+    assert run["meta"]["bench"]["friction[0].Fc"]["value"] == 0.1
