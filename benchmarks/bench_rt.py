@@ -1,91 +1,241 @@
-"""Benchmark of the real-time loop: controller against the simulated bench over UDP.
+"""Benchmark of the real-time loop against a bare UDP ping-pong measured in the same run.
 
-Run: ``python benchmarks/bench_rt.py [--seconds S] [--rate HZ] [--cpu]``. Starts
-``servofunnel bench serve`` and ``servofunnel rt`` as two processes on 127.0.0.1 with the
-experiment ``combined_P6_2kHz`` switched to *online* feedforward (the hard case: one Newton
-solve per sample inside the loop), runs ``S`` seconds (default 60) at ``HZ`` (default
-2000), and prints the controller's and the bench's timing summaries (cyclictest-like:
-min / median / p99 / p99.9 / max, histogram), the round trip and the missed deadlines.
+Run: ``python benchmarks/bench_rt.py [--seconds S] [--rates 1000 2000] [--cpu]``.
 
-Targets (controller compute time with online feedforward): median <= 10 us, p99.9 <= 100 us.
+For each rate, two measurements, one after the other, on 127.0.0.1:
 
-Reading the numbers. *compute* is ``controller.step`` plus the safety layer, measured
-with ``perf_counter_ns`` around it. *latency* adds parsing the datagram and ``send``.
-*lateness* at the controller is how much later than the earliest arrival pattern a
-measurement arrived: the bench's wake-up jitter plus loopback delivery plus the
-controller's own wake-up. A deadline is missed when the command for sample k is sent
-after the ideal instant of sample k+1; the bench then holds the previous command (counted
-as *held*). On a shared VM the wake-up latency of a sleeping process has a floor of tens
-of microseconds and outliers of milliseconds (the hypervisor deschedules the vCPU), which
-no user-space code can hide; with 2 vCPUs, the bench, the controller and anything else
-running compete for them. Misses therefore come in bursts at those outliers, not from
-the computation.
+* **baseline**: a bare ping-pong of two processes with the same process settings as the
+  real loop (SCHED_FIFO where permitted, gc frozen): a "bench" that sends a 48-byte
+  datagram at absolute deadlines ``T0 + k dt`` (sleep, then spin 100 us while receiving)
+  and an "echo" that sends each one straight back. A sample *misses* when its echo arrives
+  after the next deadline, the same criterion as a held sample of the real bench.
+* **real**: ``servofunnel bench serve`` and ``servofunnel rt`` with the experiment
+  ``combined_P6_2kHz`` at that rate and *online* feedforward (one Newton solve per sample
+  inside the loop), ``--on-fault hold --hold-max 3600`` so that a funnel exit caused by held
+  samples does not end the timing run.
+
+Printed per rate: held (missed) samples of baseline and real and their ratio (target: real
+within 2x of the baseline), the controller's missed deadlines, its compute time (median
+target <= 10 us; *compute* is ``controller.step`` plus the safety layer, ``perf_counter_ns``
+around it), and the load average before and after (the machine is shared: the ratio, not
+the absolute numbers, is what carries over).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import select
+import socket
+import struct
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
 
+PKT = struct.Struct("<Qq32x")  # seq, send time: 48 bytes like a measurement with m = 1
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--seconds", type=float, default=60.0, help="run length in s (default 60)")
-    ap.add_argument("--rate", type=float, default=2000.0, help="Hz (default 2000)")
-    ap.add_argument("--cpu", action="store_true", help="pin bench to CPU 0, controller to CPU 1")
-    ap.add_argument("--on-fault", default="hold", choices=("hold", "zero", "stop"),
-                    help="controller fault policy (default hold: the benchmark measures timing, "
-                         "so a funnel exit caused by held samples does not end it early)")
-    a = ap.parse_args()
+
+def _setup():
+    from servofunnel.rt.setup import RealtimeSetup
+
+    s = RealtimeSetup()
+    return s, s.apply()
+
+
+def role_bench(rate: float, seconds: float) -> None:
+    """Ping-pong 'bench': print the port, await the echo's hello, then send at deadlines."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    print(sock.getsockname()[1], flush=True)
+    _, peer = sock.recvfrom(64)
+    sock.setblocking(False)
+    _, rep = _setup()
+    dt = round(1e9 / rate)
+    n = round(seconds * rate)
+    back = np.full(n, -1, dtype=np.int64)
+    spin = 100_000
+    t0 = time.perf_counter_ns() + 10 * dt
+    buf = bytearray(64)
+
+    def drain():
+        while True:
+            try:
+                sock.recv_into(buf)
+            except BlockingIOError:
+                return
+            k, _ = PKT.unpack_from(buf)
+            if k < n and back[k] < 0:
+                back[k] = time.perf_counter_ns()
+
+    for k in range(n):
+        deadline = t0 + k * dt
+        while True:
+            rem = deadline - spin - time.perf_counter_ns()
+            if rem <= 0 or not select.select([sock], [], [], rem * 1e-9)[0]:
+                break
+            drain()
+        while time.perf_counter_ns() < deadline:
+            drain()
+        sock.sendto(PKT.pack(k, time.perf_counter_ns()), peer)
+    time.sleep(0.05)
+    drain()
+    sock.sendto(b"end", peer)
+    deadlines = t0 + (np.arange(n) + 1) * dt
+    missed = int(np.sum((back < 0) | (back > deadlines)))
+    print(f"{missed} {n} {'; '.join(rep)}", flush=True)
+
+
+def role_echo(port: int) -> None:
+    """Ping-pong 'echo': send every datagram straight back until 'end'."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.connect(("127.0.0.1", port))
+    _setup()
+    sock.send(b"hello")
+    buf = bytearray(64)
+    while True:
+        nb = sock.recv_into(buf)
+        if buf[:nb] == b"end":
+            return
+        sock.send(buf[:nb])
+
+
+def baseline(rate: float, seconds: float, cpu: bool) -> tuple[int, int, str]:
+    me = [sys.executable, __file__]
+    b = subprocess.Popen(
+        [*_taskset(0, cpu), *me, "--role", "bench", "--rate", str(rate), "--seconds", str(seconds)],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    port = int(b.stdout.readline())
+    e = subprocess.Popen([*_taskset(1, cpu), *me, "--role", "echo", "--port", str(port)])
+    missed, n, rep = b.stdout.readline().split(" ", 2)
+    b.wait(60)
+    e.wait(60)
+    return int(missed), int(n), rep.strip()
+
+
+def _taskset(cpu_index: int, cpu: bool) -> list[str]:
+    return ["taskset", "-c", str(cpu_index)] if cpu else []
+
+
+def real(rate: float, seconds: float, cpu: bool, tmp: Path) -> dict:
     from servofunnel.rt.log import load_log
     from servofunnel.rt.timing import summarize
 
-    sets = ["--set", "controller.feedforward.mode=online", "--set", f"rate={a.rate}",
-            "--set", f"duration={a.seconds}"]
+    sets = [
+        "--set",
+        "controller.feedforward.mode=online",
+        "--set",
+        f"rate={rate}",
+        "--set",
+        f"duration={seconds}",
+    ]
     exp = "combined_P6_2kHz"
+    d = tmp / f"real-{rate:g}"
+    cli = [sys.executable, "-m", "servofunnel.cli.rt"]
+    bench = subprocess.Popen(
+        [
+            *cli,
+            "bench",
+            "serve",
+            exp,
+            *sets,
+            "--out",
+            str(d / "bench"),
+            "--watchdog",
+            "1.0",
+            *(["--cpu", "0"] if cpu else []),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    line = bench.stdout.readline()
+    if not line.startswith("listening on"):
+        raise SystemExit(f"bench did not start: {line}{bench.stdout.read()}")
+    ctrl = subprocess.run(
+        [
+            *cli,
+            "rt",
+            exp,
+            *sets,
+            "--bench",
+            line.split()[-1],
+            "--out",
+            str(d / "ctrl"),
+            "--on-fault",
+            "hold",
+            "--hold-max",
+            "3600",
+            *(["--cpu", "1"] if cpu else []),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    out_b, _ = bench.communicate()
+    c, b = load_log(d / "ctrl"), load_log(d / "bench")
+    comp = summarize(c["rt.compute_us"])
+    setup = next((x for x in ctrl.stdout.splitlines() if x.startswith("scheduler")), "?")
+    return {
+        "status": (c.status, b.status),
+        "held": int(np.sum(b.held)),
+        "n": len(b),
+        "missed": int(np.sum(c["rt.missed"])),
+        "n_ctrl": len(c),
+        "compute": comp,
+        "setup": setup,
+        "rtt": summarize((b["rt.cmd_recv_ns"] - b["rt.send_ns"]) / 1e3),
+        "out": ctrl.stdout + out_b,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seconds", type=float, default=10.0, help="s per run (default 10)")
+    ap.add_argument("--rates", type=float, nargs="+", default=[1000.0, 2000.0])
+    ap.add_argument("--cpu", action="store_true", help="pin bench to CPU 0, the other to CPU 1")
+    ap.add_argument("--verbose", action="store_true", help="print both sides' full reports")
+    ap.add_argument("--role", choices=("bench", "echo"), help=argparse.SUPPRESS)
+    ap.add_argument("--rate", type=float, help=argparse.SUPPRESS)
+    ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.role == "bench":
+        return role_bench(a.rate, a.seconds)
+    if a.role == "echo":
+        return role_echo(a.port)
+    print(
+        f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} "
+        f"({os.cpu_count()} CPUs)"
+    )
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        tmp = Path(tmp)
-        cb = ["--cpu", "0"] if a.cpu else []
-        cc = ["--cpu", "1"] if a.cpu else []
-        bench = subprocess.Popen([sys.executable, "-m", "servofunnel.cli.rt", "bench", "serve", exp,
-                                  *sets, "--out", str(tmp / "bench"), "--watchdog", "1.0", *cb],
-                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        line = bench.stdout.readline()
-        if not line.startswith("listening on"):
-            raise SystemExit(f"bench did not start: {line}{bench.stdout.read()}")
-        port = int(line.rsplit(":", 1)[1])
-        ctrl = subprocess.run([sys.executable, "-m", "servofunnel.cli.rt", "rt", exp, *sets,
-                               "--bench", f"udp://127.0.0.1:{port}", "--out", str(tmp / "ctrl"),
-                               "--on-fault", a.on_fault, *cc], capture_output=True, text=True)
-        out_b, _ = bench.communicate()
-        print(f"== controller (exit {ctrl.returncode}) ==\n{ctrl.stdout}{ctrl.stderr}")
-        print(f"== bench (exit {bench.returncode}) ==\n{out_b}")
-        c = load_log(tmp / "ctrl")
-        b = load_log(tmp / "bench")
-        comp = summarize(c["rt.compute_us"])
-        rtt = summarize((b["rt.cmd_recv_ns"] - b["rt.send_ns"]) / 1e3)
-        held = int(np.sum(b.held))
-        print("== summary ==")
-        print(f"samples {len(b)} at {a.rate:g} Hz, online feedforward, Newton iterations per step "
-              f"median {np.median(c.newton_iters):g}")
-        print(f"controller compute: median {comp['median']:.1f} us (target <= 10), "
-              f"p99.9 {comp['p999']:.1f} us (target <= 100), max {comp['max']:.1f} us")
-        print(f"round trip at the bench (measurement sent -> command received): median "
-              f"{rtt['median']:.1f} us, p99.9 {rtt['p999']:.1f} us, max {rtt['max']:.1f} us")
-        print(f"controller missed deadlines: {int(np.sum(c['rt.missed']))}; bench held samples "
-              f"(command late or lost): {held} of {len(b)} ({100 * held / max(len(b), 1):.2f} %)")
-        # where do misses come from: the bench waking late, or the reply taking long?
-        late_b = (b["rt.start_ns"] - b.t * 1e9) / 1e3
-        k = np.flatnonzero(b.held)
-        if k.size:
-            print(f"bench wake-up lateness at held samples: median {np.median(late_b[k]):.0f} us "
-                  f"(all samples: median {np.median(late_b):.0f} us, p99.9 "
-                  f"{np.percentile(late_b, 99.9):.0f} us)")
+        for rate in a.rates:
+            bm, bn, brep = baseline(rate, a.seconds, a.cpu)
+            r = real(rate, a.seconds, a.cpu, Path(tmp))
+            if a.verbose:
+                print(r["out"])
+            rows.append((rate, bm, bn, r))
+            print(f"{rate:g} Hz baseline: {bm} of {bn} missed ({100 * bm / bn:.2f} %); {brep}")
+    print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+    print(
+        "\n| rate | baseline missed | real held (bench) | ratio | controller missed | "
+        "compute median / p99.9 (us) | round trip median (us) | statuses |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
+    for rate, bm, bn, r in rows:
+        pb, pr = 100 * bm / bn, 100 * r["held"] / max(r["n"], 1)
+        ratio = pr / pb if pb > 0 else float("inf") if pr > 0 else 1.0
+        print(
+            f"| {rate:g} Hz | {pb:.2f} % | {pr:.2f} % | {ratio:.2f}x (target <= 2) | "
+            f"{100 * r['missed'] / max(r['n_ctrl'], 1):.2f} % | {r['compute']['median']:.1f} / "
+            f"{r['compute']['p999']:.1f} (target median <= 10) | {r['rtt']['median']:.0f} | "
+            f"{r['status'][0]}, {r['status'][1]} |"
+        )
+    print(f"\nscheduling: {rows[0][3]['setup']}")
 
 
 if __name__ == "__main__":

@@ -1,7 +1,7 @@
 """A small, fixed mutation check of the safety layer and the core: ``make mutants``.
 
 Each mutation is one deliberate bug: an exact piece of source text replaced by another. For
-each, the tree (``src`` and ``tests``) is copied to a temporary directory, the mutation is
+each, the tree (``src``, ``tests``, ``docs``, ``benchmarks``, the top-level files) is copied to a temporary directory, the mutation is
 applied to the copy, and the tests that should catch it run against the copy
 (``PYTHONPATH`` puts the copy's ``src`` first). A mutation is *caught* when those tests
 fail. The script prints a table and exits 1 if any mutation was not caught (or if its
@@ -122,7 +122,7 @@ MUTATIONS: tuple[Mutation, ...] = (
         "rt bench: STOP dropped when the sample already had its command",
         SERVER,
         "if flags & P.CMD_STOP:  #",
-        "if flags & P.CMD_STOP and not self.applied:  #",
+        "if flags & P.CMD_STOP and seq > self.last_cmd_seq:  #",
         ("tests/rt/test_conformance.py", "-k", "serve and stop and bench-clocked"),
     ),
     Mutation(
@@ -135,8 +135,8 @@ MUTATIONS: tuple[Mutation, ...] = (
     Mutation(
         "core: funnel law sign flipped",
         "src/servofunnel/core/feedback/controller.py",
-        "u_fb = -sign * gain * e",
-        "u_fb = sign * gain * e",
+        "    u_fb = -sign * gain * e\n",
+        "    u_fb = sign * gain * e\n",
         ("tests/core/feedback/test_funnel.py",),
     ),
     Mutation(
@@ -157,9 +157,10 @@ def run_one(mut: Mutation, python: str) -> tuple[str, float, str]:
     with tempfile.TemporaryDirectory(prefix="mutant-") as tmp:
         copy = Path(tmp)
         ignore = shutil.ignore_patterns("__pycache__", "*.pyc", ".pytest_cache")
-        for part in ("src", "tests"):
+        for part in ("src", "tests", "docs", "benchmarks"):
             shutil.copytree(ROOT / part, copy / part, ignore=ignore)
-        shutil.copy(ROOT / "pyproject.toml", copy / "pyproject.toml")
+        for f in ("pyproject.toml", "README.md", "Makefile"):
+            shutil.copy(ROOT / f, copy / f)
         (copy / mut.path).write_text(text.replace(mut.old, mut.new), encoding="utf-8")
         env = dict(os.environ, PYTHONPATH=str(copy / "src") + os.pathsep + str(copy))
         t0 = time.monotonic()

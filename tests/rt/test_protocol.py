@@ -186,3 +186,25 @@ def test_log_survives_sigkill(tmp_path):
     res = load_log(tmp_path / "k")
     assert res.status == "incomplete" and len(res) >= 300 and len(res) % 100 == 0
     assert np.array_equal(res["y"], np.arange(len(res), dtype=float))
+
+
+def test_background_log_writes_chunks_off_the_calling_thread(tmp_path, monkeypatch):
+    """With ``background=True`` every part is written by the writer thread, in order, and
+    the calling thread only hands chunks over (the ring is reused, nothing is lost)."""
+    import threading
+
+    writers = []
+    real = ChunkLog._write_part
+
+    def spy(self, buf, rows):
+        writers.append(threading.current_thread().name)
+        real(self, buf, rows)
+
+    monkeypatch.setattr(ChunkLog, "_write_part", spy)
+    log = ChunkLog(tmp_path / "r", ["t", "y"], chunk=10, background=True, ring=2)
+    for k in range(95):  # 9 full chunks through a ring of two arrays, and 5 rows
+        log.buf[log.i] = [k * 1e-3, k]
+        log.commit()
+    res = log.close()
+    assert writers[:9] == ["rt-log-writer"] * 9 and len(writers) == 10
+    assert len(res) == 95 and np.array_equal(res["y"], np.arange(95.0))

@@ -290,8 +290,8 @@ def _drive(kit: _Kit, polled: bool, samples: int, end: str) -> None:
             d.forbid(k + 1, "duplicate-dropped", u * 7)
         elif k % 100 == 40:  # late: answered after the next sample began
             late_k = k
-        elif k % 100 == 60:  # a command for a future sample first
-            kit.send(kit.command(k + 3, u * 11))
+        elif k % 100 == 60:  # a command for a future sample first (far ahead: a kit that
+            kit.send(kit.command(k + 10**6, u * 11))  # lags never reaches it)
             d.forbid(k + 1, "future-dropped", u * 11)
             d.answer(k, u)
         elif k % 100 == 70:
