@@ -200,7 +200,18 @@ def load_record(source: str | Path, columns: dict[str, str] | None = None) -> Re
                 )
             if np.ndim(res[s]) != 1:
                 raise IdentError(f"{p}: signal {s!r} is a vector; identification needs one input")
-        rec = _uniform(p.name, np.asarray(res.t, float), res["u"], res["y"], str(p))
+        u = np.asarray(res["u"], dtype=float)
+        rt_applied = "u_bench" in res.names and np.ndim(res["u_bench"]) == 1
+        if rt_applied:
+            # a real-time log: row k's u_applied is what the bench applied over
+            # [t_{k-1}, t_k) (held commands included), i.e. the command of sample k - 1
+            ub = np.asarray(res["u_bench"], dtype=float)
+            u = np.append(ub[1:], np.nan)
+        rec = _uniform(p.name, np.asarray(res.t, float), u, res["y"], str(p))
+        if rt_applied:
+            rec.notes.append(
+                "command: the bench's u_applied (held commands included); last row excluded"
+            )
         if res.status not in ("ok", "completed"):
             rec.notes.append(f"run status: {res.status}")
         return rec

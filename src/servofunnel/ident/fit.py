@@ -333,7 +333,7 @@ class Problem:
             A += Jt.T @ Jt - Atx @ np.linalg.pinv(Axx, rcond=1e-13) @ Atx.T
         diag = np.sqrt(np.maximum(np.diag(A), 1e-300))
         An = A / np.outer(diag, diag)
-        evals, evecs = np.linalg.eigh(An)
+        evals = np.linalg.eigvalsh(An)
         rel = evals / max(evals[-1], 1e-300)
         cov_s = s2 * np.linalg.pinv(A, rcond=1e-14)
         cov = cov_s * np.outer(self.scale, self.scale)
@@ -341,9 +341,13 @@ class Problem:
         with np.errstate(invalid="ignore", divide="ignore"):
             corr = cov / np.outer(se, se)
         weak = []
+        # directions in relative (logarithmic) parameter changes: the information matrix of
+        # d log p; its eigenvectors name the parameters that trade off against each other
+        rel_scale = np.maximum(np.abs(th_now), 1e-3)
+        _, evecs_log = np.linalg.eigh(A * np.outer(rel_scale, rel_scale))
         for k in np.flatnonzero(rel < SINGULAR):
-            v = evecs[:, k]
-            involved = [specs[i].name for i in np.flatnonzero(np.abs(v) > 0.2)]
+            v = evecs_log[:, k]
+            involved = [specs[i].name for i in np.flatnonzero(np.abs(v) > 0.15)]
             weak.append(
                 {
                     "relative_eigenvalue": float(rel[k]),

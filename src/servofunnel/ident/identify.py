@@ -224,6 +224,8 @@ def identify(
         )
     if not runs:
         raise IdentError("identify: give at least one run to fit")
+    values = bench_values(bench)
+    specs = parse_params(params, values, init, bounds)
     recs = [r if isinstance(r, Record) else load_record(r, columns) for r in runs]
     vrecs = [r if isinstance(r, Record) else load_record(r, columns) for r in validate]
     dt = recs[0].dt
@@ -233,8 +235,6 @@ def identify(
                 f"{r.source or r.name}: sampling period {r.dt:.9g} s differs from "
                 f"{dt:.9g} s of {recs[0].source or recs[0].name} (fit runs of one rate)"
             )
-    values = bench_values(bench)
-    specs = parse_params(params, values, init, bounds)
     cont = [s for s in specs if not s.integer]
     dspec = next((s for s in specs if s.integer), None)
     if dspec is None:
