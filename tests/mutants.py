@@ -1,11 +1,12 @@
 """A small, fixed mutation check of the safety layer and the core: ``make mutants``.
 
 Each mutation is one deliberate bug: an exact piece of source text replaced by another. For
-each, the tree (``src``, ``tests``, ``docs``, ``benchmarks``, the top-level files) is copied to a temporary directory, the mutation is
-applied to the copy, and the tests that should catch it run against the copy
-(``PYTHONPATH`` puts the copy's ``src`` first). A mutation is *caught* when those tests
-fail. The script prints a table and exits 1 if any mutation was not caught (or if its
-source text is no longer found: the table then says so, and the list needs updating).
+each, the tree (``src``, ``tests``, ``docs``, ``benchmarks``, the top-level files) is
+copied to a temporary directory, the mutation is applied to the copy, and the tests that
+should catch it run against the copy (``PYTHONPATH`` puts the copy's ``src`` first). A
+mutation is *caught* when those tests fail. The script prints a table and exits 1 if any
+mutation was not caught (or if its source text is no longer found: the table then says
+so, and the list needs updating).
 
 Not part of ``make test``: it runs the selected tests once per mutation (a few minutes).
 

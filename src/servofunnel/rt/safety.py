@@ -13,10 +13,11 @@
    (``controller.last["outside"]`` or a
    :class:`~servofunnel.core.feedback.FunnelViolation`, including its subclass
    ``ErrorVariableViolation``; handled by type) or a non-finite controller output
-   (returned, or raised as ``NonFiniteOutput``) is a fault. The first fault latches and applies the policy: ``"hold"`` the last good
-   command (flag ``CMD_HOLD``), ``"zero"`` (``CMD_ZERO``), or ``"stop"`` (``CMD_STOP |
-   CMD_ZERO``, the run ends). Hold and zero are **bounded**: ``hold_max`` seconds after the
-   fault the run stops. Every new kind of fault is an event with its time and values.
+   (returned, or raised as ``NonFiniteOutput``) is a fault. The first fault latches and
+   applies the policy: ``"hold"`` the last good command (flag ``CMD_HOLD``), ``"zero"``
+   (``CMD_ZERO``), or ``"stop"`` (``CMD_STOP | CMD_ZERO``, the run ends). Hold and zero
+   are **bounded**: ``hold_max`` seconds after the fault the run stops. Every new kind of
+   fault is an event with its time and values.
 3. **Supervision goes on.** While a fault is latched, the controller is still stepped on
    every finite measurement, so the logged ``e``, ``psi``, ``y_ref`` are the true signals
    (its output is discarded); a funnel exit during a hold is an event of its own. For a
