@@ -392,3 +392,18 @@ def test_bad_run_arguments_are_clear_errors_not_numpy_messages(kw, needle):
     with pytest.raises(ValueError, match=None) as info:
         sim.run(**kw)
     assert needle in str(info.value)
+
+
+def test_a_run_too_large_for_memory_is_refused_before_allocating():
+    import tracemalloc
+
+    sim = Simulator(torsional_bench(), _ffw_only(1000.0), 1000.0, max_memory=2**20)
+    tracemalloc.start()
+    with pytest.raises(ValueError, match=r"samples need about .* above max_memory"):
+        sim.run(3600.0)  # 3.6e6 samples: ~1.6 GiB of arrays
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert peak < 2**20  # refused before the arrays were allocated
+    assert len(sim.run(0.5)) == 501  # a small run fits
+    with pytest.raises(ValueError, match="max_memory must be > 0"):
+        Simulator(torsional_bench(), _ffw_only(1000.0), 1000.0, max_memory=0)

@@ -102,11 +102,14 @@ class Experiment:
         The resolved config: every field of :data:`~.schema.EXPERIMENT`, defaults filled in.
     source : str
         Where it came from (a path, or ``"<dict>"``).
+    max_memory : float
+        The memory limit in bytes it was checked against (passed on to the simulator).
     """
 
     name: str
     config: dict[str, Any]
     source: str = ""
+    max_memory: float = DEFAULT_MAX_MEMORY
 
     @property
     def rate(self) -> float:
@@ -165,7 +168,7 @@ def load_experiment(
         raise (exc.with_file(label) if label != "<dict>" else exc) from None
     name = cfg["name"] or stem
     cfg["name"] = name
-    return Experiment(name=name, config=cfg, source=label)
+    return Experiment(name=name, config=cfg, source=label, max_memory=max_memory)
 
 
 def _cross_check(cfg: dict, max_memory: float = DEFAULT_MAX_MEMORY) -> None:
@@ -523,7 +526,9 @@ def simulate_experiment(exp: Experiment, built: tuple[Any, Controller] | None = 
     """
     cfg = exp.config
     bench, ctrl = built if built is not None else check_experiment(exp)
-    sim = Simulator(bench, ctrl, cfg["rate"], stop_on_exit=cfg["stop_on_exit"])
+    sim = Simulator(
+        bench, ctrl, cfg["rate"], stop_on_exit=cfg["stop_on_exit"], max_memory=exp.max_memory
+    )
     res = sim.run(cfg["duration"], cfg["seed"])
     meta = dict(res.meta)
     meta.update(

@@ -181,6 +181,10 @@ class Simulator:
         How the controller runs (see :data:`BACKENDS`). ``"python"`` calls its ``step``
         between :meth:`measure` and :meth:`advance`, e.g. to check a symbolic block
         against the controller's own code.
+    max_memory : float
+        Bytes a run's arrays may take (the log and the exogenous data, about
+        ``16 (n_log + n_w)`` bytes per sample); :meth:`run` refuses a longer run before
+        allocating. Default 4 GiB; ``math.inf``: no limit.
 
     Raises
     ------
@@ -199,6 +203,7 @@ class Simulator:
         divergence_limit: float | None = None,
         stop_on_exit: bool = True,
         backend: str = "auto",
+        max_memory: float = 4 * 2**30,
     ):
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
@@ -212,6 +217,9 @@ class Simulator:
         self.dt = 1.0 / self.rate
         self.divergence_limit = divergence_limit
         self.stop_on_exit = bool(stop_on_exit)
+        if not max_memory > 0:
+            raise ValueError(f"max_memory must be > 0 bytes, got {max_memory!r}")
+        self.max_memory = float(max_memory)
         self._signatures: dict[str, str] | None = None
         self.model = bench.model
         sensor, actuator, plant = bench.blocks(self.dt, substeps)
@@ -572,6 +580,13 @@ class Simulator:
         self._t_start = time.perf_counter()
         lay = self._layout
         N = round(duration / self.dt) + 1
+        need = 16.0 * N * (len(lay.names) + lay.n_w + 8)  # log + W (+ controller columns)
+        if need > self.max_memory:
+            raise ValueError(
+                f"duration {duration:g} s at {self.rate:g} Hz = {N} samples need about "
+                f"{need / 2**30:.3g} GiB, above max_memory = {self.max_memory / 2**30:.3g} GiB "
+                "(shorten the run or raise max_memory)"
+            )
         t_grid = np.arange(N) * self.dt
         W = np.zeros((N, lay.n_w))
         events: list[Event] = []
