@@ -628,3 +628,43 @@ def test_last_trajectory_exposes_the_estimate_for_the_run_record():
     assert ff.last_trajectory is None
     tr = ff.solve(1.0)
     assert ff.last_trajectory is tr and np.isfinite(tr.error_estimate_max)
+
+
+# --------------------------------------------------- issue 15: detection only
+def relocated(lam: float) -> MultibodyModel:
+    """Torsional oscillator, y = phi1' + lam (phi2' - phi1'): non-minimum phase for lam > 1."""
+    q, v, u = ca.SX.sym("q", 2), ca.SX.sym("v", 2), ca.SX.sym("u", 1)
+    spring = -D * (v[0] - v[1]) - K * (q[0] - q[1])
+    return MultibodyModel(
+        q, v, u, ca.diag(ca.DM([I1, I2])), ca.vertcat(spring, -spring), ca.DM([1, 0]),
+        v[0] + lam * (v[1] - v[0]), name=f"relocated_{lam:g}",
+    )
+
+
+def test_non_minimum_phase_output_refused_with_its_eigenvalues():
+    from servofunnel.core.feedforward import UnstableZeroDynamics
+    from servofunnel.core.normal_form import byrnes_isidori
+
+    ref = PolynomialTransition(0.0, 1.0, 0.0, 2.0)
+    ok = ServoConstraintFeedforward(relocated(0.5), ref, 1e-3)
+    assert np.all(ok.zero_dynamics.real <= 1e-9)
+    nf = byrnes_isidori(relocated(2.0).linearize())  # independent: the normal form
+    assert nf.minimum_phase == "non-minimum phase"
+    with pytest.raises(UnstableZeroDynamics, match=r"non-minimum phase.*stable inversion") as info:
+        ServoConstraintFeedforward(relocated(2.0), ref, 1e-3)
+    np.testing.assert_allclose(
+        np.sort_complex(info.value.eigenvalues[np.abs(info.value.eigenvalues) > 1e-9]),
+        np.sort_complex(nf.zero_dynamics_eigenvalues[np.abs(nf.zero_dynamics_eigenvalues) > 1e-9]),
+        rtol=1e-9,
+    )
+    unstable = info.value.eigenvalues[info.value.eigenvalues.real > 1e-6]
+    assert unstable.size == 1 and f"{unstable[0].real:.1f}" in str(info.value)  # 16.8
+    # overridable: the forward solve then runs, and its internal dynamics grow like
+    # exp(16.8 t) until Newton can no longer meet the tolerance
+    allowed = ServoConstraintFeedforward(
+        relocated(2.0), ref, 1e-3, unstable_zero_dynamics="allow"
+    )
+    assert allowed.zero_dynamics is None
+    with pytest.raises(NewtonFailure):
+        allowed.solve(2.0)  # fails at 1.47 s; the minimum-phase output solves to the end
+    assert ok.solve(2.0).converged.all()

@@ -24,6 +24,7 @@ from servofunnel.core.feedforward.residual import IllPosedOutput
 from servofunnel.core.feedforward.servo import ServoConstraintFeedforward
 from servofunnel.core.feedforward.table import FeedforwardTable
 from servofunnel.core.feedforward.trajectory import FeedforwardTrajectory
+from servofunnel.core.feedforward.wellposed import UnstableZeroDynamics
 
 __all__ = [
     "LEARNING_LOG_NAMES",
@@ -36,4 +37,5 @@ __all__ = [
     "LearningFeedforward",
     "NewtonFailure",
     "ServoConstraintFeedforward",
+    "UnstableZeroDynamics",
 ]

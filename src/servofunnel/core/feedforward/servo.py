@@ -76,7 +76,11 @@ from servofunnel.core.feedforward.residual import (
     lie_structure,
 )
 from servofunnel.core.feedforward.trajectory import FeedforwardTrajectory, step_doubling
-from servofunnel.core.feedforward.wellposed import WellPosedness
+from servofunnel.core.feedforward.wellposed import (
+    UnstableZeroDynamics,
+    WellPosedness,
+    check_zero_dynamics,
+)
 from servofunnel.core.model import MultibodyModel
 
 __all__ = [
@@ -85,6 +89,7 @@ __all__ = [
     "InconsistentInitialValues",
     "NewtonFailure",
     "ServoConstraintFeedforward",
+    "UnstableZeroDynamics",
 ]
 
 _ORDER = {"euler": 1, "bdf2": 2}
@@ -137,6 +142,10 @@ class ServoConstraintFeedforward:
     error_tol : float, optional
         Flag a solve whose step-doubling error estimate exceeds this (input units),
         ``> 0``; ``None``: never flagged.
+    unstable_zero_dynamics : {"raise", "allow"}
+        An output whose zero dynamics (linearised at the initial point) are unstable is
+        refused with :class:`UnstableZeroDynamics` (forward inversion diverges), unless
+        ``"allow"``.
 
     Raises
     ------
@@ -147,6 +156,8 @@ class ServoConstraintFeedforward:
     IllPosedOutput
         If the relative degree is not defined at the initial point or changes in its
         neighbourhood.
+    UnstableZeroDynamics
+        If the output is non-minimum phase at the initial point.
     InconsistentInitialValues
         If ``x0`` violates the servo-constraint or its derivative conditions, or no rest
         state exists for ``x0=None``.
@@ -170,6 +181,7 @@ class ServoConstraintFeedforward:
         on_ill_posed: str = "raise",
         singular_tol: float = 1e-6,
         error_tol: float | None = None,
+        unstable_zero_dynamics: str = "raise",
     ):
         if model.n_out != model.m:
             raise ValueError(
@@ -194,6 +206,10 @@ class ServoConstraintFeedforward:
         if formulation not in ("auto", "direct", "projected"):
             raise ValueError(
                 f"formulation must be 'auto', 'direct' or 'projected', got {formulation!r}"
+            )
+        if unstable_zero_dynamics not in ("raise", "allow"):
+            raise ValueError(
+                f"unstable_zero_dynamics must be 'raise' or 'allow', got {unstable_zero_dynamics!r}"
             )
         if on_ill_posed not in ("raise", "flag"):
             raise ValueError(f"on_ill_posed must be 'raise' or 'flag', got {on_ill_posed!r}")
@@ -250,6 +266,11 @@ class ServoConstraintFeedforward:
                     degree=self.relative_degree,
                     degree_here=here,
                 )
+        self.zero_dynamics = (
+            check_zero_dynamics(model, self.q0, self.v0, self.u0, self.p)
+            if unstable_zero_dynamics == "raise"
+            else None
+        )
         if formulation == "auto":
             formulation = "direct" if max(self.relative_degree) == 1 else "projected"
         self.formulation = formulation

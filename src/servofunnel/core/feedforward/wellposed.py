@@ -14,16 +14,109 @@ ill-posed when
   its value at the initial point (near-singular), or
 * the determinant changed sign since the previous state (a singularity was crossed
   between two grid points, which the singular-value test can miss on a coarse grid).
+
+Forward integration of the inverse model also needs stable internal dynamics: an output
+whose zero dynamics have an eigenvalue with positive real part (non-minimum phase) makes
+the forward servo-constraint solve diverge. :func:`check_zero_dynamics` refuses it from
+the invariant zeros of the linearisation at the initial point (the finite generalised
+eigenvalues of the Rosenbrock pencil ``[[A - s I, B], [C, D]]``, which are the
+zero-dynamics eigenvalues wherever a vector relative degree exists).
 """
 
 from __future__ import annotations
 
 import numpy as np
+import scipy.linalg
 
 from servofunnel.core.feedforward.residual import IllPosedOutput, LieStructure
 from servofunnel.core.model import ModelError, MultibodyModel
 
-__all__ = ["WellPosedness"]
+__all__ = ["UnstableZeroDynamics", "WellPosedness", "check_zero_dynamics", "invariant_zeros"]
+
+
+class UnstableZeroDynamics(ValueError):
+    """The output is non-minimum phase: forward inversion would diverge.
+
+    Parameters
+    ----------
+    message : str
+        The message (names the unstable eigenvalues).
+    eigenvalues : numpy.ndarray
+        All zero-dynamics eigenvalues at the point.
+
+    Attributes
+    ----------
+    eigenvalues : numpy.ndarray
+        As the parameter.
+    """
+
+    def __init__(self, message: str, eigenvalues: np.ndarray):
+        super().__init__(message)
+        self.eigenvalues = eigenvalues
+
+
+def invariant_zeros(A, B, C, D) -> np.ndarray:
+    """Finite invariant zeros of ``(A, B, C, D)`` (square), sorted by real part.
+
+    Parameters
+    ----------
+    A, B, C, D : array_like
+        The state-space matrices (``m`` inputs, ``m`` outputs).
+
+    Returns
+    -------
+    numpy.ndarray of complex
+    """
+    A, B, C, D = (np.atleast_2d(np.asarray(X, dtype=float)) for X in (A, B, C, D))
+    n, m = A.shape[0], B.shape[1]
+    M = np.block([[A, B], [C, D]])
+    N = np.zeros((n + m, n + m))
+    N[:n, :n] = np.eye(n)
+    alpha, beta = scipy.linalg.eigvals(M, N, homogeneous_eigvals=True)
+    finite = np.abs(beta) > 1e-9 * np.maximum(1.0, np.abs(alpha))
+    z = alpha[finite] / beta[finite]
+    return z[np.lexsort((z.imag, z.real))]
+
+
+def check_zero_dynamics(model: MultibodyModel, q0, v0, u0, p, tol: float = 1e-9) -> np.ndarray:
+    """Refuse an output with unstable zero dynamics at ``(q0, v0, u0)``.
+
+    Parameters
+    ----------
+    model : MultibodyModel
+        The model.
+    q0, v0, u0 : numpy.ndarray
+        The point of the linearisation.
+    p : numpy.ndarray
+        Parameter vector.
+    tol : float
+        An eigenvalue with ``Re > tol * max(1, |lambda|)`` counts as unstable.
+
+    Returns
+    -------
+    numpy.ndarray
+        The zero-dynamics eigenvalues (when none is unstable).
+
+    Raises
+    ------
+    UnstableZeroDynamics
+        Naming the unstable eigenvalues and the way out.
+    """
+    lin = model.linearize(q0, v0, u0, p)
+    z = invariant_zeros(lin.A, lin.B, lin.C, lin.D)
+    bad = z[z.real > tol * np.maximum(1.0, np.abs(z))]
+    if bad.size:
+        raise UnstableZeroDynamics(
+            f"output {list(model.output_names)} of model {model.name} is non-minimum phase at "
+            f"the initial point: unstable zero-dynamics eigenvalue(s) "
+            f"{[complex(round(b.real, 6), round(b.imag, 6)) for b in bad]} (all: "
+            f"{[complex(round(e.real, 6), round(e.imag, 6)) for e in z]}); the forward "
+            "servo-constraint solve would diverge. Use a stable inversion (a boundary value "
+            "problem with pre-actuation), or a minimum-phase output; "
+            "unstable_zero_dynamics='allow' overrides",
+            z,
+        )
+    return z
 
 
 class WellPosedness:
