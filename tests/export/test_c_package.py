@@ -187,3 +187,26 @@ def test_cmake_builds_static_and_shared(exported, tmp_path):
         assert proc.returncode == 0, proc.stdout + proc.stderr
     assert (build / "libsfc.a").exists() and (build / "libsfc.so").exists()
     assert (build / "replay").exists()
+
+
+@pytest.mark.skipif(shutil.which("size") is None, reason="binutils' size is not installed")
+@pytest.mark.parametrize("run", [("combined_P6_1kHz",), ("angle_rd2_1kHz",), ("combined_P6_2kHz",)])
+def test_no_writable_static_storage(exported, tmp_path, run):
+    """No globals: the objects have empty .data and .bss (all state is in the context)."""
+    ex = exported(*run)
+    for src in ("sfc.c", "sfc_kernels.c"):
+        obj = tmp_path / (src + ".o")
+        subprocess.run(
+            ["cc", "-std=c99", "-O2", "-c", str(ex.directory / src), "-o", str(obj)], check=True
+        )
+        sections = {}
+        for line in subprocess.run(
+            ["size", "-A", str(obj)], capture_output=True, text=True, check=True
+        ).stdout.splitlines():
+            parts = line.split()
+            if len(parts) >= 2 and parts[0].startswith("."):
+                sections[parts[0]] = int(parts[1])
+        writable = {k: v for k, v in sections.items() if k.startswith((".data", ".bss")) and v}
+        writable.pop(".data.rel.ro.local", None)  # read-only after relocation (name tables)
+        writable.pop(".data.rel.ro", None)
+        assert writable == {}, (src, writable)
