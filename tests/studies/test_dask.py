@@ -138,3 +138,130 @@ def test_unreachable_scheduler_is_a_user_error(tmp_path, monkeypatch):
 
     with pytest.raises(UserError, match="cannot connect"):
         run_study(STUDY, tmp_path / "x", scheduler=f"tcp://127.0.0.1:{_free_port()}", progress=None)
+
+
+# ------------------------------------------------------------------ faults on a cluster
+def _traced_batch(payload):
+    """A batch that records each execution (batch index, worker pid) and takes a moment."""
+    import os as _os
+    import time as _time
+    import uuid as _uuid
+    from pathlib import Path as _Path
+
+    index, trace, pause = payload
+    (_Path(trace) / f"{index}-{_os.getpid()}-{_uuid.uuid4().hex[:6]}").touch()
+    _time.sleep(pause)
+    return index
+
+
+@pytest.fixture
+def local_cluster():
+    import cloudpickle
+    from distributed import LocalCluster
+
+    cloudpickle.register_pickle_by_value(sys.modules[__name__])  # workers cannot import tests
+    cluster = LocalCluster(n_workers=3, threads_per_worker=1, processes=True, host="127.0.0.1",
+                           dashboard_address="127.0.0.1:0", silence_logs=50)
+    try:
+        yield cluster
+    finally:
+        cluster.close()
+        cloudpickle.unregister_pickle_by_value(sys.modules[__name__])
+
+
+def test_batches_are_sized_for_the_cluster_not_this_machine(local_cluster):
+    from servofunnel.studies.backends import DaskBackend
+
+    with DaskBackend(local_cluster.scheduler_address) as b:
+        assert b.slots == 3  # three worker threads; this machine has os.cpu_count() cores
+        assert b.window() == 8
+
+
+def test_worker_killed_at_90_percent_recomputes_only_unfinished_batches(local_cluster, tmp_path):
+    """Event-driven: the worker is killed from the callback of the 90 % batch."""
+    import os
+    import signal
+
+    from distributed import Client
+
+    from servofunnel.studies.execute import execute_batches
+
+    n = 40
+    trace = tmp_path / "trace"
+    trace.mkdir()
+    with Client(local_cluster.scheduler_address) as c:
+        pids = sorted(c.run(os.getpid).values())
+    delivered: list[int] = []
+    at_kill: dict[str, object] = {}
+
+    def on_result(i, result):
+        assert result == i
+        delivered.append(i)
+        if len(delivered) == int(0.9 * n):
+            at_kill["delivered"] = set(delivered)
+            # the worker that ran most of the finished batches holds their results (if the
+            # client kept its futures, they would all be computed again)
+            runs = [p.name.split("-")[1] for p in trace.iterdir()]
+            victim = max(pids, key=lambda p: runs.count(str(p)))
+            at_kill["victim_runs"] = runs.count(str(victim))
+            os.kill(victim, signal.SIGKILL)
+
+    payloads = [(i, str(trace), 0.05) for i in range(n)]
+    execute_batches(payloads, on_result, scheduler=local_cluster.scheduler_address,
+                    fn=_traced_batch)
+    assert sorted(delivered) == list(range(n))  # every batch delivered once
+    runs = {}
+    for p in trace.iterdir():
+        i = int(p.name.split("-")[0])
+        runs[i] = runs.get(i, 0) + 1
+    finished = at_kill["delivered"]
+    assert at_kill["victim_runs"] >= 5  # the killed worker had finished a fair share
+    assert all(runs[i] == 1 for i in finished), {i: runs[i] for i in finished if runs[i] > 1}
+    assert sum(runs.values()) - n <= n - len(finished)  # at most the unfinished ones again
+
+
+def test_killed_scheduler_is_one_line_exit_1(tmp_path):
+    port = _free_port()
+    address = f"tcp://127.0.0.1:{port}"
+    dask = str(BIN / "dask")
+    f = tmp_path / "s.toml"
+    f.write_text('base = "fb_P1_2kHz"\nrepeats = 40\nbatch_size = 1\nset = { duration = 3.0 }\n'
+                 '[[grid]]\npath = "rate"\nvalues = [1000.0]\n')
+    out = tmp_path / "o"
+    log = open(tmp_path / "dask.log", "w")
+    sched = subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port),
+                              "--no-dashboard"], stdout=log, stderr=subprocess.STDOUT)
+    procs = [sched]
+    try:
+        procs.append(subprocess.Popen([dask, "worker", address, "--nworkers", "1",
+                                       "--nthreads", "1", "--no-dashboard", "--local-directory",
+                                       str(tmp_path / "w")], stdout=log,
+                                      stderr=subprocess.STDOUT))
+        _wait_workers(address, 1)
+        client = subprocess.Popen([str(BIN / "servofunnel"), "study", str(f), "--out", str(out),
+                                   "--scheduler", address, "--quiet"], stdout=subprocess.PIPE,
+                                  stderr=subprocess.PIPE, text=True)
+        procs.append(client)
+        deadline = time.monotonic() + 120
+        while client.poll() is None and not (
+                (out / "parts").is_dir() and any((out / "parts").glob("*.parquet"))):
+            assert time.monotonic() < deadline, "no part written"
+            time.sleep(0.05)
+        assert client.poll() is None, client.communicate()
+        sched.kill()
+        _, err = client.communicate(timeout=120)
+        lines = err.strip().splitlines()
+        assert client.returncode == 1, err
+        assert len(lines) == 1 and "lost the scheduler" in lines[0], err
+        assert "finished batches are kept" in lines[0]
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.kill()
+            p.wait()
+        log.close()
+    # the finished batches are there; nothing is half-written
+    from servofunnel.studies import StudyStore
+
+    store = StudyStore(out)
+    assert 1 <= len(store.done_ids()) < 40 and store.damaged == []

@@ -241,9 +241,11 @@ class DaskBackend(Backend):
                 "scheduler: needs dask.distributed (pip install 'dask[distributed]')"
             ) from None
         t = timeout or DASK_CONNECT_TIMEOUT
+        self._quiet = _silence_distributed()
         try:
             self.client = Client(self.address, timeout=t)
         except (OSError, TimeoutError, ValueError) as exc:
+            _restore(self._quiet)
             raise UserError(f"scheduler {self.address}: cannot connect ({exc})") from None
         try:
             threads = sum(self.client.nthreads().values())
@@ -326,6 +328,30 @@ class DaskBackend(Backend):
             self.client.close(timeout=2)
         except Exception:  # closing a client whose scheduler died
             pass
+        finally:
+            _restore(self._quiet)
+
+
+def _silence_distributed() -> dict[str, int]:
+    """Mute dask.distributed's own log records in this process (a lost scheduler logs
+    40 lines of tracebacks); :class:`ClusterError` carries the cause in one line."""
+    import logging
+
+    names = ["distributed", *(n for n in logging.root.manager.loggerDict
+                              if n.startswith("distributed."))]
+    old = {}
+    for n in names:
+        lg = logging.getLogger(n)
+        old[n] = lg.level
+        lg.setLevel(logging.CRITICAL + 1)
+    return old
+
+
+def _restore(levels: dict[str, int]) -> None:
+    import logging
+
+    for n, level in levels.items():
+        logging.getLogger(n).setLevel(level)
 
 
 def open_backend(workers: int | None = None, scheduler: str | None = None) -> Backend:

@@ -31,6 +31,9 @@ from servofunnel.studies.store import StudyStore
 __all__ = ["axis_columns", "cell_table", "study_report"]
 
 _HELD = "ok"
+_STATUS_COLOURS = {"ok": "tab:green", "left_funnel": "tab:red", "invalid": "tab:gray",
+                   "error": "black", "diverged": "tab:purple", "newton_failed": "tab:orange",
+                   "nonfinite": "tab:brown"}
 
 
 def axis_columns(df: Any, manifest: dict[str, Any]) -> tuple[Any, list[tuple[str, list[Any]]]]:
@@ -54,7 +57,8 @@ def axis_columns(df: Any, manifest: dict[str, Any]) -> tuple[Any, list[tuple[str
         col = f"axis:{ax['name']}"
         if ax["labels"]:
             df[col] = df[ax["name"]]
-            cats = [c for c in ax["labels"] if c in set(df[col])]
+            present = set(df[col].unique())
+            cats = [c for c in ax["labels"] if c in present]
         elif len(ax["paths"]) == 1:
             df[col] = df[ax["paths"][0]]
             vals = [v for v in df[col].unique() if v is not None]
@@ -63,8 +67,9 @@ def axis_columns(df: Any, manifest: dict[str, Any]) -> tuple[Any, list[tuple[str
             except TypeError:
                 cats = vals
         else:
-            df[col] = [", ".join(f"{p.split('.')[-1]}={r[p]}" for p in ax["paths"])
-                       for _, r in df.iterrows()]
+            names = [p.split(".")[-1] for p in ax["paths"]]
+            df[col] = [", ".join(f"{n}={v}" for n, v in zip(names, vs, strict=True))
+                       for vs in zip(*(df[p] for p in ax["paths"]), strict=True)]
             cats = list(dict.fromkeys(df[col]))
         axes.append((col, cats))
     return df, axes
@@ -256,8 +261,10 @@ def _distributions(df: Any, manifest: dict[str, Any], path: Path) -> None:
     for j, p in enumerate(drawn):
         ax = axs[1][j]
         for status, g in df.groupby("status"):
-            colour = "tab:green" if status == _HELD else "tab:red"
-            ax.scatter(g[p], g["e_sum_s"], s=6, color=colour, label=status, alpha=0.6)
+            # markers of one line per status: as fast as a scatter of 100k points gets
+            ax.plot(g[p].to_numpy(float), g["e_sum_s"].to_numpy(float), ".", ms=2.5,
+                    alpha=0.6, rasterized=True, color=_STATUS_COLOURS.get(status, "tab:gray"),
+                    label=f"{status} ({len(g)})")
         ax.set_xlabel(p, fontsize=8)
         ax.set_ylabel("e_sum_s", fontsize=8)
         ax.set_yscale("log")
