@@ -161,3 +161,48 @@ def test_bad_parameter_fails_initialisation(fmus):
     with pytest.raises(FMICallException):
         c.exitInitializationMode()
     c.freeInstance()
+
+
+def _slave3(path):
+    from fmpy import extract, read_model_description
+    from fmpy.fmi3 import FMU3Slave
+
+    md = read_model_description(str(path))
+    s = FMU3Slave(
+        guid=md.guid,
+        unzipDirectory=extract(str(path)),
+        modelIdentifier=md.coSimulation.modelIdentifier,
+        instanceName=md.coSimulation.modelIdentifier,
+    )
+    s.instantiate()
+    s.enterInitializationMode(startTime=0.0)
+    s.exitInitializationMode()
+    return s, {v.name: v.valueReference for v in md.modelVariables}, md
+
+
+def test_fmi3_fmus_validate_and_reproduce_the_run(fmus):
+    """The FMI 3.0 builds of the same two FMUs, in an FMPy FMI 3.0 master loop."""
+    from fmpy.validation import validate_fmu
+
+    ctrl2, twin2, run, exp = fmus("combined_P6_1kHz")
+    ctrl = ctrl2.with_name("sfc_controller_fmi3.fmu")
+    twin = twin2.with_name("sfc_twin_fmi3.fmu")
+    assert validate_fmu(str(ctrl)) == [] and validate_fmu(str(twin)) == []
+    c, cv, md = _slave3(ctrl)
+    tw, tv, _ = _slave3(twin)
+    assert md.fmiVersion == "3.0"
+    dt, n = 1.0 / exp.rate, len(run)
+    u, y = np.zeros(n), np.zeros(n)
+    for k in range(n):
+        y[k] = tw.getFloat64([tv["y"]])[0]
+        c.setFloat64([cv["y"]], [y[k]])
+        u[k] = c.getFloat64([cv["u"]])[0]
+        tw.setFloat64([tv["u"]], [u[k]])
+        c.doStep(k * dt, dt)
+        tw.doStep(k * dt, dt)
+    assert c.getFloat64([cv["time"]])[0] == pytest.approx(n * dt)
+    assert np.array_equal(y, run["y"].to_numpy())
+    assert np.max(np.abs(u - run["u"].to_numpy())) <= 1e-9
+    for s in (c, tw):
+        s.terminate()
+        s.freeInstance()

@@ -40,7 +40,11 @@ def add_export_command(subparsers: Any) -> None:
     e.add_argument("file", help="experiment file (path or shipped name)")
     e.add_argument("--out", type=Path, required=True, help="directory of the C package")
     e.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
         help="override a field of the experiment by dotted path",
     )
     e.add_argument("--prefix", default="sfc", help="C symbol prefix (lower-case identifier)")
@@ -49,8 +53,9 @@ def add_export_command(subparsers: Any) -> None:
     e.add_argument("--on-fault", choices=("hold", "zero", "stop"), default="stop")
     e.add_argument("--build", action="store_true", help="also compile it (strict flags) as a check")
     e.add_argument(
-        "--fmu", action="store_true",
-        help="also build FMI 2.0 co-simulation FMUs of the controller and the bench twin",
+        "--fmu",
+        action="store_true",
+        help="also build FMI 2.0 and 3.0 co-simulation FMUs of the controller and the bench twin",
     )
     e.set_defaults(handler=cmd_export)
 
@@ -66,8 +71,14 @@ def cmd_export(a: argparse.Namespace) -> int:
     exp = load_experiment(a.file, a.overrides)
     ctrl = build_controller(exp.config)
     out = export_controller(
-        ctrl, a.out, name=exp.name, prefix=a.prefix, dt=1.0 / exp.rate,
-        u_max=a.u_max, du_max=a.du_max, on_fault=a.on_fault,
+        ctrl,
+        a.out,
+        name=exp.name,
+        prefix=a.prefix,
+        dt=1.0 / exp.rate,
+        u_max=a.u_max,
+        du_max=a.du_max,
+        on_fault=a.on_fault,
     )
     print(f"wrote {out} ({exp.name}, prefix {a.prefix})")
     if a.build:

@@ -16,7 +16,10 @@ platform and the C sources it was built from.
   signal of the simulator's bench log (``y_true``, ``tau``, ``q``, ``v``, ...) of sample
   ``k``; ``fmi2DoStep`` applies ``u_k`` over ``[t_k, t_{k+1})``.
 
-FMI 3.0 is not built (not attempted).
+The same two FMUs are also built for FMI 3.0 (``*_fmi3.fmu``): Float64/Int32 scalars, the
+same value references plus the independent variable ``time`` (999); every function of the
+standard that is not needed is a stub returning ``fmi3Error``, generated from the FMI 3.0
+header of fmpy.
 """
 
 from __future__ import annotations
@@ -62,51 +65,154 @@ def fmi_headers() -> Path:
     return d
 
 
-def _platform() -> str:
-    try:
-        from fmpy import platform
-    except ImportError:
-        platform = "linux64"
-    return platform
+def _platform(version: str) -> str:
+    """The binaries folder: ``linux64`` style for FMI 2.0, ``x86_64-linux`` for 3.0."""
+    import fmpy
+
+    return fmpy.platform if version == "2.0" else fmpy.platform_tuple
+
+
+def _wrapper(version: str, guid: str, model: str) -> tuple[str, str]:
+    """(file name stem prefix, C text) of the FMI wrapper around a model part."""
+    if version == "2.0":
+        return "fmu2", f'#define FMU_GUID "{guid}"\n' + (
+            _HERE / "template_fmu2.c"
+        ).read_text() + model
+    stubs, count = fmi3_stubs()
+    text = (_HERE / "template_fmu3.c").read_text()
+    text = text.replace("@STUBS@", stubs).replace("@STUB_COUNT@", str(count))
+    return "fmu3", f'#define FMU_GUID "{guid}"\n' + text + model
 
 
 def _var(name, vr, kind, causality, variability, *, initial=None, start=None, desc=""):
-    attrs = (
-        f'name="{escape(name)}" valueReference="{vr}" causality="{causality}" '
-        f'variability="{variability}"'
-    )
-    if initial:
-        attrs += f' initial="{initial}"'
-    if desc:
-        attrs += f' description="{escape(desc)}"'
-    inner = f'<{kind} start="{start}"/>' if start is not None else f"<{kind}/>"
+    """One scalar variable (``kind`` "Real" or "Integer"), written per FMI version later."""
     return {
-        "xml": f"    <ScalarVariable {attrs}>{inner}</ScalarVariable>",
+        "name": name,
+        "vr": vr,
+        "kind": kind,
         "causality": causality,
+        "variability": variability,
         "initial": initial,
+        "start": start,
+        "desc": desc,
     }
 
 
-def _model_description(name, ident, guid, variables, dt, stop, desc) -> str:
-    outs = [i + 1 for i, v in enumerate(variables) if v["causality"] == "output"]
-    unknowns = "\n".join(f'      <Unknown index="{i}"/>' for i in outs)
+def _attrs(v: dict) -> str:
+    a = (
+        f'name="{escape(v["name"])}" valueReference="{v["vr"]}" causality="{v["causality"]}" '
+        f'variability="{v["variability"]}"'
+    )
+    if v["initial"]:
+        a += f' initial="{v["initial"]}"'
+    if v["desc"]:
+        a += f' description="{escape(v["desc"])}"'
+    return a
+
+
+def _model_description(version, name, ident, guid, variables, dt, stop, desc) -> str:
+    """``modelDescription.xml`` for FMI ``version`` "2.0" or "3.0" (co-simulation)."""
+    outs = [v for v in variables if v["causality"] == "output"]
+    common = (
+        f'modelName="{escape(name)}" description="{escape(desc)}" '
+        'generationTool="servofunnel export" variableNamingConvention="structured"'
+    )
+    cs = (
+        f'modelIdentifier="{ident}" canHandleVariableCommunicationStepSize="false" '
+        'canGetAndSetFMUstate="false" canSerializeFMUstate="false" '
+    )
+    if version == "2.0":
+        head = (
+            f'<fmiModelDescription fmiVersion="2.0" {common} guid="{guid}" '
+            'numberOfEventIndicators="0">'
+        )
+        cosim = (
+            f'<CoSimulation {cs}canBeInstantiatedOnlyOncePerProcess="false" '
+            'canNotUseMemoryManagementFunctions="false" providesDirectionalDerivative="false"/>'
+        )
+        rows = []
+        for v in variables:
+            inner = (
+                f'<{v["kind"]} start="{v["start"]}"/>'
+                if v["start"] is not None
+                else f"<{v['kind']}/>"
+            )
+            rows.append(f"    <ScalarVariable {_attrs(v)}>{inner}</ScalarVariable>")
+        index = {id(v): i + 1 for i, v in enumerate(variables)}
+        unknowns = "\n".join(f'      <Unknown index="{index[id(v)]}"/>' for v in outs)
+        structure = (
+            f"    <Outputs>\n{unknowns}\n    </Outputs>\n"
+            f"    <InitialUnknowns>\n{unknowns}\n    </InitialUnknowns>\n"
+        )
+    else:
+        head = f'<fmiModelDescription fmiVersion="3.0" {common} instantiationToken="{guid}">'
+        cosim = (
+            f'<CoSimulation {cs.replace("FMUstate", "FMUState")}fixedInternalStepSize="{dt!r}" '
+            'providesDirectionalDerivatives="false" providesAdjointDerivatives="false" '
+            'hasEventMode="false" providesIntermediateUpdate="false"/>'
+        )
+        kind3 = {"Real": "Float64", "Integer": "Int32"}
+        rows = [
+            '    <Float64 name="time" valueReference="999" causality="independent" '
+            'variability="continuous" description="simulation time"/>'
+        ]
+        for v in variables:
+            start = f' start="{v["start"]}"' if v["start"] is not None else ""
+            rows.append(f"    <{kind3[v['kind']]} {_attrs(v)}{start}/>")
+        structure = "".join(f'    <Output valueReference="{v["vr"]}"/>\n' for v in outs)
+        structure += "".join(f'    <InitialUnknown valueReference="{v["vr"]}"/>\n' for v in outs)
     return (
         '<?xml version="1.0" encoding="UTF-8"?>\n'
-        f'<fmiModelDescription fmiVersion="2.0" modelName="{escape(name)}" guid="{guid}" '
-        f'description="{escape(desc)}" generationTool="servofunnel export" '
-        'variableNamingConvention="structured" numberOfEventIndicators="0">\n'
-        f'  <CoSimulation modelIdentifier="{ident}" canHandleVariableCommunicationStepSize="false" '
-        'canBeInstantiatedOnlyOncePerProcess="false" canNotUseMemoryManagementFunctions="false" '
-        'canGetAndSetFMUstate="false" canSerializeFMUstate="false" '
-        'providesDirectionalDerivative="false"/>\n'
+        f"{head}\n  {cosim}\n"
         f'  <DefaultExperiment startTime="0.0" stopTime="{stop!r}" stepSize="{dt!r}"/>\n'
-        "  <ModelVariables>\n" + "\n".join(v["xml"] for v in variables) + "\n  </ModelVariables>\n"
-        "  <ModelStructure>\n"
-        f"    <Outputs>\n{unknowns}\n    </Outputs>\n"
-        f"    <InitialUnknowns>\n{unknowns}\n    </InitialUnknowns>\n"
-        "  </ModelStructure>\n"
+        "  <ModelVariables>\n" + "\n".join(rows) + "\n  </ModelVariables>\n"
+        f"  <ModelStructure>\n{structure}  </ModelStructure>\n"
         "</fmiModelDescription>\n"
     )
+
+
+_DONE3 = {
+    "fmi3GetVersion",
+    "fmi3SetDebugLogging",
+    "fmi3InstantiateCoSimulation",
+    "fmi3FreeInstance",
+    "fmi3EnterInitializationMode",
+    "fmi3ExitInitializationMode",
+    "fmi3Terminate",
+    "fmi3Reset",
+    "fmi3GetFloat64",
+    "fmi3SetFloat64",
+    "fmi3GetInt32",
+    "fmi3SetInt32",
+    "fmi3DoStep",
+}
+
+
+def fmi3_stubs() -> tuple[str, int]:
+    """C definitions returning an error for every FMI 3.0 function not written by hand.
+
+    Generated from ``fmi3FunctionTypes.h`` of the installed fmpy (the standard's header),
+    so that the FMU exports the complete API.
+    """
+    import re
+
+    text = (fmi_headers() / "fmi3FunctionTypes.h").read_text()
+    text = re.sub(r"/\*.*?\*/", "", text, flags=re.S)
+    out = []
+    for ret, name, params in re.findall(
+        r"typedef\s+([\w\s\*]+?)\s*\b(fmi3\w+)TYPE\s*\(([^;]*?)\)\s*;", text, flags=re.S
+    ):
+        if name in _DONE3:
+            continue
+        params = " ".join(params.split())
+        names = [] if params == "void" else [re.findall(r"\w+", a)[-1] for a in params.split(",")]
+        ret = " ".join(ret.split())
+        body = " ".join(f"(void){n};" for n in names)
+        value = {"fmi3Status": " return fmi3Error;", "fmi3Instance": " return NULL;"}.get(ret, "")
+        if ret not in ("fmi3Status", "fmi3Instance", "void"):
+            raise ExportError(f"FMI 3.0 header: unexpected return type {ret!r} of {name}")
+        out.append(f"{ret} {name}({params})\n{{\n    {body}{value}\n}}\n")
+    return "\n".join(out), len(out)
 
 
 def _guid(*texts: str) -> str:
@@ -120,7 +226,12 @@ def _finite(x: float | None) -> float:
 
 
 def _build(
-    ident: str, sources: dict[str, str], compile_files: list[str], md: str, out: Path
+    ident: str,
+    sources: dict[str, str],
+    compile_files: list[str],
+    md: str,
+    out: Path,
+    version: str = "2.0",
 ) -> Path:
     """Compile the FMU binary from ``sources`` (name -> text) and zip the FMU."""
     cc = find_compiler()
@@ -133,7 +244,7 @@ def _build(
         src.mkdir()
         for fname, text in sources.items():
             (src / fname).write_text(text)
-        bindir = root / "binaries" / _platform()
+        bindir = root / "binaries" / _platform(version)
         bindir.mkdir(parents=True)
         so = bindir / f"{ident}.so"
         cmd = [
@@ -158,7 +269,7 @@ def _build(
         part = out.with_name(out.name + f".part{os.getpid()}")
         with zipfile.ZipFile(part, "w", zipfile.ZIP_DEFLATED) as z:
             z.write(root / "modelDescription.xml", "modelDescription.xml")
-            z.write(so, f"binaries/{_platform()}/{ident}.so")
+            z.write(so, f"binaries/{_platform(version)}/{ident}.so")
             for f in sorted(sources):
                 z.write(src / f, f"sources/{f}")
         os.replace(part, out)
@@ -166,7 +277,11 @@ def _build(
 
 
 def build_controller_fmu(
-    package: str | os.PathLike[str], out: str | os.PathLike[str], *, stop: float = 15.0
+    package: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    *,
+    stop: float = 15.0,
+    version: str = "2.0",
 ) -> Path:
     """Build the controller FMU from an exported package.
 
@@ -178,6 +293,8 @@ def build_controller_fmu(
         The ``.fmu`` file to write (its stem is the model identifier).
     stop : float
         Default stop time in s recorded in the FMU.
+    version : {"2.0", "3.0"}
+        FMI version.
 
     Returns
     -------
@@ -200,8 +317,8 @@ def build_controller_fmu(
         .replace("@PU@", p.upper())
         .replace("@P@", p)
     )
-    wrapper = f'#define FMU_GUID "{guid}"\n' + (_HERE / "template_fmu2.c").read_text() + model
-    files[f"fmu2_{ident}.c"] = wrapper
+    stem, wrapper = _wrapper(version, guid, model)
+    files[f"{stem}_{ident}.c"] = wrapper
     dflt = man["defaults"]
     v = []
     ix = lambda k: "" if m == 1 else f"[{k}]"  # noqa: E731
@@ -303,6 +420,7 @@ def build_controller_fmu(
         )
     )
     md = _model_description(
+        version,
         man["name"],
         ident,
         guid,
@@ -312,7 +430,7 @@ def build_controller_fmu(
         f"servofunnel controller {man['name']} (feedforward {man['feedforward']}, "
         f"feedback {man['feedback']})",
     )
-    return _build(ident, files, [f"fmu2_{ident}.c", f"{p}.c", f"{p}_kernels.c"], md, out)
+    return _build(ident, files, [f"{stem}_{ident}.c", f"{p}.c", f"{p}_kernels.c"], md, out, version)
 
 
 def build_twin_fmu(
@@ -323,6 +441,7 @@ def build_twin_fmu(
     prefix: str = "sfc",
     name: str = "bench",
     stop: float = 15.0,
+    version: str = "2.0",
 ) -> Path:
     """Build the bench-twin FMU from the files of :func:`~servofunnel.export.twin.write_twin`.
 
@@ -338,6 +457,8 @@ def build_twin_fmu(
         Symbol prefix and the name recorded.
     stop : float
         Default stop time in s.
+    version : {"2.0", "3.0"}
+        FMI version.
     """
     d = Path(twin_dir)
     out = Path(out)
@@ -348,9 +469,8 @@ def build_twin_fmu(
     model = (
         (_HERE / "template_fmu2_twin.c").read_text().replace("@PU@", p.upper()).replace("@P@", p)
     )
-    files[f"fmu2_{ident}.c"] = (
-        f'#define FMU_GUID "{guid}"\n' + (_HERE / "template_fmu2.c").read_text() + model
-    )
+    stem, wrapper = _wrapper(version, guid, model)
+    files[f"{stem}_{ident}.c"] = wrapper
     m, ny = info["m"], info["ny"]
     v = [
         _var(
@@ -380,13 +500,21 @@ def build_twin_fmu(
         if nm.split("[")[0] != "y":
             v.append(_var(nm, 1000 + j, "Real", "output", "discrete", initial="calculated"))
     md = _model_description(
-        name, ident, guid, v, info["dt"], stop, f"servofunnel bench twin of {name}"
+        version, name, ident, guid, v, info["dt"], stop, f"servofunnel bench twin of {name}"
     )
-    return _build(ident, files, [f"fmu2_{ident}.c", f"{p}_twin.c", f"{p}_twin_kernels.c"], md, out)
+    return _build(
+        ident, files, [f"{stem}_{ident}.c", f"{p}_twin.c", f"{p}_twin_kernels.c"], md, out, version
+    )
 
 
-def build_fmus(exp: Any, package: str | os.PathLike[str], *, prefix: str = "sfc") -> list[Path]:
-    """Both FMUs of an experiment next to its exported package.
+def build_fmus(
+    exp: Any,
+    package: str | os.PathLike[str],
+    *,
+    prefix: str = "sfc",
+    versions: tuple[str, ...] = ("2.0", "3.0"),
+) -> list[Path]:
+    """The controller and twin FMUs of an experiment next to its exported package.
 
     Parameters
     ----------
@@ -396,11 +524,13 @@ def build_fmus(exp: Any, package: str | os.PathLike[str], *, prefix: str = "sfc"
         The exported controller package; the FMUs go to ``package/fmu/``.
     prefix : str
         The package's symbol prefix.
+    versions : tuple of {"2.0", "3.0"}
+        FMI versions to build (FMI 3.0 files are named ``*_fmi3.fmu``).
 
     Returns
     -------
     list of pathlib.Path
-        ``[controller.fmu, twin.fmu]``.
+        ``[controller.fmu, twin.fmu]`` per version.
     """
     import numpy as np
 
@@ -426,9 +556,26 @@ def build_fmus(exp: Any, package: str | os.PathLike[str], *, prefix: str = "sfc"
         name=exp.name,
         y_ref_max=y_ref_max,
     )
-    ctrl = build_controller_fmu(d, fdir / f"{prefix}_controller.fmu", stop=duration)
-    twin = build_twin_fmu(
-        twin_src, info, fdir / f"{prefix}_twin.fmu", prefix=prefix, name=exp.name, stop=duration
-    )
+    paths = []
+    for version in versions:
+        if version not in ("2.0", "3.0"):
+            raise ExportError(f"FMI version: must be 2.0 or 3.0, got {version!r}")
+        tail = "" if version == "2.0" else "_fmi3"
+        paths.append(
+            build_controller_fmu(
+                d, fdir / f"{prefix}_controller{tail}.fmu", stop=duration, version=version
+            )
+        )
+        paths.append(
+            build_twin_fmu(
+                twin_src,
+                info,
+                fdir / f"{prefix}_twin{tail}.fmu",
+                prefix=prefix,
+                name=exp.name,
+                stop=duration,
+                version=version,
+            )
+        )
     shutil.rmtree(twin_src / "__pycache__", ignore_errors=True)
-    return [ctrl, twin]
+    return paths

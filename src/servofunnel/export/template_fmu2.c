@@ -24,10 +24,10 @@ typedef struct {
 static size_t model_size(void);
 static void model_defaults(Model *m);
 static int model_start(Model *m);
-static int model_get_real(Model *m, fmi2ValueReference vr, double *v);
-static int model_set_real(Model *m, fmi2ValueReference vr, double v, int initializing);
-static int model_get_int(Model *m, fmi2ValueReference vr, int *v);
-static int model_set_int(Model *m, fmi2ValueReference vr, int v, int initializing);
+static int model_get_real(Model *m, unsigned int vr, double *v);
+static int model_set_real(Model *m, unsigned int vr, double v, int initializing);
+static int model_get_int(Model *m, unsigned int vr, int *v);
+static int model_set_int(Model *m, unsigned int vr, int v, int initializing);
 static int model_do_step(Model *m, double t, double h);
 static double model_time(const Model *m);
 

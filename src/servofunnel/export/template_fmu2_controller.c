@@ -41,7 +41,7 @@ static int compute(Model *m)
     return 0;
 }
 
-static int model_get_real(Model *m, fmi2ValueReference vr, double *v)
+static int model_get_real(Model *m, unsigned int vr, double *v)
 {
     unsigned i = vr % 100u, base = vr - i;
     if (vr < @PU@_NY) {
@@ -79,7 +79,7 @@ static int model_get_real(Model *m, fmi2ValueReference vr, double *v)
     return -1;
 }
 
-static int model_set_real(Model *m, fmi2ValueReference vr, double v, int initializing)
+static int model_set_real(Model *m, unsigned int vr, double v, int initializing)
 {
     if (vr < @PU@_NY) {
         if (m->computed) { /* a new input at the same instant: redo the step */
@@ -108,7 +108,7 @@ static int model_set_real(Model *m, fmi2ValueReference vr, double v, int initial
     return -1;
 }
 
-static int model_get_int(Model *m, fmi2ValueReference vr, int *v)
+static int model_get_int(Model *m, unsigned int vr, int *v)
 {
     switch (vr) {
     case 700: if (compute(m) != 0) return -1; *v = m->out.newton_iters; return 0;
@@ -119,7 +119,7 @@ static int model_get_int(Model *m, fmi2ValueReference vr, int *v)
     }
 }
 
-static int model_set_int(Model *m, fmi2ValueReference vr, int v, int initializing)
+static int model_set_int(Model *m, unsigned int vr, int v, int initializing)
 {
     if (m->started && !initializing) return -1;
     switch (vr) {

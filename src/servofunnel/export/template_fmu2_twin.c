@@ -28,7 +28,7 @@ static int model_start(Model *m)
     return 0;
 }
 
-static int model_get_real(Model *m, fmi2ValueReference vr, double *v)
+static int model_get_real(Model *m, unsigned int vr, double *v)
 {
     if (vr < @PU@_TW_M) {
         *v = m->u[vr];
@@ -53,7 +53,7 @@ static int model_get_real(Model *m, fmi2ValueReference vr, double *v)
     return -1;
 }
 
-static int model_set_real(Model *m, fmi2ValueReference vr, double v, int initializing)
+static int model_set_real(Model *m, unsigned int vr, double v, int initializing)
 {
     (void)initializing;
     if (vr < @PU@_TW_M) {
@@ -64,7 +64,7 @@ static int model_set_real(Model *m, fmi2ValueReference vr, double v, int initial
     return -1;
 }
 
-static int model_get_int(Model *m, fmi2ValueReference vr, int *v)
+static int model_get_int(Model *m, unsigned int vr, int *v)
 {
     (void)m;
     (void)vr;
@@ -72,7 +72,7 @@ static int model_get_int(Model *m, fmi2ValueReference vr, int *v)
     return -1;
 }
 
-static int model_set_int(Model *m, fmi2ValueReference vr, int v, int initializing)
+static int model_set_int(Model *m, unsigned int vr, int v, int initializing)
 {
     (void)m;
     (void)vr;
