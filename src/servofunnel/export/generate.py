@@ -281,7 +281,10 @@ def write_package(
     if not du_max > 0:
         raise ExportError(f"--du-max: must be > 0 (input units per s), got {du_max}")
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ExportError(f"--out: cannot create the directory {out}: {exc.strerror}") from None
     up = prefix.upper()
     nq = spec.nq
     m = spec.m
