@@ -4,7 +4,8 @@ Every command of the C step equals the Python controller's (the test asserts bit
 equality, which implies the required 1e-12) over the measurements of full simulated runs:
 combined P_fb6 + P_ffw5 at 1 kHz (online feedforward) and at 2 kHz (the shipped lookup
 table, and the online solver at 2 kHz), the sampled-data funnel combined at 1 kHz, and the
-relative-degree-2 angle controller with its observer (projected feedforward formulation).
+relative-degree-2 angle controller with its observer (projected feedforward formulation),
+and feedback only (P_fb6) and feedforward only (P_ffw5).
 """
 
 from __future__ import annotations
@@ -27,6 +28,8 @@ RUNS = [
     ("combined_P6_2kHz", "controller.feedforward.mode=online"),
     ("sampled_combined_P6_1kHz",),
     ("angle_rd2_1kHz",),
+    ("fb_P6_1kHz",),  # feedback only
+    ("ffw_P5_1kHz",),  # feedforward only
 ]
 
 
