@@ -28,7 +28,7 @@ from servofunnel.sim.files import atomic_write_text
 from servofunnel.sim.metrics import PAPER_METRICS as METRICS
 from servofunnel.studies.store import StudyStore
 
-__all__ = ["axis_columns", "cell_table", "study_report"]
+__all__ = ["axis_columns", "cell_table", "grid_figures", "study_report"]
 
 _HELD = "ok"
 _STATUS_COLOURS = {"ok": "tab:green", "left_funnel": "tab:red", "invalid": "tab:gray",
@@ -113,7 +113,7 @@ def cell_table(df: Any, axes: list[tuple[str, list[Any]]]) -> Any:
 
 def _fmt(v: Any, digits: int = 4) -> str:
     """A value for a label or table: integral numbers in full (``1000``, ``20000``, not
-    ``1e+03``), others with ``digits`` significant digits."""
+    ``1e+03``), others with ``digits`` significant digits (no exponent below 1e15)."""
     if isinstance(v, (bool, np.bool_)):
         return str(bool(v))
     if isinstance(v, (int, np.integer)):
@@ -122,6 +122,8 @@ def _fmt(v: Any, digits: int = 4) -> str:
         x = float(v)
         if math.isfinite(x) and x.is_integer() and abs(x) < 1e15:
             return str(int(x))
+        if math.isfinite(x) and 10.0**digits <= abs(x) < 1e15:  # 1543.2 -> 1540, not 1.54e+03
+            return str(int(round(x, digits - 1 - math.floor(math.log10(abs(x))))))
         return f"{x:.{digits}g}"
     return str(v)
 
@@ -275,6 +277,38 @@ def _distributions(df: Any, manifest: dict[str, Any], path: Path) -> None:
     _save(fig, path)
 
 
+def grid_figures(cells: Any, axes: list[tuple[str, list[Any]]], name: str):
+    """The stability map and the metric heat maps of a study's cells.
+
+    Parameters
+    ----------
+    cells : pandas.DataFrame
+        From :func:`cell_table`.
+    axes : list of (column, categories)
+        From :func:`axis_columns` (at least one).
+    name : str
+        The study name (figure titles).
+
+    Yields
+    ------
+    (str, matplotlib.figure.Figure)
+        File name and figure, one at a time (the caller saves and closes each).
+    """
+    x, y, facets = _grid_layout(axes)
+    ncol = len(facets[-1][1]) if facets and len(facets[-1][1]) <= 4 else 3
+    panels = _panels(cells, x, y, facets, "held", _stability_cell)
+    yield "stability.png", _figure(
+        panels, x, y, "RdYlGn", "share of runs that stayed in the funnel",
+        f"{name}: stability map (cell text: median time of leaving the funnel)", 0.0, 1.0, ncol)
+    for m in METRICS:
+        cells_m = cells.assign(**{f"log_{m}": np.log10(cells[m].where(cells[m] > 0))})
+        panels = _panels(cells_m, x, y, facets, f"log_{m}",
+                         lambda r, m=m: f"{r[m]:.2g}" if math.isfinite(r[m]) else "")
+        yield f"metric_{m}.png", _figure(panels, x, y, "viridis",
+                                         f"log10 median {m} (held runs)", f"{name}: {m}",
+                                         None, None, ncol)
+
+
 def study_report(directory: str | os.PathLike[str]) -> str:
     """Draw a study's figures into ``DIR/figures`` and summarise it.
 
@@ -323,25 +357,12 @@ def study_report(directory: str | os.PathLike[str]) -> str:
         atomic_write_text(Path(directory) / "summary.md", text)
         return text
     dfa, axes = axis_columns(df, man)
-    x, y, facets = _grid_layout(axes)
     figures = []
-    if x is not None:
+    if axes:
         cells = cell_table(dfa, axes)
-        panels = _panels(cells, x, y, facets, "held", _stability_cell)
-        ncol = len(facets[-1][1]) if facets and len(facets[-1][1]) <= 4 else 3
-        fig = _figure(panels, x, y, "RdYlGn", "share of runs that stayed in the funnel",
-                      f"{man['name']}: stability map (cell text: median time of leaving the "
-                      "funnel)", 0.0, 1.0, ncol)
-        _save(fig, figdir / "stability.png")
-        figures.append("stability.png")
-        for m in METRICS:
-            cells_m = cells.assign(**{f"log_{m}": np.log10(cells[m].where(cells[m] > 0))})
-            panels = _panels(cells_m, x, y, facets, f"log_{m}",
-                             lambda r, m=m: f"{r[m]:.2g}" if math.isfinite(r[m]) else "")
-            fig = _figure(panels, x, y, "viridis", f"log10 median {m} (held runs)",
-                          f"{man['name']}: {m}", None, None, ncol)
-            _save(fig, figdir / f"metric_{m}.png")
-            figures.append(f"metric_{m}.png")
+        for name, fig in grid_figures(cells, axes, man["name"]):
+            _save(fig, figdir / name)
+            figures.append(name)
         show = cells.rename(columns={c: c.removeprefix("axis:") for c, _ in axes})
         lines.append("| " + " | ".join(show.columns) + " |")
         lines.append("|" + "---|" * len(show.columns))
