@@ -305,12 +305,13 @@ def test_report_figures_and_summary(tmp_path):
 
 
 def test_progress_line_has_rate_and_eta():
-    p = Progress(10, done=5, stream=None)
-    p.t0 -= 2.0
+    now = [100.0]
+    p = Progress(10, done=5, stream=None, clock=lambda: now[0])
+    now[0] += 2.0  # 4 runs in 2 s: 2 runs/s, 6 left -> 3 s
     p.update(4, failed=1)
     line = p.line()
     assert "4/10 runs" in line and "5 already done" in line and "1 failed" in line
-    assert "runs/s" in line and "ETA 00:03" in line
+    assert "2.0 runs/s" in line and "ETA 00:03" in line and "elapsed 00:02" in line
 
 
 def test_killed_study_resumes_without_loss_or_duplicates(tmp_path):

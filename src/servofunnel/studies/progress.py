@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Callable
 from typing import Any
 
 __all__ = ["Progress"]
@@ -23,18 +24,22 @@ class Progress:
         Where to write (default ``sys.stderr``); ``None`` disables output.
     min_interval : float
         Seconds between redraws.
+    clock : callable
+        Seconds, monotonic (default :func:`time.perf_counter`; tests pass a fake one).
     """
 
     def __init__(
-        self, total: int, done: int = 0, stream: Any = sys.stderr, min_interval: float = 0.2
+        self, total: int, done: int = 0, stream: Any = sys.stderr, min_interval: float = 0.2,
+        clock: Callable[[], float] = time.perf_counter,
     ) -> None:
+        self.clock = clock
         self.total = int(total)
         self.skipped = int(done)
         self.count = 0
         self.failed = 0
         self.stream = stream
         self.min_interval = float(min_interval)
-        self.t0 = time.perf_counter()
+        self.t0 = clock()
         self._last = 0.0
         self._tty = bool(stream is not None and getattr(stream, "isatty", lambda: False)())
 
@@ -50,7 +55,7 @@ class Progress:
         """
         self.count += n
         self.failed += failed
-        now = time.perf_counter()
+        now = self.clock()
         if now - self._last >= self.min_interval or self.count >= self.total:
             self._last = now
             self._draw(final=False)
@@ -62,7 +67,7 @@ class Progress:
         -------
         str
         """
-        el = time.perf_counter() - self.t0
+        el = self.clock() - self.t0
         rate = self.count / el if el > 0 else 0.0
         left = self.total - self.count
         eta = left / rate if rate > 0 else math.inf
