@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import time
 
 import numpy as np
@@ -49,6 +50,7 @@ def main() -> None:
     if "delay" not in a.params:
         known["delay"] = TRUE["delay"]
     load0 = os.getloadavg()[0]
+    ru0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     w0, c0 = time.perf_counter(), time.process_time()
     out = identify(
         [rec],
@@ -58,10 +60,12 @@ def main() -> None:
         figure=False,
     )
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    ru1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu_children = (ru1.ru_utime + ru1.ru_stime) - (ru0.ru_utime + ru0.ru_stime)
     solver = out.info["solver"]
     print(f"identify {a.params} from 20 s at 1 kHz ({rec.n} samples), status {out.status}")
     print(
-        f"  wall {wall:.1f} s, CPU {cpu:.1f} s, "
+        f"  wall {wall:.1f} s, CPU {cpu:.1f} s (+ {cpu_children:.1f} s in the C compiler), "
         f"load average {load0:.2f} -> {os.getloadavg()[0]:.2f}"
     )
     print(

@@ -813,7 +813,13 @@ class ChirpReference(Reference):
         )
 
     def frequency(self, t) -> np.ndarray:
-        """Instantaneous frequency in Hz at ``t`` (``f0`` before, ``f1`` after the sweep)."""
+        """Instantaneous frequency in Hz at ``t`` (``f0`` before, ``f1`` after the sweep).
+
+        Parameters
+        ----------
+        t : float or array_like
+            Time(s) in s.
+        """
         tau = np.clip(np.asarray(t, dtype=float) - self.t0, 0.0, self.duration)
         return self.f0 + (self.f1 - self.f0) * tau / self.duration
 

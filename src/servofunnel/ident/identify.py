@@ -281,7 +281,7 @@ def identify(
         if d not in outcomes:
             start = np.array([first.values[s.name] for s in cont])
             start = np.clip(start, [s.lower for s in cont], [s.upper for s in cont])
-            outcomes[d] = problem.solve(d, start)
+            outcomes[d] = problem.solve(d, start, first.x_nodes)
     ok = [o for o in outcomes.values() if o.success] or list(outcomes.values())
     best = min(ok, key=lambda o: o.cost)
     stages = [{"smoothing": eps_list[0], "substeps": problem.model.substeps, "cost": best.cost}]
