@@ -73,15 +73,12 @@ def _platform(version: str) -> str:
 
 
 def _wrapper(version: str, guid: str, model: str) -> tuple[str, str]:
-    """(file name stem prefix, C text) of the FMI wrapper around a model part."""
-    if version == "2.0":
-        return "fmu2", f'#define FMU_GUID "{guid}"\n' + (
-            _HERE / "template_fmu2.c"
-        ).read_text() + model
-    stubs, count = fmi3_stubs()
-    text = (_HERE / "template_fmu3.c").read_text()
+    """(file name stem, C text) of the FMI wrapper around a model part, stubs filled in."""
+    stem = "fmu2" if version == "2.0" else "fmu3"
+    stubs, count = fmi_stubs(version)
+    text = (_HERE / f"template_{stem}.c").read_text()
     text = text.replace("@STUBS@", stubs).replace("@STUB_COUNT@", str(count))
-    return "fmu3", f'#define FMU_GUID "{guid}"\n' + text + model
+    return stem, f'#define FMU_GUID "{guid}"\n' + text + model
 
 
 def _var(name, vr, kind, causality, variability, *, initial=None, start=None, desc=""):
@@ -171,47 +168,90 @@ def _model_description(version, name, ident, guid, variables, dt, stop, desc) ->
     )
 
 
-_DONE3 = {
-    "fmi3GetVersion",
-    "fmi3SetDebugLogging",
-    "fmi3InstantiateCoSimulation",
-    "fmi3FreeInstance",
-    "fmi3EnterInitializationMode",
-    "fmi3ExitInitializationMode",
-    "fmi3Terminate",
-    "fmi3Reset",
-    "fmi3GetFloat64",
-    "fmi3SetFloat64",
-    "fmi3GetInt32",
-    "fmi3SetInt32",
-    "fmi3DoStep",
+#: The functions each wrapper writes by hand; every other one of the standard is a stub.
+_WRITTEN = {
+    "2.0": {
+        "fmi2GetTypesPlatform",
+        "fmi2GetVersion",
+        "fmi2SetDebugLogging",
+        "fmi2Instantiate",
+        "fmi2FreeInstance",
+        "fmi2SetupExperiment",
+        "fmi2EnterInitializationMode",
+        "fmi2ExitInitializationMode",
+        "fmi2Terminate",
+        "fmi2Reset",
+        "fmi2GetReal",
+        "fmi2GetInteger",
+        "fmi2SetReal",
+        "fmi2SetInteger",
+        "fmi2DoStep",
+        "fmi2GetRealStatus",
+    },
+    "3.0": {
+        "fmi3GetVersion",
+        "fmi3SetDebugLogging",
+        "fmi3InstantiateCoSimulation",
+        "fmi3FreeInstance",
+        "fmi3EnterInitializationMode",
+        "fmi3ExitInitializationMode",
+        "fmi3Terminate",
+        "fmi3Reset",
+        "fmi3GetFloat64",
+        "fmi3SetFloat64",
+        "fmi3GetInt32",
+        "fmi3SetInt32",
+        "fmi3DoStep",
+    },
 }
 
 
-def fmi3_stubs() -> tuple[str, int]:
-    """C definitions returning an error for every FMI 3.0 function not written by hand.
+def fmi_stubs(version: str) -> tuple[str, int]:
+    """C definitions returning an error for every FMI function a wrapper does not write.
 
-    Generated from ``fmi3FunctionTypes.h`` of the installed fmpy (the standard's header),
-    so that the FMU exports the complete API.
+    Generated from the standard's ``fmi2FunctionTypes.h`` / ``fmi3FunctionTypes.h`` of the
+    installed fmpy, so that the FMU exports the complete API of its version.
+
+    Parameters
+    ----------
+    version : {"2.0", "3.0"}
+        FMI version.
+
+    Returns
+    -------
+    (str, int)
+        The C text and the number of stubs.
     """
     import re
 
-    text = (fmi_headers() / "fmi3FunctionTypes.h").read_text()
+    fmi = "fmi2" if version == "2.0" else "fmi3"
+    text = (fmi_headers() / f"{fmi}FunctionTypes.h").read_text()
     text = re.sub(r"/\*.*?\*/", "", text, flags=re.S)
+    errors = {
+        f"{fmi}Status": f" return {fmi}Error;",
+        "fmi2Component": " return NULL;",
+        "fmi3Instance": " return NULL;",
+        "void": "",
+    }
     out = []
-    for ret, name, params in re.findall(
-        r"typedef\s+([\w\s\*]+?)\s*\b(fmi3\w+)TYPE\s*\(([^;]*?)\)\s*;", text, flags=re.S
-    ):
-        if name in _DONE3:
+    pattern = rf"typedef\s+([\w\s\*]+?)\s*\b({fmi}\w+)TYPE\s*\(([^;]*?)\)\s*;"
+    for ret, name, params in re.findall(pattern, text, flags=re.S):
+        if name in _WRITTEN[version]:
             continue
-        params = " ".join(params.split())
-        names = [] if params == "void" else [re.findall(r"\w+", a)[-1] for a in params.split(",")]
         ret = " ".join(ret.split())
+        if ret not in errors:
+            raise ExportError(f"FMI {version} header: unexpected return type {ret!r} of {name}")
+        params = " ".join(params.split())
+        args, names = [], []
+        for i, a in enumerate([] if params == "void" else params.split(",")):
+            a = a.strip()
+            words = [w for w in re.findall(r"\w+", a) if w != "const"]
+            if len(words) == 1:  # an unnamed parameter: name it
+                a = a.replace("[]", f" p{i}[]") if a.endswith("[]") else f"{a} p{i}"
+            args.append(a)
+            names.append(re.findall(r"\w+", a)[-1])
         body = " ".join(f"(void){n};" for n in names)
-        value = {"fmi3Status": " return fmi3Error;", "fmi3Instance": " return NULL;"}.get(ret, "")
-        if ret not in ("fmi3Status", "fmi3Instance", "void"):
-            raise ExportError(f"FMI 3.0 header: unexpected return type {ret!r} of {name}")
-        out.append(f"{ret} {name}({params})\n{{\n    {body}{value}\n}}\n")
+        out.append(f"{ret} {name}({', '.join(args) or 'void'})\n{{\n    {body}{errors[ret]}\n}}\n")
     return "\n".join(out), len(out)
 
 

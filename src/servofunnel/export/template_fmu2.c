@@ -3,7 +3,9 @@
  * FMU provides, around a model part appended below (MODEL_* functions). One instance is
  * one heap block allocated at fmi2Instantiate with the environment's allocator; nothing
  * is allocated after that. FMU states, directional derivatives and input derivatives are
- * not supported (the capability flags say so).
+ * not supported (the capability flags say so): every function of the standard not written
+ * here is a stub returning fmi2Error, generated from the FMI 2.0 header at build time
+ * (@STUB_COUNT@ stubs).
  */
 #include <math.h>
 #include <stddef.h>
@@ -189,121 +191,6 @@ fmi2Status fmi2SetInteger(fmi2Component c, const fmi2ValueReference vr[], size_t
     return fmi2OK;
 }
 
-fmi2Status fmi2GetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2Boolean v[])
-{
-    (void)c;
-    (void)vr;
-    (void)v;
-    return n == 0 ? fmi2OK : fmi2Error;
-}
-
-fmi2Status fmi2GetString(fmi2Component c, const fmi2ValueReference vr[], size_t n, fmi2String v[])
-{
-    (void)c;
-    (void)vr;
-    (void)v;
-    return n == 0 ? fmi2OK : fmi2Error;
-}
-
-fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2Boolean v[])
-{
-    (void)c;
-    (void)vr;
-    (void)v;
-    return n == 0 ? fmi2OK : fmi2Error;
-}
-
-fmi2Status fmi2SetString(fmi2Component c, const fmi2ValueReference vr[], size_t n, const fmi2String v[])
-{
-    (void)c;
-    (void)vr;
-    (void)v;
-    return n == 0 ? fmi2OK : fmi2Error;
-}
-
-fmi2Status fmi2GetFMUstate(fmi2Component c, fmi2FMUstate *s)
-{
-    (void)c;
-    (void)s;
-    return fmi2Error;
-}
-
-fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate s)
-{
-    (void)c;
-    (void)s;
-    return fmi2Error;
-}
-
-fmi2Status fmi2FreeFMUstate(fmi2Component c, fmi2FMUstate *s)
-{
-    (void)c;
-    (void)s;
-    return fmi2Error;
-}
-
-fmi2Status fmi2SerializedFMUstateSize(fmi2Component c, fmi2FMUstate s, size_t *n)
-{
-    (void)c;
-    (void)s;
-    (void)n;
-    return fmi2Error;
-}
-
-fmi2Status fmi2SerializeFMUstate(fmi2Component c, fmi2FMUstate s, fmi2Byte b[], size_t n)
-{
-    (void)c;
-    (void)s;
-    (void)b;
-    (void)n;
-    return fmi2Error;
-}
-
-fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte b[], size_t n, fmi2FMUstate *s)
-{
-    (void)c;
-    (void)b;
-    (void)n;
-    (void)s;
-    return fmi2Error;
-}
-
-fmi2Status fmi2GetDirectionalDerivative(fmi2Component c, const fmi2ValueReference u[], size_t nu,
-                                        const fmi2ValueReference z[], size_t nz, const fmi2Real dv[],
-                                        fmi2Real dz[])
-{
-    (void)c;
-    (void)u;
-    (void)nu;
-    (void)z;
-    (void)nz;
-    (void)dv;
-    (void)dz;
-    return fmi2Error;
-}
-
-fmi2Status fmi2SetRealInputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t n,
-                                       const fmi2Integer order[], const fmi2Real v[])
-{
-    (void)c;
-    (void)vr;
-    (void)n;
-    (void)order;
-    (void)v;
-    return fmi2Error;
-}
-
-fmi2Status fmi2GetRealOutputDerivatives(fmi2Component c, const fmi2ValueReference vr[], size_t n,
-                                        const fmi2Integer order[], fmi2Real v[])
-{
-    (void)c;
-    (void)vr;
-    (void)n;
-    (void)order;
-    (void)v;
-    return fmi2Error;
-}
-
 fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean no_prior)
 {
     Instance *in = (Instance *)c;
@@ -319,20 +206,6 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real t, fmi2Real h, fmi2Boolean no_pr
     return fmi2OK;
 }
 
-fmi2Status fmi2CancelStep(fmi2Component c)
-{
-    (void)c;
-    return fmi2Error;
-}
-
-fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind k, fmi2Status *v)
-{
-    (void)c;
-    (void)k;
-    (void)v;
-    return fmi2Discard;
-}
-
 fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind k, fmi2Real *v)
 {
     Instance *in = (Instance *)c;
@@ -341,26 +214,5 @@ fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind k, fmi2Real *
     return fmi2OK;
 }
 
-fmi2Status fmi2GetIntegerStatus(fmi2Component c, const fmi2StatusKind k, fmi2Integer *v)
-{
-    (void)c;
-    (void)k;
-    (void)v;
-    return fmi2Discard;
-}
-
-fmi2Status fmi2GetBooleanStatus(fmi2Component c, const fmi2StatusKind k, fmi2Boolean *v)
-{
-    (void)c;
-    (void)k;
-    (void)v;
-    return fmi2Discard;
-}
-
-fmi2Status fmi2GetStringStatus(fmi2Component c, const fmi2StatusKind k, fmi2String *v)
-{
-    (void)c;
-    (void)k;
-    (void)v;
-    return fmi2Discard;
-}
+/* ---- the rest of the standard: not supported ---- */
+@STUBS@
