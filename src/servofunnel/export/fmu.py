@@ -293,6 +293,7 @@ def _build(
             "-O2",
             "-fPIC",
             "-shared",
+            "-fvisibility=hidden",  # only the FMI functions (declared exported) are visible
             f"-I{inc}",
             f"-I{src}",
             "-o",
