@@ -46,6 +46,13 @@ def _common(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--no-gc-freeze", action="store_true", help="leave the garbage collector on")
     p.add_argument("--chunk", type=int, default=1000, help="rows per log chunk")
+    p.add_argument(
+        "--key-file",
+        type=Path,
+        default=None,
+        help="pre-shared key (a file only its owner may read): authenticate every datagram "
+        "with HMAC-SHA256 (both sides need the same key)",
+    )
 
 
 def add_rt_commands(subparsers: Any) -> None:
@@ -137,6 +144,14 @@ def add_rt_commands(subparsers: Any) -> None:
         "while spinning)",
     )
     s.add_argument(
+        "--allow",
+        action="append",
+        default=[],
+        metavar="HOST[:PORT]",
+        help="accept a hello only from this controller address (repeatable; required when "
+        "--listen is not a loopback address)",
+    )
+    s.add_argument(
         "--port-file",
         type=Path,
         default=None,
@@ -170,6 +185,21 @@ def _setup(a: argparse.Namespace):
                 f"--fifo: must be a priority 1..99, auto or off, got {a.fifo!r}"
             ) from None
     return RealtimeSetup(cpu=a.cpu, fifo=fifo, freeze_gc=not a.no_gc_freeze)
+
+
+def _key(a: argparse.Namespace) -> bytes | None:
+    from servofunnel.rt.auth import load_key
+
+    return load_key(a.key_file) if a.key_file is not None else None
+
+
+def _allow(text: str) -> tuple[str, int | None]:
+    from servofunnel.rt.transport import parse_udp_address, resolve_ipv4
+
+    if ":" in text:
+        host, port = parse_udp_address(text, name="--allow")
+        return resolve_ipv4(host, name="--allow"), port
+    return resolve_ipv4(text, name="--allow"), None
 
 
 def _exit(status: str) -> int:
@@ -214,6 +244,7 @@ def cmd_rt(a: argparse.Namespace) -> int:
         chunk=a.chunk,
         duration=a.duration,
         bind=bind,
+        key=_key(a),
     )
     ctrl = build_controller(cfg)
     meta = {
@@ -275,6 +306,8 @@ def cmd_bench(a: argparse.Namespace) -> int:
         setup=_setup(a),
         chunk=a.chunk,
         ready=ready,
+        allow=tuple(_allow(x) for x in a.allow),
+        key=_key(a),
     )
     print(report, end="", flush=True)
     print(f"wrote {a.out}", flush=True)

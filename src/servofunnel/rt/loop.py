@@ -28,13 +28,14 @@ from __future__ import annotations
 import math
 import signal
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from servofunnel.rt import protocol as P
+from servofunnel.rt.auth import Auth
 from servofunnel.rt.log import ChunkLog
 from servofunnel.rt.safety import FAULT_POLICIES, SafetyLayer, SafetyOptions
 from servofunnel.rt.setup import RealtimeSetup
@@ -94,6 +95,9 @@ class LoopOptions(SafetyOptions):
         Seconds to run (default: the experiment's).
     bind : tuple of (str, int), optional
         Local address (default: any, ephemeral port).
+    key : bytes, optional
+        Pre-shared key: authenticate every datagram (HMAC-SHA256, ``docs/rt-protocol.md``
+        section 14); from :func:`servofunnel.rt.auth.load_key`, never logged.
     """
 
     self_clocked: bool = False
@@ -105,6 +109,7 @@ class LoopOptions(SafetyOptions):
     chunk: int = 1000
     duration: float | None = None
     bind: tuple[str, int] | None = None
+    key: bytes | None = field(default=None, repr=False)
 
     def check(self, dt: float) -> None:
         """Validate against the sampling period ``dt``.
@@ -181,6 +186,7 @@ class _Run:
         self.y = np.zeros(self.m)
         self.u_bench = np.zeros(self.m)
         self.counts = {"malformed": 0, "future": 0, "no_reply": 0, "bench_held": 0}
+        self.auth = Auth(opts.key) if opts.key else None
         self.end: str | None = None  # the run's status once it must end
         self.want = -1  # self-clocked: the sample requested
         self.start = 0
@@ -197,9 +203,23 @@ class _Run:
         self.end = status
         return True
 
+    def tx(self, data) -> None:
+        """Send a message of the run (sealed when the link is authenticated)."""
+        if self.auth is None:
+            self.ep.send(data)
+        elif self.auth.ready:  # before the welcome there is no run to send in
+            self.ep.send(self.auth.seal(data))
+
     def on_datagram(self, nb: int, recv: int) -> bool:
         """Handle the datagram in the endpoint's buffer; True: stop waiting."""
         buf = self.ep.buf
+        if self.auth is not None:
+            if nb >= 24 and buf[5] == P.KIND_ERROR:
+                nb = self.auth.open_reply(buf, nb, with_nonce=False)
+            else:
+                nb = self.auth.open(buf, nb)
+            if nb < 0:
+                return False
         parsed = P.parse_measurement(buf, nb, self.m, self.y, self.u_bench)
         if parsed is None:
             h = P.parse_header(buf, nb, any_version=True)
@@ -233,7 +253,7 @@ class _Run:
         if flags is None:
             return False
         cend = time.perf_counter_ns()
-        self.ep.send(self.packer.pack(seq, self.safety.u, flags))
+        self.tx(self.packer.pack(seq, self.safety.u, flags))
         send = time.perf_counter_ns()
         if self.safety.accepted:  # a refused jump is an event, not a sample of the log
             self.record(seq, t_bench, status, flags, recv, cend, send)
@@ -315,6 +335,15 @@ class _Run:
         state = {"welcome": False}
 
         def first(nb: int, recv: int) -> bool:
+            buf = self.ep.buf
+            if self.auth is not None:  # only a verified welcome or error starts or ends it
+                kind = buf[5] if nb >= 24 else 0
+                if kind not in (P.KIND_WELCOME, P.KIND_ERROR):
+                    self.counts["malformed"] += 1
+                    return False
+                nb = self.auth.open_reply(buf, nb, with_nonce=kind == P.KIND_WELCOME)
+                if nb < 0:
+                    return False
             w = P.parse_welcome(self.ep.buf, nb)
             if w is not None:
                 if w[0] != self.m or abs(w[1] - rate) > 1e-9 * rate:
@@ -336,6 +365,8 @@ class _Run:
             self.counts["malformed"] += 1
             return False
 
+        if self.auth is not None:
+            hello = self.auth.seal_hello(hello)
         while True:
             self.ep.send(hello)
             now = time.perf_counter_ns()
@@ -407,7 +438,7 @@ class _Run:
             deadline = T0 + k * dt_ns
             self.start = wait_until(deadline, spin)
             self.want = k
-            self.ep.send(P.pack_request(req, self.m, k))
+            self.tx(P.pack_request(req, self.m, k))
             got = self.ep.receive_until(deadline + reply_ns, self.on_datagram)
             if self.end is not None:
                 return
@@ -495,6 +526,7 @@ def run_controller(
         on_fault=opts.on_fault,
         hold_max=opts.hold_max,
         seq_window=opts.seq_window,
+        authenticated=bool(opts.key),
     )
     ctrl.reset(0.0, dt)
     names, _ = _columns(ctrl)
@@ -518,12 +550,19 @@ def run_controller(
         last = max(run.safety.last_seq, 0)
         stop = run.packer.pack(last, np.zeros(run.m), P.CMD_STOP | P.CMD_ZERO)
         for _ in range(STOP_REPEATS):
-            ep.send(stop)
+            run.tx(stop)
         ep.close()
     status_end = run.end or "ok"
     if status_end not in STATUSES:
         status_end = "fault"
     counts = {**run.safety.counts, **run.counts, "foreign": ep.foreign}
+    if run.auth is not None:
+        counts["bad_tag"] = run.auth.bad_tag
+    link = (
+        "link: authenticated (HMAC-SHA256, 16-byte tags, per-run nonce)"
+        if opts.key
+        else ("link: not authenticated")
+    )
     per = timing_report(run.timing, dt, self_clocked=opts.self_clocked)
     log.counters = dict(counts)
     summary = format_summary(per, title="controller timing")
@@ -540,6 +579,7 @@ def run_controller(
     )
     lines = [
         *report,
+        link,
         "counters: " + ", ".join(f"{k} {v}" for k, v in counts.items()),
         f"samples: {len(res)} of {n} planned",
         f"status: {res.status}",

@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from servofunnel.rt import protocol as P
+from servofunnel.rt.auth import Auth
 from servofunnel.rt.log import ChunkLog
 from servofunnel.rt.loop import Terminate, raise_terminate
 from servofunnel.rt.setup import RealtimeSetup
@@ -66,7 +67,16 @@ def _vec(base: str, k: int) -> list[str]:
 class _Bench:
     """The bench's state: the twin, the held command, the watchdog, the counters."""
 
-    def __init__(self, twin: Any, log: ChunkLog, cols: dict, ep: Endpoint, rate: float):
+    def __init__(
+        self,
+        twin: Any,
+        log: ChunkLog,
+        cols: dict,
+        ep: Endpoint,
+        rate: float,
+        auth: Auth | None = None,
+        allow: tuple = (),
+    ):
         m = int(twin.model.m)
         self.twin, self.log, self.c, self.ep, self.m, self.rate = twin, log, cols, ep, m, rate
         self.dt = 1.0 / rate
@@ -108,17 +118,65 @@ class _Bench:
         )
         self.packer = P.MeasurementPacker(m)
         self.y[:] = twin.measure()
+        self.auth, self.allow = auth, tuple(allow)
+        self.counts["denied"] = 0
+        if auth is not None:
+            self.counts["bad_tag"] = 0
+        self.early_events: list[Event] = []  # before the log exists
+
+    def note(self, ev: Event) -> None:
+        """Log an event (kept until the log exists)."""
+        if self.log is None:
+            self.early_events.append(ev)
+        else:
+            self.log.event(ev)
+
+    def tx(self, data) -> bool:
+        """Send a message of the run to the controller (sealed when authenticated)."""
+        return self.ep.send(self.auth.seal(data) if self.auth is not None else data)
+
+    def foreign_datagram(self, nb: int, addr: tuple) -> None:
+        """A datagram from another address than the controller's: a hello is answered (or
+        denied and logged) as any hello during a run; anything else is only counted."""
+        buf = self.ep.buf
+        if nb >= 24 and buf[:4] == P.MAGIC and buf[5] == P.KIND_HELLO:
+            self.hello(nb, addr)
+
+    def allowed(self, addr: tuple) -> bool:
+        """Whether ``addr`` is on the allow-list (every address if there is none)."""
+        return not self.allow or any(
+            addr[0] == ip and (port is None or addr[1] == port) for ip, port in self.allow
+        )
 
     # -- handshake ----------------------------------------------------------------
     def hello(self, nb: int, addr: tuple) -> bool:
         """Answer a hello from ``addr``; True if it starts (or continues) the run."""
+        if not self.allowed(addr):
+            self.counts["denied"] += 1
+            if self.counts["denied"] <= 10:  # counted always, logged ten times at most
+                self.note(
+                    Event(
+                        t=max(self.k, 0) * self.dt,
+                        kind="denied",
+                        message=f"hello from udp://{addr[0]}:{addr[1]}, not on the --allow "
+                        "list: dropped, no reply",
+                        values={"host": addr[0], "port": addr[1]},
+                    )
+                )
+            return False
+        if self.auth is not None:
+            nb = self.auth.open_hello(self.ep.buf, nb)
+            if nb < 0:
+                self.counts["bad_tag"] = self.auth.bad_tag
+                return False
         h = P.parse_hello(self.ep.buf, nb)
         if h is None:
             self.counts["malformed"] += 1
             return False
         m, rate, vmin, vmax = h
         self.counts["hello"] += 1
-        if self.client is not None and addr != self.client:
+        same_run = self.auth is None or self.auth.same_run()
+        if self.client is not None and (addr != self.client or not same_run):
             code = P.ERR_BUSY
         elif (version := P.negotiate(vmin, vmax)) is None:
             code = P.ERR_VERSION
@@ -128,11 +186,13 @@ class _Bench:
             code = P.ERR_RATE
         else:
             self.version = version
-            self.ep.sock.sendto(P.pack_welcome(self.m, self.rate, version), addr)
+            w = P.pack_welcome(self.m, self.rate, version)
+            self.ep.sock.sendto(self.auth.seal_welcome(w) if self.auth else w, addr)
             self.client = addr
             return True
         self.counts["refused_hello"] += 1
-        self.ep.sock.sendto(P.pack_error(code, self.m, self.rate), addr)
+        err = P.pack_error(code, self.m, self.rate)
+        self.ep.sock.sendto(self.auth.seal_error(err) if self.auth else err, addr)
         return False
 
     # -- the twin -----------------------------------------------------------------
@@ -169,6 +229,11 @@ class _Bench:
     def on_datagram(self, nb: int, now: int) -> bool:
         """Handle a datagram from the controller's host; True if the run must end."""
         buf, addr = self.ep.buf, self.ep.last_addr
+        if self.auth is not None and not (nb >= 24 and buf[5] == P.KIND_HELLO):
+            nb = self.auth.open(buf, nb)
+            if nb < 0:
+                self.counts["bad_tag"] = self.auth.bad_tag
+                return False
         parsed = P.parse_command(buf, nb, self.m, self.u_in)
         if parsed is None:
             h = P.parse_header(buf, nb, any_version=True)
@@ -218,7 +283,7 @@ class _Bench:
         if j < self.k or (j == self.sent and j == self.k):
             self.counts["duplicate"] += 1
             if j == self.sent and j == self.k:  # answered again: same measurement
-                self.ep.send(self.packer.buffer)
+                self.tx(self.packer.buffer)
             return False
         self.check_watchdog(now, self.wd_ns)
         while self.k < j:  # advance with the held command over samples not commanded
@@ -237,7 +302,7 @@ class _Bench:
         self._start_ns = start - self.t0
         self.packer.pack(k, k * self.dt, self.y, self.u_applied, st)
         self._send_ns = time.perf_counter_ns() - self.t0  # just before the syscall
-        if not self.ep.send(self.packer.buffer):
+        if not self.tx(self.packer.buffer):
             self.counts["unreachable"] += 1  # the controller's port is closed (it died)
         self.sent = k
         self.counts["sent"] += 1
@@ -332,6 +397,8 @@ def serve(
     setup: RealtimeSetup | None = None,
     chunk: int = 1000,
     ready=None,
+    allow: tuple = (),
+    key: bytes | None = None,
 ) -> tuple[Any, str]:
     """Serve the experiment's simulated bench over UDP for one run.
 
@@ -364,6 +431,12 @@ def serve(
         Rows per log chunk.
     ready : callable, optional
         Called with the bound ``(host, port)`` once the socket is listening.
+    allow : sequence of (str, int or None)
+        Controller addresses (IPv4, port or ``None`` for any) whose hello is accepted;
+        required when ``listen`` is not a loopback address. A hello from anyone else is
+        dropped, counted (``denied``) and logged, and never changes who drives the bench.
+    key : bytes, optional
+        Pre-shared key: authenticate every datagram (HMAC-SHA256; never logged).
 
     Returns
     -------
@@ -391,6 +464,11 @@ def serve(
         raise RTRunError(f"--wait: must be > 0 s, got {wait}")
     if isinstance(chunk, bool) or int(chunk) != chunk or chunk < 1:
         raise RTRunError(f"--chunk: must be an integer >= 1 rows, got {chunk}")
+    if not allow and not listen[0].startswith("127.") and listen[0] != "localhost":
+        raise RTRunError(
+            f"--allow: required when listening on a non-loopback address ({listen[0]}): "
+            "name the controller, e.g. --allow 192.168.1.20"
+        )
     n = round(duration / dt) + 1
     from servofunnel.experiments.build import build_bench
     from servofunnel.sim import BenchTwin
@@ -413,12 +491,16 @@ def serve(
         if ready is not None:
             ready(ep.address)
         # wait for an acceptable hello (nothing is written before it)
-        b = _Bench(twin, None, cols, ep, rate)  # type: ignore[arg-type]
+        auth = Auth(key) if key else None
+        b = _Bench(twin, None, cols, ep, rate, auth, allow)  # type: ignore[arg-type]
         t_wait = time.perf_counter_ns() + int(wait * 1e9)
         got = ep.receive_until(t_wait, lambda nb, now: b.hello(nb, ep.last_addr))
         if not got:
             raise RTRunError(f"no acceptable controller hello within --wait {wait:g} s")
         ep.set_peer(b.client, name="hello")
+        ep.on_foreign = b.foreign_datagram
+        if any(port is not None for _, port in allow):
+            ep.exact_port = True  # the allow-list names the port: only that port is heard
         meta = {
             "role": "bench",
             "name": exp.name,
@@ -429,10 +511,13 @@ def serve(
             "mode": "polled" if polled else "bench-clocked",
             "protocol_version": b.version,
             "controller": f"udp://{b.client[0]}:{b.client[1]}",
+            "authenticated": auth is not None,
             "transient": list(cfg["transient"]),
             "stationary": list(cfg["stationary"]),
         }
         b.log = log = ChunkLog(out, names, chunk=chunk, meta=meta, background=True)
+        for ev in b.early_events:
+            log.event(ev)
         setup = setup or RealtimeSetup()
         report = setup.apply()
         dt_ns = round(dt * 1e9)
@@ -459,7 +544,7 @@ def serve(
             bits = b.end_bits() | (P.MEAS_FAULT if status == "nonfinite" else 0)
             b.packer.pack(b.k, b.k * dt, b.y, b.u_applied, bits)
             for _ in range(END_REPEATS):
-                ep.send(b.packer.buffer)
+                b.tx(b.packer.buffer)
         if b.tripped and status == "ok":
             status = "watchdog"
         elif b.stop and status == "ok":
@@ -472,6 +557,8 @@ def serve(
                 )
             )
         counts = {**b.counts, "foreign": ep.foreign}
+        if auth is not None:
+            counts["bad_tag"] = auth.bad_tag
         log.counters = dict(counts)
         res = log.close(
             status,
@@ -492,6 +579,9 @@ def serve(
         lines = [
             *report,
             f"protocol version {b.version}, controller udp://{b.client[0]}:{b.client[1]}",
+            "link: authenticated (HMAC-SHA256, 16-byte tags, per-run nonce)"
+            if auth is not None
+            else "link: not authenticated",
             "counters: " + ", ".join(f"{k} {v}" for k, v in counts.items()),
             f"samples: {b.k} of {n} planned; held {int(np.sum(held))}",
             f"round trip median {s['median']:.1f} us",

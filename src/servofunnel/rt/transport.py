@@ -131,7 +131,13 @@ class Endpoint:
     peer : tuple of (str, int) or None
         Where :meth:`send` sends to.
     peer_ip : str or None
-        Datagrams are accepted only from this IPv4 address (any port).
+        Datagrams are accepted only from this IPv4 address (any port, unless
+        :attr:`exact_port`).
+    exact_port : bool
+        Accept datagrams only from the peer's exact port.
+    on_foreign : callable, optional
+        Called with ``(nbytes, addr)`` for each datagram from elsewhere (after counting it),
+        e.g. to log a hello from an intruder.
     foreign : int
         Datagrams received from other hosts (dropped).
     last_addr : tuple
@@ -158,6 +164,8 @@ class Endpoint:
         self.peer: tuple[str, int] | None = None
         self.peer_ip: str | None = None
         self.foreign = 0
+        self.exact_port = False
+        self.on_foreign: Callable[[int, tuple], object] | None = None
         self.last_addr: tuple = ("", 0)
         self._fds = (self.sock,)
 
@@ -206,8 +214,12 @@ class Endpoint:
                 nb, addr = self.sock.recvfrom_into(self.buf)
             except (BlockingIOError, ConnectionRefusedError, InterruptedError):
                 return -1
-            if self.peer_ip is not None and addr[0] != self.peer_ip:
+            if self.peer_ip is not None and (
+                addr[0] != self.peer_ip or (self.exact_port and addr[1] != self.peer[1])
+            ):
                 self.foreign += 1
+                if self.on_foreign is not None:
+                    self.on_foreign(nb, addr)
                 continue
             self.last_addr = addr
             return nb
