@@ -320,3 +320,32 @@ def test_fast_literal_equals_the_toml_writer_property(v):
     from servofunnel.studies.schema import overrides_for
 
     assert _literal_fast(v) == overrides_for({"x": v})[0][2:]
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_killed_pool_worker_is_one_line_exit_1_and_resumable(tmp_path):
+    doc = tiny_study(repeats=20, batch_size=1)
+    doc["set"] = {"duration": 3.0}
+    f = _write_doc(tmp_path, doc)
+    out = tmp_path / "o"
+    cmd = [PY, "-m", "servofunnel.cli.studies", "study", str(f), "--out", str(out),
+           "--workers", "2", "--quiet"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, start_new_session=True, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: proc.poll() is not None or (
+            (out / "parts").is_dir() and any((out / "parts").glob("*.parquet"))), 120,
+            "the first part")
+        assert proc.poll() is None, "the study ended before a worker could be killed"
+        os.kill(min(_children(proc.pid)), signal.SIGKILL)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    lines = err.strip().splitlines()
+    assert proc.returncode == 1 and len(lines) == 1, err
+    assert "a worker process died" in lines[0] and "run again to resume" in lines[0]
+    done = StudyStore(out).done_ids()
+    s = run_study(f, out, workers=1, progress=None)
+    assert s.skipped == len(done) and s.skipped + s.computed == 40

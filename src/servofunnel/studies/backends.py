@@ -188,6 +188,7 @@ class LocalBackend(Backend):
             return
         import multiprocessing as mp
         from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+        from concurrent.futures.process import BrokenProcessPool
 
         ctx = mp.get_context("fork") if sys.platform.startswith("linux") else mp.get_context()
         ex = ProcessPoolExecutor(max_workers=min(self.slots, len(items)), mp_context=ctx,
@@ -201,6 +202,7 @@ class LocalBackend(Backend):
                 if nxt is not None:
                     pending[ex.submit(fn, nxt[1])] = nxt[0]
 
+            delivered = 0
             for _ in range(self.window()):
                 submit()
             while pending:
@@ -208,7 +210,14 @@ class LocalBackend(Backend):
                 for fut in done:
                     i = pending.pop(fut)
                     on_result(i, fut.result())
+                    delivered += 1
                     submit()
+        except BrokenProcessPool:
+            ex.shutdown(wait=False, cancel_futures=True)
+            raise ClusterError(
+                f"local worker pool: a worker process died (killed or crashed) after "
+                f"{delivered} finished batches; finished batches are kept, run again to "
+                "resume") from None
         except BaseException:
             ex.shutdown(wait=False, cancel_futures=True)
             raise
