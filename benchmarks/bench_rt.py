@@ -14,6 +14,10 @@ For each rate, two measurements, one after the other, on 127.0.0.1:
   inside the loop), ``--on-fault hold --hold-max 3600`` so that a funnel exit caused by held
   samples does not end the timing run.
 
+Then the cost of message authentication per cycle (``--key-file``): the controller opens a
+measurement and seals a command, the bench seals a measurement and opens a command;
+median over 20,000 cycles in this process (target: <= 2 us added per side).
+
 Printed per rate: held (missed) samples of baseline and real and their ratio (target: real
 within 2x of the baseline), the controller's missed deadlines, its compute time (median
 target <= 10 us; *compute* is ``controller.step`` plus the safety layer, ``perf_counter_ns``
@@ -193,6 +197,35 @@ def real(rate: float, seconds: float, cpu: bool, tmp: Path) -> dict:
     }
 
 
+def auth_cost(cycles: int = 20_000) -> tuple[float, float]:
+    """Median added time per cycle (us) of authentication: (controller, bench)."""
+    from servofunnel.rt import protocol as P
+    from servofunnel.rt.auth import Auth
+
+    key = os.urandom(32)
+    c, b = Auth(key), Auth(key)
+    h = bytearray(c.seal_hello(P.pack_hello(1, 2000.0)))
+    b.open_hello(h, len(h))
+    w = bytearray(b.seal_welcome(P.pack_welcome(1, 2000.0, 2)))
+    c.open_reply(w, len(w), with_nonce=True)
+    meas = P.MeasurementPacker(1)
+    cmd = P.CommandPacker(1)
+    tc, tb = np.empty(cycles), np.empty(cycles)
+    clock = time.perf_counter_ns
+    for k in range(cycles):
+        t0 = clock()
+        mb = bytearray(b.seal(meas.pack(k, k * 5e-4, [0.1], [0.2])))  # bench: seal y_k
+        t1 = clock()
+        c.open(mb, len(mb))  # controller: open y_k, seal u_k
+        cb = bytearray(c.seal(cmd.pack(k, [0.3])))
+        t2 = clock()
+        b.open(cb, len(cb))  # bench: open u_k
+        t3 = clock()
+        tb[k], tc[k] = (t1 - t0) + (t3 - t2), t2 - t1
+    assert c.bad_tag == b.bad_tag == 0
+    return float(np.median(tc)) / 1e3, float(np.median(tb)) / 1e3
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="s per run (default 10)")
@@ -236,6 +269,11 @@ def main() -> None:
             f"{r['status'][0]}, {r['status'][1]} |"
         )
     print(f"\nscheduling: {rows[0][3]['setup']}")
+    ac, ab = auth_cost()
+    print(
+        f"authentication (HMAC-SHA256, 16-byte tags) adds per cycle: controller {ac:.2f} us, "
+        f"bench {ab:.2f} us (median; target <= 2 us)"
+    )
 
 
 if __name__ == "__main__":
