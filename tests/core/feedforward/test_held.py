@@ -79,3 +79,30 @@ def test_held_input_refuses_relative_degree_two_and_bad_arguments():
     ff = HeldInputFeedforward(torsional(), REF, 1e-3)
     with pytest.raises(ValueError, match="grid point"):
         ff.solve(0.0005)
+
+
+def test_online_equals_offline_and_protocol():
+    from servofunnel.core.protocols import Feedforward, is_online
+
+    ff = HeldInputFeedforward(torsional(), REF, 1e-3)
+    assert isinstance(ff, Feedforward) and is_online(ff)
+    tr = ff.solve(1.0)
+    online = np.array([ff.step(t) for t in tr.t])
+    assert np.array_equal(online, tr.u)
+    assert ff.last_iterations == tr.iterations[-1]
+    with pytest.raises(ValueError, match="does not match"):
+        ff.step(float("nan"))
+    ff.reset()
+    assert ff.t == 0.0 and np.array_equal(ff.step(), tr.u[0])
+    with pytest.raises(ValueError, match="built for t0"):
+        ff.reset(0.5)
+
+
+def test_feedforward_on_grid_takes_the_held_feedforward():
+    from servofunnel.core.feedforward.table import feedforward_on_grid
+
+    ff = HeldInputFeedforward(torsional(), REF, 1e-3)
+    grid = np.arange(501) * 1e-3
+    u, iters = feedforward_on_grid(ff, grid, 1)
+    np.testing.assert_array_equal(u, ff.solve(0.5).u)
+    assert iters.shape == (501,) and iters.max() >= 1

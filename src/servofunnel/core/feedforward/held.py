@@ -65,6 +65,10 @@ def _rk4_flow(model: MultibodyModel, substeps: int) -> tuple[ca.SX, ...]:
 class HeldInputFeedforward:
     """Feedforward whose held input brings the continuous nominal model onto ``y_ref``.
 
+    An online feedforward (:class:`~servofunnel.core.protocols.Feedforward`: ``step``,
+    ``reset``, ``solve``), usable wherever :class:`ServoConstraintFeedforward` is, e.g. in
+    :class:`~servofunnel.core.twodof.TwoDOFController`.
+
     Parameters
     ----------
     model : MultibodyModel
@@ -147,6 +151,94 @@ class HeldInputFeedforward:
         res = ca.Function("sf_held_res", args, [F, x1, ca.jacobian(F, u)], names, ["F", "x1", "J"])
         self._kernel = compile_functions([res]).kernel("sf_held_res")
 
+        self.m = model.m
+        self._x = np.zeros(2 * model.n)
+        self.reset()
+
+    # ------------------------------------------------------------------ one sample
+    def _advance(self, x: np.ndarray, u: np.ndarray, y1: np.ndarray, t1: float):
+        """Newton on the held ``u`` for one sample from ``x``; returns ``(u, x1, it, norm)``."""
+        m = self.m
+        scale = 1.0 + np.abs(y1)
+        it = 0
+        while True:
+            F, x1, J = self._kernel(u, x, y1, self.dt, self.p)
+            F = F.reshape(-1)
+            norm = float(np.max(np.abs(F) / scale))
+            if not math.isfinite(norm):
+                reason = "non-finite residual or Jacobian"
+            elif norm <= self.tol and it >= 1:
+                return u, x1.reshape(-1).copy(), it, norm
+            elif it >= self.max_iter:
+                reason = "maximum number of iterations reached"
+            else:
+                u = u - np.linalg.solve(np.asarray(J, dtype=float).T.reshape(m, m), F)
+                it += 1
+                continue
+            raise NewtonFailure(t1, self.dt, it, norm, self.tol, self.max_iter, reason)
+
+    # ---------------------------------------------------------------------- online
+    def reset(self, t0: float | None = None) -> None:
+        """Restart the online solve at the initial state.
+
+        Parameters
+        ----------
+        t0 : float, optional
+            Must equal the start time given at construction (the initial values are
+            computed for it).
+
+        Raises
+        ------
+        ValueError
+            If ``t0`` differs from the construction's start time.
+        """
+        if t0 is not None and float(t0) != self.t0:
+            raise ValueError(
+                f"HeldInputFeedforward was built for t0 = {self.t0}; got reset(t0={t0})"
+            )
+        self._x[:] = np.concatenate([self.q0, self.v0])
+        self._u = self.u0.copy()
+        self._n = 0
+        self.last_iterations = 0
+
+    @property
+    def t(self) -> float:
+        """Time ``t_n`` of the online state."""
+        return self.t0 + self._n * self.dt
+
+    def step(self, t: float | None = None) -> np.ndarray:
+        """Solve the sample ``[t_n, t_{n+1})`` and return the held input.
+
+        Parameters
+        ----------
+        t : float, optional
+            The current sample time; if given it must be finite and equal :attr:`t`.
+
+        Returns
+        -------
+        numpy.ndarray, shape (m,)
+
+        Raises
+        ------
+        ValueError
+            If ``t`` is not the solver's time.
+        NewtonFailure
+            If the Newton iteration misses the tolerance (the state is not advanced).
+        """
+        tn = self.t
+        if t is not None and not abs(float(t) - tn) <= 1e-9 * self.dt:
+            raise ValueError(
+                f"step(t): t = {t!r} does not match the solver's time t_n = {tn!r}; "
+                "call reset() to restart"
+            )
+        t1 = self.t0 + (self._n + 1) * self.dt
+        y1 = np.asarray(self.reference(t1), dtype=float).reshape(self.m)
+        u, x1, it, _ = self._advance(self._x, self._u, y1, t1)
+        self._u, self._x[:] = u, x1
+        self._n += 1
+        self.last_iterations = it
+        return u.copy()
+
     def solve(self, t_end: float) -> FeedforwardTrajectory:
         """Held inputs on the grid ``t0 .. t_end`` (``N + 1`` samples).
 
@@ -185,40 +277,9 @@ class HeldInputFeedforward:
         iters = np.zeros(steps, dtype=int)
         resid = np.zeros(steps)
         u = self.u0.copy()
-        k_ = self._kernel
         for k in range(steps):
-            scale = 1.0 + np.abs(Y[k])
-            it = 0
-            while True:
-                F, x1, J = k_(u, X[k], Y[k], self.dt, self.p)
-                F = F.reshape(-1)
-                norm = float(np.max(np.abs(F) / scale))
-                if not math.isfinite(norm):
-                    raise NewtonFailure(
-                        t[k + 1],
-                        self.dt,
-                        it,
-                        norm,
-                        self.tol,
-                        self.max_iter,
-                        "non-finite residual or Jacobian",
-                    )
-                if norm <= self.tol and it >= 1:
-                    break
-                if it >= self.max_iter:
-                    raise NewtonFailure(
-                        t[k + 1],
-                        self.dt,
-                        it,
-                        norm,
-                        self.tol,
-                        self.max_iter,
-                        "maximum number of iterations reached",
-                    )
-                u = u - np.linalg.solve(np.asarray(J, dtype=float).T.reshape(m, m), F)
-                it += 1
-            U[k], X[k + 1] = u, x1.reshape(-1)
-            iters[k], resid[k] = it, norm
+            u, X[k + 1], iters[k], resid[k] = self._advance(X[k], u, Y[k], t[k + 1])
+            U[k] = u
         return FeedforwardTrajectory(
             t=t[:-1],
             u=U,
