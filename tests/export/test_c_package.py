@@ -213,3 +213,66 @@ def test_no_writable_static_storage(exported, tmp_path, run):
         writable.pop(".data.rel.ro.local", None)  # read-only after relocation (name tables)
         writable.pop(".data.rel.ro", None)
         assert writable == {}, (src, writable)
+
+
+def test_two_prefixes_link_into_one_program(exported, tmp_path):
+    """Two exported controllers (prefixes p1, p2) in one C program: no symbol clashes, and
+    each gives the commands of its own Python controller."""
+    a = exported("combined_P6_1kHz", prefix="p1")
+    b = exported("sampled_combined_P6_1kHz", prefix="p2")
+    main = tmp_path / "both.c"
+    main.write_text(
+        """
+#include <stdio.h>
+#include "p1.h"
+#include "p2.h"
+int main(void)
+{
+    p1_params pa; p1_ctx ca; p1_out oa;
+    p2_params pb; p2_ctx cb; p2_out ob;
+    double y;
+    long k;
+    p1_default_params(&pa);
+    p2_default_params(&pb);
+    if (p1_init(&ca, &pa) < 0 || p2_init(&cb, &pb) < 0) return 1;
+    while (scanf("%ld %lf", &k, &y) == 2) {
+        if (p1_step(&ca, (double)k * P1_DT, &y, &oa) < 0) return 2;
+        if (p2_step(&cb, (double)k * P2_DT, &y, &ob) < 0) return 3;
+        printf("%.17g %.17g\\n", oa.u[0], ob.u[0]);
+    }
+    return 0;
+}
+"""
+    )
+    exe = tmp_path / "both"
+    srcs = [
+        str(d / f)
+        for d, p in ((a.directory, "p1"), (b.directory, "p2"))
+        for f in (f"{p}.c", f"{p}_kernels.c")
+    ]
+    cmd = [
+        "cc",
+        "-std=c99",
+        "-Wall",
+        "-Wextra",
+        "-pedantic",
+        "-Werror",
+        "-O2",
+        f"-I{a.directory}",
+        f"-I{b.directory}",
+        "-o",
+        str(exe),
+        str(main),
+        *srcs,
+        "-lm",
+    ]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    Y = a.measurements()[:2000, 0]
+    inp = "".join(f"{k} {float(v)!r}\n" for k, v in enumerate(Y))
+    proc = subprocess.run([str(exe)], input=inp, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    got = np.array([[float(x) for x in line.split()] for line in proc.stdout.splitlines()])
+    u1, _ = replay_python(a.python_controller(), a.dt, Y[:, None])
+    u2, _ = replay_python(b.python_controller(), b.dt, Y[:, None])
+    assert np.array_equal(got[:, 0], u1[:, 0]) and np.array_equal(got[:, 1], u2[:, 0])
