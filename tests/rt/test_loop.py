@@ -19,22 +19,10 @@ from servofunnel.rt.loop import LoopOptions, run_controller
 from servofunnel.rt.setup import RealtimeSetup
 from servofunnel.sim.status import exit_code
 from tests.rt import spec_bench
+from tests.rt.test_safety import Feedforward
 
 RATE = 500.0
 DT = 1 / RATE
-
-
-class Counter:
-    """An online feedforward that counts its steps."""
-
-    def __init__(self):
-        self.steps = 0
-
-    def solve(self):  # pragma: no cover - only its presence matters
-        raise AssertionError
-
-    def step(self):
-        self.steps += 1
 
 
 class PControl:
@@ -43,7 +31,7 @@ class PControl:
     m = 1
 
     def __init__(self):
-        self.feedforward = Counter()
+        self.feedforward = Feedforward()
         self._last = {
             "e": np.zeros(1),
             "y_ref": np.ones(1),
