@@ -34,42 +34,21 @@ import uuid
 import zipfile
 from pathlib import Path
 from typing import Any
-from xml.sax.saxutils import escape
 
 from servofunnel.export.buildfiles import STRICT_FLAGS
+from servofunnel.export.fmi import (
+    fmi_headers,
+    fmi_stubs,
+    model_description,
+    platform_dir,
+    variable,
+)
 from servofunnel.export.native import find_compiler, load_manifest
 from servofunnel.export.spec import ExportError
 
-__all__ = ["build_controller_fmu", "build_fmus", "build_twin_fmu", "fmi_headers"]
+__all__ = ["build_controller_fmu", "build_fmus", "build_twin_fmu"]
 
 _HERE = Path(__file__).parent
-
-
-def fmi_headers() -> Path:
-    """The directory of the FMI 2.0 headers shipped with the installed ``fmpy``.
-
-    Raises
-    ------
-    ExportError
-        If ``fmpy`` is not installed.
-    """
-    try:
-        import fmpy
-    except ImportError:
-        raise ExportError(
-            "--fmu: needs the fmpy package (pip install fmpy) for the FMI headers"
-        ) from None
-    d = Path(fmpy.__file__).parent / "c-code"
-    if not (d / "fmi2Functions.h").exists():
-        raise ExportError(f"--fmu: {d} has no fmi2Functions.h")
-    return d
-
-
-def _platform(version: str) -> str:
-    """The binaries folder: ``linux64`` style for FMI 2.0, ``x86_64-linux`` for 3.0."""
-    import fmpy
-
-    return fmpy.platform if version == "2.0" else fmpy.platform_tuple
 
 
 def _wrapper(version: str, guid: str, model: str) -> tuple[str, str]:
@@ -79,180 +58,6 @@ def _wrapper(version: str, guid: str, model: str) -> tuple[str, str]:
     text = (_HERE / f"template_{stem}.c").read_text()
     text = text.replace("@STUBS@", stubs).replace("@STUB_COUNT@", str(count))
     return stem, f'#define FMU_GUID "{guid}"\n' + text + model
-
-
-def _var(name, vr, kind, causality, variability, *, initial=None, start=None, desc=""):
-    """One scalar variable (``kind`` "Real" or "Integer"), written per FMI version later."""
-    return {
-        "name": name,
-        "vr": vr,
-        "kind": kind,
-        "causality": causality,
-        "variability": variability,
-        "initial": initial,
-        "start": start,
-        "desc": desc,
-    }
-
-
-def _attrs(v: dict) -> str:
-    a = (
-        f'name="{escape(v["name"])}" valueReference="{v["vr"]}" causality="{v["causality"]}" '
-        f'variability="{v["variability"]}"'
-    )
-    if v["initial"]:
-        a += f' initial="{v["initial"]}"'
-    if v["desc"]:
-        a += f' description="{escape(v["desc"])}"'
-    return a
-
-
-def _model_description(version, name, ident, guid, variables, dt, stop, desc) -> str:
-    """``modelDescription.xml`` for FMI ``version`` "2.0" or "3.0" (co-simulation)."""
-    outs = [v for v in variables if v["causality"] == "output"]
-    common = (
-        f'modelName="{escape(name)}" description="{escape(desc)}" '
-        'generationTool="servofunnel export" variableNamingConvention="structured"'
-    )
-    cs = (
-        f'modelIdentifier="{ident}" canHandleVariableCommunicationStepSize="false" '
-        'canGetAndSetFMUstate="false" canSerializeFMUstate="false" '
-    )
-    if version == "2.0":
-        head = (
-            f'<fmiModelDescription fmiVersion="2.0" {common} guid="{guid}" '
-            'numberOfEventIndicators="0">'
-        )
-        cosim = (
-            f'<CoSimulation {cs}canBeInstantiatedOnlyOncePerProcess="false" '
-            'canNotUseMemoryManagementFunctions="false" providesDirectionalDerivative="false"/>'
-        )
-        rows = []
-        for v in variables:
-            inner = (
-                f'<{v["kind"]} start="{v["start"]}"/>'
-                if v["start"] is not None
-                else f"<{v['kind']}/>"
-            )
-            rows.append(f"    <ScalarVariable {_attrs(v)}>{inner}</ScalarVariable>")
-        index = {id(v): i + 1 for i, v in enumerate(variables)}
-        unknowns = "\n".join(f'      <Unknown index="{index[id(v)]}"/>' for v in outs)
-        structure = (
-            f"    <Outputs>\n{unknowns}\n    </Outputs>\n"
-            f"    <InitialUnknowns>\n{unknowns}\n    </InitialUnknowns>\n"
-        )
-    else:
-        head = f'<fmiModelDescription fmiVersion="3.0" {common} instantiationToken="{guid}">'
-        cosim = (
-            f'<CoSimulation {cs.replace("FMUstate", "FMUState")}fixedInternalStepSize="{dt!r}" '
-            'providesDirectionalDerivatives="false" providesAdjointDerivatives="false" '
-            'hasEventMode="false" providesIntermediateUpdate="false"/>'
-        )
-        kind3 = {"Real": "Float64", "Integer": "Int32"}
-        rows = [
-            '    <Float64 name="time" valueReference="999" causality="independent" '
-            'variability="continuous" description="simulation time"/>'
-        ]
-        for v in variables:
-            start = f' start="{v["start"]}"' if v["start"] is not None else ""
-            rows.append(f"    <{kind3[v['kind']]} {_attrs(v)}{start}/>")
-        structure = "".join(f'    <Output valueReference="{v["vr"]}"/>\n' for v in outs)
-        structure += "".join(f'    <InitialUnknown valueReference="{v["vr"]}"/>\n' for v in outs)
-    return (
-        '<?xml version="1.0" encoding="UTF-8"?>\n'
-        f"{head}\n  {cosim}\n"
-        f'  <DefaultExperiment startTime="0.0" stopTime="{stop!r}" stepSize="{dt!r}"/>\n'
-        "  <ModelVariables>\n" + "\n".join(rows) + "\n  </ModelVariables>\n"
-        f"  <ModelStructure>\n{structure}  </ModelStructure>\n"
-        "</fmiModelDescription>\n"
-    )
-
-
-#: The functions each wrapper writes by hand; every other one of the standard is a stub.
-_WRITTEN = {
-    "2.0": {
-        "fmi2GetTypesPlatform",
-        "fmi2GetVersion",
-        "fmi2SetDebugLogging",
-        "fmi2Instantiate",
-        "fmi2FreeInstance",
-        "fmi2SetupExperiment",
-        "fmi2EnterInitializationMode",
-        "fmi2ExitInitializationMode",
-        "fmi2Terminate",
-        "fmi2Reset",
-        "fmi2GetReal",
-        "fmi2GetInteger",
-        "fmi2SetReal",
-        "fmi2SetInteger",
-        "fmi2DoStep",
-        "fmi2GetRealStatus",
-    },
-    "3.0": {
-        "fmi3GetVersion",
-        "fmi3SetDebugLogging",
-        "fmi3InstantiateCoSimulation",
-        "fmi3FreeInstance",
-        "fmi3EnterInitializationMode",
-        "fmi3ExitInitializationMode",
-        "fmi3Terminate",
-        "fmi3Reset",
-        "fmi3GetFloat64",
-        "fmi3SetFloat64",
-        "fmi3GetInt32",
-        "fmi3SetInt32",
-        "fmi3DoStep",
-    },
-}
-
-
-def fmi_stubs(version: str) -> tuple[str, int]:
-    """C definitions returning an error for every FMI function a wrapper does not write.
-
-    Generated from the standard's ``fmi2FunctionTypes.h`` / ``fmi3FunctionTypes.h`` of the
-    installed fmpy, so that the FMU exports the complete API of its version.
-
-    Parameters
-    ----------
-    version : {"2.0", "3.0"}
-        FMI version.
-
-    Returns
-    -------
-    (str, int)
-        The C text and the number of stubs.
-    """
-    import re
-
-    fmi = "fmi2" if version == "2.0" else "fmi3"
-    text = (fmi_headers() / f"{fmi}FunctionTypes.h").read_text()
-    text = re.sub(r"/\*.*?\*/", "", text, flags=re.S)
-    errors = {
-        f"{fmi}Status": f" return {fmi}Error;",
-        "fmi2Component": " return NULL;",
-        "fmi3Instance": " return NULL;",
-        "void": "",
-    }
-    out = []
-    pattern = rf"typedef\s+([\w\s\*]+?)\s*\b({fmi}\w+)TYPE\s*\(([^;]*?)\)\s*;"
-    for ret, name, params in re.findall(pattern, text, flags=re.S):
-        if name in _WRITTEN[version]:
-            continue
-        ret = " ".join(ret.split())
-        if ret not in errors:
-            raise ExportError(f"FMI {version} header: unexpected return type {ret!r} of {name}")
-        params = " ".join(params.split())
-        args, names = [], []
-        for i, a in enumerate([] if params == "void" else params.split(",")):
-            a = a.strip()
-            words = [w for w in re.findall(r"\w+", a) if w != "const"]
-            if len(words) == 1:  # an unnamed parameter: name it
-                a = a.replace("[]", f" p{i}[]") if a.endswith("[]") else f"{a} p{i}"
-            args.append(a)
-            names.append(re.findall(r"\w+", a)[-1])
-        body = " ".join(f"(void){n};" for n in names)
-        out.append(f"{ret} {name}({', '.join(args) or 'void'})\n{{\n    {body}{errors[ret]}\n}}\n")
-    return "\n".join(out), len(out)
 
 
 def _guid(*texts: str) -> str:
@@ -284,7 +89,7 @@ def _build(
         src.mkdir()
         for fname, text in sources.items():
             (src / fname).write_text(text)
-        bindir = root / "binaries" / _platform(version)
+        bindir = root / "binaries" / platform_dir(version)
         bindir.mkdir(parents=True)
         so = bindir / f"{ident}.so"
         cmd = [
@@ -310,7 +115,7 @@ def _build(
         part = out.with_name(out.name + f".part{os.getpid()}")
         with zipfile.ZipFile(part, "w", zipfile.ZIP_DEFLATED) as z:
             z.write(root / "modelDescription.xml", "modelDescription.xml")
-            z.write(so, f"binaries/{_platform(version)}/{ident}.so")
+            z.write(so, f"binaries/{platform_dir(version)}/{ident}.so")
             for f in sorted(sources):
                 z.write(src / f, f"sources/{f}")
         os.replace(part, out)
@@ -365,7 +170,7 @@ def build_controller_fmu(
     ix = lambda k: "" if m == 1 else f"[{k}]"  # noqa: E731
     for i in range(ny):
         v.append(
-            _var(
+            variable(
                 f"y{'' if ny == 1 else f'[{i}]'}",
                 i,
                 "Real",
@@ -384,7 +189,7 @@ def build_controller_fmu(
     ):
         for k in range(m):
             v.append(
-                _var(
+                variable(
                     base + ix(k),
                     code + k,
                     "Real",
@@ -395,11 +200,13 @@ def build_controller_fmu(
                 )
             )
     v.append(
-        _var("psi", 600, "Real", "output", "discrete", initial="calculated", desc="funnel radius")
+        variable(
+            "psi", 600, "Real", "output", "discrete", initial="calculated", desc="funnel radius"
+        )
     )
-    v.append(_var("newton_iters", 700, "Integer", "output", "discrete", initial="calculated"))
+    v.append(variable("newton_iters", 700, "Integer", "output", "discrete", initial="calculated"))
     v.append(
-        _var(
+        variable(
             "status",
             701,
             "Integer",
@@ -421,11 +228,13 @@ def build_controller_fmu(
         ("tol", 1007, dflt["tol"]),
     ):
         v.append(
-            _var(name, vr, "Real", "parameter", "fixed", initial="exact", start=repr(float(val)))
+            variable(
+                name, vr, "Real", "parameter", "fixed", initial="exact", start=repr(float(val))
+            )
         )
     for i, (nm, val) in enumerate(zip(man["fb_param_names"], dflt["fb_p"], strict=True)):
         v.append(
-            _var(
+            variable(
                 f"fb.{nm}",
                 1100 + i,
                 "Real",
@@ -438,7 +247,7 @@ def build_controller_fmu(
     from servofunnel.export.generate import FAULT_POLICIES
 
     v.append(
-        _var(
+        variable(
             "on_fault",
             1200,
             "Integer",
@@ -450,7 +259,7 @@ def build_controller_fmu(
         )
     )
     v.append(
-        _var(
+        variable(
             "max_iter",
             1201,
             "Integer",
@@ -460,7 +269,7 @@ def build_controller_fmu(
             start=dflt["max_iter"],
         )
     )
-    md = _model_description(
+    md = model_description(
         version,
         man["name"],
         ident,
@@ -514,7 +323,7 @@ def build_twin_fmu(
     files[f"{stem}_{ident}.c"] = wrapper
     m, ny = info["m"], info["ny"]
     v = [
-        _var(
+        variable(
             f"u{'' if m == 1 else f'[{i}]'}",
             i,
             "Real",
@@ -526,7 +335,7 @@ def build_twin_fmu(
         for i in range(m)
     ]
     v += [
-        _var(
+        variable(
             f"y{'' if ny == 1 else f'[{i}]'}",
             100 + i,
             "Real",
@@ -539,8 +348,8 @@ def build_twin_fmu(
     ]
     for j, nm in enumerate(info["names"]):
         if nm.split("[")[0] != "y":
-            v.append(_var(nm, 1000 + j, "Real", "output", "discrete", initial="calculated"))
-    md = _model_description(
+            v.append(variable(nm, 1000 + j, "Real", "output", "discrete", initial="calculated"))
+    md = model_description(
         version, name, ident, guid, v, info["dt"], stop, f"servofunnel bench twin of {name}"
     )
     return _build(
