@@ -55,6 +55,12 @@ def add_identify_command(subparsers: Any) -> None:
         default="0.01,0.002",
         help="rad/s, friction smoothing stages (comma-separated, decreasing)",
     )
+    p.add_argument(
+        "--hessian",
+        default="limited-memory",
+        choices=("limited-memory", "exact", "gauss-newton"),
+        help="IPOPT's Hessian (default: quasi-Newton from the exact gradients)",
+    )
     p.add_argument("--no-figure", action="store_true", help="skip the figure")
     p.set_defaults(handler=cmd_identify)
 
@@ -90,6 +96,7 @@ def cmd_identify(a: argparse.Namespace) -> int:
         columns=_columns(a.columns),
         interval=a.interval,
         smoothing=eps,
+        hessian=a.hessian,
         out=a.out,
         figure=not a.no_figure,
     )

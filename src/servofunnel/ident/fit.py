@@ -138,6 +138,7 @@ class Problem:
         opts: dict[str, Any] = {
             "ipopt": {
                 "print_level": 0,
+                "sb": "yes",  # no banner
                 "max_iter": 300,
                 "tol": 1e-9,
                 "acceptable_tol": 1e-7,
