@@ -101,10 +101,13 @@ def role_echo(port: int) -> None:
     sock.send(b"hello")
     buf = bytearray(64)
     while True:
-        nb = sock.recv_into(buf)
-        if buf[:nb] == b"end":
+        try:
+            nb = sock.recv_into(buf)
+            if buf[:nb] == b"end":
+                return
+            sock.send(buf[:nb])
+        except ConnectionRefusedError:  # the bench has gone: the run is over
             return
-        sock.send(buf[:nb])
 
 
 def baseline(rate: float, seconds: float, cpu: bool) -> tuple[int, int, str]:
