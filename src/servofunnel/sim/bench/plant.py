@@ -406,7 +406,15 @@ class Plant:
         Q, V = ca.MX.sym("q", n), ca.MX.sym("v", n)
         T, PM, PF = ca.MX.sym("tau", m), ca.MX.sym("pm", pm.numel()), ca.MX.sym("pf", 4 * nf)
         outA, thM, firstM, anyM = fA(Q, V, T, PM, PF)
-        out = ca.if_else(anyM, fBC(Q, V, T, PM, PF, thM, firstM), outA, True)
+        # the branch is a conditional *function* of the slip phase's outputs, so the slip
+        # phase is evaluated once (a short-circuit ``if_else`` of expressions would
+        # re-evaluate it inside the chosen branch)
+        A = ca.MX.sym("slip", outA.numel())
+        args = [Q, V, T, PM, PF, A, ca.MX.sym("th"), ca.MX.sym("first", nf)]
+        keep = ca.Function("plant_keep", args, [A])
+        split = ca.Function("plant_do_split", args, [fBC(*args[:5], *args[6:])])
+        branch = ca.Function.conditional("plant_branch", [keep], split)
+        out = branch(anyM, Q, V, T, PM, PF, outA, thM, firstM)
         return ca.Function("plant_substep", [Q, V, T, PM, PF], [out])
 
     def _substep_smooth(self, q, v, tau, pm, h):
