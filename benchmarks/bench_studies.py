@@ -110,9 +110,9 @@ def scale(runs: int, part_rows: int) -> None:
     from servofunnel.sim.files import write_parquet_atomic
 
     doc = scale_study(runs)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     plan = expand(load_study(doc))
-    t_plan = time.perf_counter() - t0
+    t_plan, c_plan = time.perf_counter() - t0, time.process_time() - c0
     rows = synthetic_rows(plan, np.random.default_rng(0))
     with tempfile.TemporaryDirectory() as d:
         store = StudyStore(Path(d) / "s")
@@ -123,15 +123,15 @@ def scale(runs: int, part_rows: int) -> None:
         store.compact()
         t_write = time.perf_counter() - t0
         n_parts = -(-len(rows) // part_rows)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         fresh = StudyStore(Path(d) / "s")
         done = fresh.done_ids(repair=True)
         todo = [r for r in plan.runs if r.run_id not in done]
-        t_scan = time.perf_counter() - t0
+        t_scan, c_scan = time.perf_counter() - t0, time.process_time() - c0
         assert not todo and len(done) == len(plan)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         study_report(Path(d) / "s")
-        t_report = time.perf_counter() - t0
+        t_report, c_report = time.perf_counter() - t0, time.process_time() - c0
         n_files = len(fresh.part_files())
         # baseline: the same rows as one never-compacted file per batch, read one by one
         base_dir = Path(d) / "flat"
@@ -149,11 +149,13 @@ def scale(runs: int, part_rows: int) -> None:
     per_file = t_base / n_base
     print(f"{len(plan)}-run study's results (synthetic rows, {n_parts} batches of "
           f"{part_rows}; load average {load()}):")
-    print(f"  planning (expand)        : {t_plan:6.2f} s   (target <= 10 s; "
+    print("  (wall time, and this process's CPU time: on a loaded machine wall > CPU)")
+    print(f"  planning (expand)        : {t_plan:6.2f} s, CPU {c_plan:5.2f} s   (target <= 10 s; "
           f"{t_plan / len(plan) * 1e6:.1f} us per run)")
-    print(f"  resume scan              : {t_scan:6.2f} s   (target <= 10 s; {n_files} files "
-          "after compaction)")
-    print(f"  study-report             : {t_report:6.2f} s   (target <= 10 s)")
+    print(f"  resume scan              : {t_scan:6.2f} s, CPU {c_scan:5.2f} s   (target <= 10 s; "
+          f"{n_files} files after compaction)")
+    print(f"  study-report             : {t_report:6.2f} s, CPU {c_report:5.2f} s   "
+          "(target <= 10 s; 6 figures)")
     print(f"  writing the parts        : {t_write:6.2f} s   ({n_parts} atomic writes + "
           "compaction)")
     print(f"  baseline, one file per batch read one by one: {per_file * 1e3:.2f} ms per file "

@@ -256,7 +256,8 @@ def _distributions(df: Any, manifest: dict[str, Any], path: Path) -> None:
         v = held[m].to_numpy(float)
         v = v[np.isfinite(v)]
         if len(v):
-            ax.hist(v, bins=min(40, max(5, len(v) // 5)), color="tab:blue")
+            counts, edges = np.histogram(v, bins=min(40, max(5, len(v) // 5)))
+            ax.stairs(counts, edges, fill=True, color="tab:blue")  # one artist, not 40 bars
         ax.set_title(f"{m} (held runs: {len(held)}/{len(df)})", fontsize=8)
     for j in range(len(METRICS), ncol):
         axs[0][j].axis("off")
@@ -264,9 +265,10 @@ def _distributions(df: Any, manifest: dict[str, Any], path: Path) -> None:
         ax = axs[1][j]
         for status, g in df.groupby("status"):
             # markers of one line per status: as fast as a scatter of 100k points gets
-            ax.plot(g[p].to_numpy(float), g["e_sum_s"].to_numpy(float), ".", ms=2.5,
-                    alpha=0.6, rasterized=True, color=_STATUS_COLOURS.get(status, "tab:gray"),
-                    label=f"{status} ({len(g)})")
+            # (pixel markers beyond 20k points: every point drawn, at a fraction of the cost)
+            ax.plot(g[p].to_numpy(float), g["e_sum_s"].to_numpy(float),
+                    "," if len(g) > 20000 else ".", ms=2.5, alpha=0.6, rasterized=True,
+                    color=_STATUS_COLOURS.get(status, "tab:gray"), label=f"{status} ({len(g)})")
         ax.set_xlabel(p, fontsize=8)
         ax.set_ylabel("e_sum_s", fontsize=8)
         ax.set_yscale("log")
