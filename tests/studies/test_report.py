@@ -103,3 +103,20 @@ def test_summary_prints_rates_and_counts_in_full(synthetic):
     assert {r[3] for r in rows} == {"1000", "10000", "100000"}
     assert {r[4] for r in rows} == {"1"}
     assert not any("e+" in ln for ln in table)
+
+
+def test_monte_carlo_report_draws_distributions_with_every_status(tmp_path):
+    doc = {"name": "mc", "base": "fb_P1_2kHz", "samples": 60, "seed": 2,
+           "grid": [{"path": "rate", "values": [1000.0, 2000.0]}],
+           "random": [{"path": "bench.Fc", "distribution": "uniform", "low": 1.5, "high": 2.5}]}
+    plan = expand(load_study(doc))
+    store = StudyStore(tmp_path / "s")
+    store.start(plan)
+    statuses = ["ok", "left_funnel", "invalid"]
+    store.write_part([{"run_id": r.run_id, **r.values, "status": statuses[k % 3],
+                       **{m: 0.01 * (k + 1) for m in METRICS}, "wall_time": 0.1,
+                       "cpu_time": 0.1} for k, r in enumerate(plan.runs)])
+    text = study_report(tmp_path / "s")
+    assert "figures/distributions.png" in text
+    assert "outcomes: invalid 40, left_funnel 40, ok 40" in text
+    assert (tmp_path / "s" / "figures" / "distributions.png").stat().st_size > 10_000
