@@ -124,3 +124,29 @@ def test_nrmse():
     assert nrmse(y, y) == 0.0
     assert nrmse(y, np.full(4, 2.0)) == pytest.approx(1.0)  # the mean: no better than it
     assert Record("r", 1.0, np.arange(3.0), np.zeros(3), np.zeros(3)).n == 3
+
+
+def _short_log(seconds=3.0, rate=1000.0):
+    from servofunnel.core.reference import MultisineReference
+    from servofunnel.experiments.excitation import OpenLoopInput
+    from servofunnel.sim.bench import torsional_bench
+    from servofunnel.sim.simulator import Simulator
+
+    sig = MultisineReference.schroeder(0.5, 30.0, 20, 0.1)
+    res = Simulator(torsional_bench(k=36.0), OpenLoopInput(sig), rate).run(seconds, seed=0)
+    return Record(f"log{rate:g}", 1.0 / rate, res.t, np.asarray(res["u"]), np.asarray(res["y"]))
+
+
+def test_estimate_on_a_bound_is_flagged():
+    from servofunnel.ident import identify
+
+    res = identify([_short_log()], "k", bounds={"k": (30.0, 34.0)}, smoothing=0.01, figure=False)
+    assert res.status == "flagged"
+    assert any("k = 34 is on a bound [30, 34]" in f for f in res.flags), res.flags
+
+
+def test_runs_of_different_rates_refused():
+    from servofunnel.ident import identify
+
+    with pytest.raises(IdentError, match=r"sampling period 0\.0005 s differs from 0\.001 s"):
+        identify([_short_log(), _short_log(1.0, 2000.0)], "k")
