@@ -475,3 +475,39 @@ def test_warnings_are_one_line(tmp_path):
     lines = p.stderr.splitlines()
     assert lines and all(ln.startswith("servofunnel: warning: ") for ln in lines), p.stderr
     assert any("stationary window [5, 6]" in ln for ln in lines)
+
+
+def test_disk_full_while_writing_is_one_line_and_keeps_the_previous_run(
+    tmp_path, capsys, monkeypatch
+):
+    import errno
+
+    from servofunnel.sim.results import Result
+
+    out = tmp_path / "run"
+    assert _cli(["run", "ffw_P5_1kHz", "--out", out, "--no-figure", *SHORT], capsys)[0] == 0
+    before = (out / "run.json").read_bytes()
+
+    def full(self, directory, **kw):
+        Path(directory).mkdir(parents=True, exist_ok=True)
+        (Path(directory) / "timeseries.parquet").write_bytes(b"half")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Result, "save", full)
+    code, _, err = _cli(["run", "ffw_P5_1kHz", "--out", out, "--no-figure", *SHORT], capsys)
+    assert code == 2 and "No space left on device" in err and "unchanged" in err
+    _one_line(err)
+    assert (out / "run.json").read_bytes() == before and check_complete(out) is None
+    assert [p for p in os.listdir(tmp_path) if p.startswith(".")] == []
+
+
+def test_out_through_a_symlink_writes_where_it_points(tmp_path, capsys):
+    real = tmp_path / "real"
+    real.mkdir()
+    os.symlink(real, tmp_path / "link")
+    for _ in range(2):  # the second run replaces the first through the link
+        code, _, err = _cli(
+            ["run", "ffw_P5_1kHz", "--out", tmp_path / "link", "--no-figure", *SHORT], capsys
+        )
+        assert code == 0, err
+    assert (tmp_path / "link").is_symlink() and check_complete(real) is None

@@ -165,6 +165,8 @@ def prepare_out(out: str | os.PathLike[str]) -> Path:
         raise UserError("--out: must name a directory, got an empty string")
     target = Path(os.path.abspath(os.fspath(out)))
     label = os.fspath(out)
+    if target.is_symlink():  # write where the link points (the link itself stays)
+        target = Path(os.path.realpath(target))
     for anc in reversed(target.parents):
         if anc.exists() and not anc.is_dir():
             raise UserError(f"--out {label}: {anc} is a file, not a directory")
@@ -285,6 +287,12 @@ def write_run(res: Result, target: Path, *, name: str, figure: bool = True) -> N
             files.append(FIGURE_FILE)
         mark_complete(staging, files)
         _publish(staging, target)
+    except OSError as exc:  # disk full, quota, permissions changed meanwhile
+        shutil.rmtree(staging, ignore_errors=True)
+        raise UserError(
+            f"--out {target}: writing the run failed ({exc.strerror or exc}); "
+            "any previous run there is unchanged"
+        ) from None
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
