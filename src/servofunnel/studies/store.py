@@ -263,10 +263,13 @@ class StudyStore:
         try:
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except OSError:
+            except BlockingIOError:
                 other = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
                 raise UserError(f"{self.dir}: another process (pid {other}) is writing this "
                                 "study; wait for it or stop it") from None
+            except OSError:  # a file system without locks (some network mounts): go on
+                yield
+                return
             os.ftruncate(fd, 0)
             os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
             try:
