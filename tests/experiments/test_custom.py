@@ -226,3 +226,20 @@ def test_overrides_reach_the_custom_parts_for_studies():
         load_experiment(apply_experiment_overrides(CHAIN, ["model.params.nosuch=1"]))
     with pytest.raises(ConfigError, match="nosuch"):
         apply_experiment_overrides(CHAIN, ["nosuch=1"])
+
+
+def test_a_factory_that_fails_is_one_config_error(tmp_path, monkeypatch):
+    (tmp_path / "broken_models.py").write_text("raise RuntimeError('half-written module')\n")
+    (tmp_path / "odd_models.py").write_text(
+        "def chain(**kw):\n    raise KeyError('J9')\n\ndef notamodel(**kw):\n    return 42\n"
+    )
+    monkeypatch.syspath_prepend(str(tmp_path))
+    cases = [
+        ("broken_models:chain", "model.factory: importing 'broken_models' failed: RuntimeError"),
+        ("odd_models:chain", "model: odd_models:chain failed: KeyError"),
+        ("odd_models:notamodel", "must return a MultibodyModel, got int"),
+    ]
+    for factory, needle in cases:
+        with pytest.raises(ConfigError) as info:
+            load_experiment(_doc(model__system=None, model__factory=factory, model__params={}))
+        assert needle in str(info.value)

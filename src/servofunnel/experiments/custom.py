@@ -99,6 +99,10 @@ def _factory(section: Mapping[str, Any]) -> tuple[str, Callable[..., MultibodyMo
         raise ConfigError("model.factory", f"cannot import {mod!r} ({exc})") from None
     except AttributeError:
         raise ConfigError("model.factory", f"module {mod!r} has no {fn!r}") from None
+    except Exception as exc:  # the user's module failed while importing
+        raise ConfigError(
+            "model.factory", f"importing {mod!r} failed: {type(exc).__name__}: {exc}"
+        ) from None
     if not callable(obj):
         raise ConfigError("model.factory", f"{factory!r} is not callable")
     return factory, obj
@@ -177,6 +181,8 @@ def build_model(section: Mapping[str, Any], overrides: Mapping[str, Any] | None 
         model = fn(**kwargs)
     except (TypeError, ValueError) as exc:
         raise ConfigError("model.params", f"{label}: {exc}") from None
+    except Exception as exc:  # the user's factory failed otherwise
+        raise ConfigError("model", f"{label} failed: {type(exc).__name__}: {exc}") from None
     if not isinstance(model, MultibodyModel):
         raise ConfigError(
             "model", f"{label} must return a MultibodyModel, got {type(model).__name__}"
