@@ -349,3 +349,16 @@ def test_killed_pool_worker_is_one_line_exit_1_and_resumable(tmp_path):
     done = StudyStore(out).done_ids()
     s = run_study(f, out, workers=1, progress=None)
     assert s.skipped == len(done) and s.skipped + s.computed == 40
+
+
+@pytest.mark.parametrize("content", [b"", b"{\"format\": ", b"\xff\xfe\x00", b"[1, 2]"])
+def test_corrupt_manifest_is_one_line_exit_2(content, tmp_path, capsys):
+    out = tmp_path / "o"
+    run_study(tiny_study(), out, workers=1, progress=None)
+    (out / "study.json").write_bytes(content)
+    capsys.readouterr()
+    assert study_main(["study-report", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "study.json" in err[0], err
+    # running the study again rewrites the manifest and keeps the results
+    assert run_study(tiny_study(), out, workers=1, progress=None).computed == 0

@@ -356,8 +356,12 @@ class StudyStore:
         f = self.dir / MANIFEST
         if not f.is_file():
             raise UserError(f"{self.dir}: not a study directory (no {MANIFEST})")
-        data = json.loads(f.read_text())
-        if data.get("format") != _FORMAT:
+        try:
+            data = json.loads(f.read_text())
+        except (OSError, ValueError) as exc:  # truncated, garbage, not UTF-8, unreadable
+            raise UserError(f"{f}: unreadable study manifest ({type(exc).__name__}: "
+                            f"{str(exc)[:120]}); run the study again to rewrite it") from None
+        if not isinstance(data, dict) or data.get("format") != _FORMAT:
             raise UserError(f"{f}: not a servofunnel study manifest")
         return data
 
