@@ -29,21 +29,34 @@ def _section(title: str) -> str:
     return text[start : end if end > 0 else None]
 
 
-def test_readme_experiment_commands_run(tmp_path):
-    """The shell block of 'Running experiments' runs as written, and its error example holds."""
+def _env() -> dict[str, str]:
     import os
-    import subprocess
     import sys
 
-    sec = _section("## Running experiments")
-    block = re.findall(r"```sh\n(.*?)```", sec, flags=re.S)[0]
-    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
+    return dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
+
+
+def _run_lines(block: str, cwd: Path) -> list[str]:
+    """Run each command line of a shell block (comments stripped); all must exit 0."""
+    import subprocess
+
+    outs = []
     for line in block.splitlines():
         cmd = line.split("#")[0].strip()
-        if not cmd:
-            continue
-        p = subprocess.run(cmd, shell=True, cwd=tmp_path, env=env, capture_output=True, text=True)
-        assert p.returncode == 0, f"{cmd}: {p.stderr}"
+        if cmd:
+            p = subprocess.run(cmd, shell=True, cwd=cwd, env=_env(), capture_output=True, text=True)
+            assert p.returncode == 0, f"{cmd}: {p.stderr}"
+            outs.append(p.stdout)
+    return outs
+
+
+def test_readme_experiment_commands_run(tmp_path):
+    """The shell block of 'Running experiments' runs as written, and its error example holds."""
+    import subprocess
+
+    sec = _section("## Running experiments")
+    _run_lines(re.findall(r"```sh\n(.*?)```", sec, flags=re.S)[0], tmp_path)
+    env = _env()
     assert (tmp_path / "runs" / "mine" / "run.json").exists()
     example = re.findall(r"```text\n\$ (.*?)\n(.*?)\n```", sec, flags=re.S)[0]
     p = subprocess.run(
@@ -54,20 +67,9 @@ def test_readme_experiment_commands_run(tmp_path):
 
 
 def test_readme_beyond_the_paper_commands_run(tmp_path):
-    import os
-    import subprocess
-    import sys
-
     block = re.findall(r"```sh\n(.*?)```", _section("## Beyond the paper"), flags=re.S)[0]
-    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
-    for line in block.splitlines():
-        cmd = line.split("#")[0].strip()
-        if cmd:
-            p = subprocess.run(
-                cmd, shell=True, cwd=tmp_path, env=env, capture_output=True, text=True
-            )
-            assert p.returncode == 0, f"{cmd}: {p.stderr}"
-            assert "status ok" in p.stdout, p.stdout
+    for out in _run_lines(block, tmp_path):
+        assert "status ok" in out, out
 
 
 def test_readme_realtime_commands_run(tmp_path):
@@ -108,21 +110,10 @@ def test_readme_after_make_demo_commands_run():
 
 def test_readme_own_system_file_runs(tmp_path):
     """The custom-model file of the README validates and runs with status ok."""
-    import os
-    import subprocess
-    import sys
 
     sec = _section("## Your own system in an experiment file")
     (tmp_path / "chain2.toml").write_text(re.findall(r"```toml\n(.*?)```", sec, flags=re.S)[0])
-    block = re.findall(r"```sh\n(.*?)```", sec, flags=re.S)[0]
-    env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
-    for line in block.splitlines():
-        cmd = line.split("#")[0].strip()
-        if cmd:
-            p = subprocess.run(
-                cmd, shell=True, cwd=tmp_path, env=env, capture_output=True, text=True
-            )
-            assert p.returncode == 0, f"{cmd}: {p.stderr}"
+    _run_lines(re.findall(r"```sh\n(.*?)```", sec, flags=re.S)[0], tmp_path)
     run = json.loads((tmp_path / "runs" / "chain2" / "run.json").read_text())
     assert run["status"] == "ok"
     assert run["config"]["model"]["params"]["damping"] == [0.03, 0.03]
