@@ -8,6 +8,8 @@ refuses outputs whose relative degree is not defined along the solution
 :class:`FeedforwardTable` reads an offline solution as a lookup table;
 :class:`HeldInputFeedforward` computes, for relative degree 1, the input that held over a
 sample brings the continuous nominal model onto the reference;
+:class:`StableInversionFeedforward` solves the servo-constraints of a non-minimum-phase
+output as a boundary value problem with pre-actuation;
 :class:`LearningFeedforward` learns the tuning factors ``f_act``, ``f_fric`` online (RLS),
 safeguarded by a funnel feedback.
 """
@@ -22,6 +24,7 @@ from servofunnel.core.feedforward.learning import (
 from servofunnel.core.feedforward.newton import NewtonFailure
 from servofunnel.core.feedforward.residual import IllPosedOutput
 from servofunnel.core.feedforward.servo import ServoConstraintFeedforward
+from servofunnel.core.feedforward.stable_inversion import StableInversionFeedforward
 from servofunnel.core.feedforward.table import FeedforwardTable
 from servofunnel.core.feedforward.trajectory import FeedforwardTrajectory
 from servofunnel.core.feedforward.wellposed import UnstableZeroDynamics
@@ -37,5 +40,6 @@ __all__ = [
     "LearningFeedforward",
     "NewtonFailure",
     "ServoConstraintFeedforward",
+    "StableInversionFeedforward",
     "UnstableZeroDynamics",
 ]
