@@ -477,7 +477,7 @@ def test_excitation_bad_arguments(make, match):
 
 
 def test_funnel_controller_keeps_fast_path_with_new_references():
-    from servofunnel.core.feedback import ExponentialFunnel, FunnelControllerR
+    from servofunnel.core.feedback import ExponentialFunnel, HigherOrderFunnelController
 
     for ref in (
         SineReference(1.0, 2.0),
@@ -485,5 +485,5 @@ def test_funnel_controller_keeps_fast_path_with_new_references():
         ChirpReference(1.0, 0.1, 5.0, 10.0),
         SplineReference([0, 1, 2, 3], [0, 1, 0, 1]),
     ):
-        ctrl = FunnelControllerR(ref, ExponentialFunnel(5.0, 0.3, 0.3), relative_degree=2)
+        ctrl = HigherOrderFunnelController(ref, ExponentialFunnel(5.0, 0.3, 0.3), relative_degree=2)
         assert ctrl.sample_block(1e-3) is not None, ref
