@@ -150,3 +150,17 @@ def test_runs_of_different_rates_refused():
 
     with pytest.raises(IdentError, match=r"sampling period 0\.0005 s differs from 0\.001 s"):
         identify([_short_log(), _short_log(1.0, 2000.0)], "k")
+
+
+def test_exact_and_quasi_newton_hessians_agree():
+    """IPOPT with CasADi's exact Hessian and with L-BFGS reach the same optimum."""
+    from servofunnel.ident import identify
+
+    log = _short_log(2.0)
+    kw = {"bench": {"k": 33.0}, "smoothing": 0.01, "figure": False}
+    a = identify([log], "k,d", hessian="exact", **kw)
+    b = identify([log], "k,d", hessian="limited-memory", **kw)
+    assert a.status == b.status == "ok"
+    for name in ("k", "d"):  # the same optimum to a small fraction of the standard error
+        assert abs(a.estimates[name] - b.estimates[name]) <= 0.2 * a.std_error[name]
+    assert a.estimates["k"] == pytest.approx(36.0, rel=2e-3)
