@@ -482,7 +482,8 @@ def run_calibration(
         seconds["screen"] = time.perf_counter() - t0
         # 2. confirm
         t0 = time.perf_counter()
-        top = sorted(screened, key=lambda e: e.score, reverse=True)[: st.confirm]
+        # ranked by the screening seed alone, so a resumed study confirms the same benches
+        top = sorted(screened, key=lambda e: score([e.seeds[0]]), reverse=True)[: st.confirm]
         computed += _evaluate(
             store, pool, [(ev, s) for ev in top for s in range(st.seeds)], "confirm", log
         )

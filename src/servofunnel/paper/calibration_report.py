@@ -77,6 +77,76 @@ def _bins(x: np.ndarray) -> np.ndarray:
     return np.minimum((x * N_BINS).astype(int), N_BINS - 1)
 
 
+def _parts(recs: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, float]]:
+    """Sub-criteria of the findings that need several conditions, from the stored metrics.
+
+    The same conditions as :mod:`.findings` (F9 a-c, F11 ordering, F14 a-b), evaluated on
+    the runs' metrics of each screened bench, so the report can say which part fails.
+    """
+    from servofunnel.paper.findings import (
+        COMBINED_RUNS,
+        COMPARABLE_FACTOR,
+        FB_RUNS,
+        FFW_RUNS,
+        WIDE_FACTOR,
+    )
+
+    def g(m: Mapping[str, Any], n: str, k: str) -> float:
+        v = m[n][k]
+        return math.inf if v is None or not math.isfinite(v) else float(v)
+
+    cnt: dict[str, int] = {}
+
+    def add(key: str, ok: bool) -> None:
+        cnt[key] = cnt.get(key, 0) + int(ok)
+
+    ffw = FFW_RUNS[1:]
+    for r in recs:
+        m = r["metrics"]
+        if not m:
+            continue
+        u_fb = max(g(m, n, "u_sum_t") for n in FB_RUNS)
+        e_fb = min(g(m, n, "e_sum_t") for n in FB_RUNS)
+        add(
+            "F9 (a) feedforward energy above every feedback-only run",
+            min(g(m, n, "u_sum_t") for n in ffw) > u_fb,
+        )
+        med = float(np.median([g(m, n, "e_sum_t") for n in ffw]))
+        others = [g(m, n, "e_sum_t") for n in FB_RUNS + COMBINED_RUNS]
+        add(
+            "F9 (b) feedforward errors medium (inside the feedback/combined range)",
+            min(others) < med < max(others),
+        )
+        add(
+            "F9 (c) combined: more energy, comparable errors",
+            all(
+                g(m, n, "u_sum_t") > u_fb and g(m, n, "e_sum_t") <= COMPARABLE_FACTOR * e_fb
+                for n in COMBINED_RUNS
+            ),
+        )
+        add(
+            "F11 P_fb1 (c = 0.3) below every c = 0.5 run",
+            g(m, FB_RUNS[0], "e_sum_t") < min(g(m, n, "e_sum_t") for n in FB_RUNS[1:]),
+        )
+        add(
+            "F14 (a) every feedforward stationary error above the combined runs'",
+            min(g(m, n, "e_sum_s") for n in FFW_RUNS)
+            > max(g(m, n, "e_sum_s") for n in COMBINED_RUNS),
+        )
+        add(
+            "F14 (b) feedback-only input variance above the combined runs'",
+            min(g(m, n, "sigma2_u_s") for n in FB_RUNS)
+            > max(g(m, n, "sigma2_u_s") for n in COMBINED_RUNS),
+        )
+        es = [g(m, n, "e_sum_s") for n in FB_RUNS]
+        add(
+            f"F14 (b) feedback-only stationary errors span a factor >= {WIDE_FACTOR:g}",
+            min(es) > 0 and max(es) / min(es) >= WIDE_FACTOR,
+        )
+    n = max(1, len(recs))
+    return {k: v / n for k, v in cnt.items()}
+
+
 def analyse(res: CalibrationResult) -> dict[str, Any]:
     """The study's findings as plain numbers (see the module docstring).
 
@@ -176,6 +246,7 @@ def analyse(res: CalibrationResult) -> dict[str, Any]:
                     "F4": float(np.mean(cols["F4"][m])),
                     "F4 timed": float(np.mean(timed[m])),
                     "F5": float(np.mean(cols["F5"][m])),
+                    "F4 timed + F5": float(np.mean(timed[m] & cols["F5"][m])),
                     "F2": float(np.mean(cols["F2"][m])),
                     MECHANISM: float(np.mean(mech[m])),
                 }
@@ -206,6 +277,7 @@ def analyse(res: CalibrationResult) -> dict[str, Any]:
         "maps": maps,
         "conflicts": conflicts,
         "mechanism": mech_by,
+        "parts": _parts(recs),
         "confirmed": confirmed,
         "best": None,
         "all_hold": False,
@@ -350,9 +422,12 @@ def _markdown(a: Mapping[str, Any], figures: Sequence[str]) -> str:
             f"| {c['a']} | {c['b']} | {c['p_a']:.3f} | {c['p_b']:.3f} | {c['both']} | "
             f"{c['lift']:.2f} |"
         )
+    lines += ["", "## Parts of the compound findings (screen, 1 seed)", ""]
+    lines += ["| condition | holds on |", "|---|---|"]
+    lines += [f"| {k} | {100 * v:.1f} % |" for k, v in a.get("parts", {}).items()]
     lines += ["", f"## Issue 18: which mechanism gives {MECHANISM}", ""]
     if a["mechanism"]:
-        cols = ["benches", "F4", "F4 timed", "F5", "F2", MECHANISM]
+        cols = ["benches", "F4", "F4 timed", "F5", "F4 timed + F5", "F2", MECHANISM]
         lines += ["| drive | " + " | ".join(cols) + " |", "|---" * (len(cols) + 1) + "|"]
         for k, v in a["mechanism"].items():
             lines.append(f"| {k} | " + " | ".join(_fmt(v[c]) for c in cols) + " |")
