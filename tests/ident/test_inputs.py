@@ -48,6 +48,20 @@ def test_bad_bounds_and_bench_keys():
         parse_bounds(["I1=0.1"])
     with pytest.raises(IdentError, match="unknown key"):
         bench_values({"mass": 1.0})
+    with pytest.raises(IdentError, match=r"--bench: bench\.I1: must be > 0, got -1\.0"):
+        bench_values({"I1": -1.0})
+    with pytest.raises(IdentError, match="preset must be 'torsional'"):
+        bench_values({"preset": "custom"})
+
+
+def test_bench_file_written_by_identify_reads_back(tmp_path):
+    f = tmp_path / "bench.toml"
+    f.write_text('# fitted\n[bench]\npreset = "torsional"\nI1 = 0.2\nlag = 0.0\ndelay = 3\n')
+    vals = bench_values(f)
+    assert vals["I1"] == 0.2 and vals["lag"] is None and vals["delay"] == 3 and vals["k"] == 33.6
+    (tmp_path / "nob.toml").write_text("rate = 1.0\n")
+    with pytest.raises(IdentError, match="no \\[bench\\] table"):
+        bench_values(tmp_path / "nob.toml")
 
 
 def _write_csv(path, t, u, y, names=("t", "u", "y")):

@@ -120,12 +120,24 @@ def bench_values(bench: dict[str, Any] | str | Path | None) -> dict[str, Any]:
         if "bench" not in doc:
             raise IdentError(f"--bench {p}: no [bench] table")
         bench = dict(doc["bench"])
-    bench = {k: v for k, v in bench.items() if k != "preset"}
-    unknown = sorted(set(bench) - set(TORSIONAL_DEFAULTS))
+    from servofunnel.config.schema import ConfigError, validate
+    from servofunnel.experiments.schema import EXPERIMENT
+
+    given = dict(bench)
+    if given.get("preset", "torsional") != "torsional":
+        raise IdentError(
+            f"--bench: preset must be 'torsional' (the twin identify fits), got {given['preset']!r}"
+        )
+    try:  # the experiment schema's [bench]: types and ranges, one line naming the key
+        checked = validate(EXPERIMENT.fields["bench"], given, "bench")
+    except ConfigError as exc:
+        raise IdentError(f"--bench: {exc}") from None
+    unknown = sorted(set(given) - set(TORSIONAL_DEFAULTS) - {"preset"})
     if unknown:
         raise IdentError(
             f"--bench: unknown key(s) {', '.join(unknown)}; known: {', '.join(TORSIONAL_DEFAULTS)}"
         )
+    bench = {k: checked[k] for k in given if k != "preset"}
     vals.update(bench)
     if vals.get("lag") == 0:
         vals["lag"] = None
