@@ -356,6 +356,12 @@ def identify(
                 f"smooth fit's {rseg:.4g} by more than 50 % (friction smoothing too coarse?)"
             )
     cross = {}
+    for r in recs + vrecs:
+        if not np.all(np.isfinite(r.u[:-1])):  # (an rt log lacks only the last command)
+            notes.append(
+                f"{r.name}: the exact twin replays excluded commands as 0, so its NRMSE after "
+                "the first excluded row compares against a twin that drifted from the bench"
+            )
     for r in vrecs:
         ys = replay(twin, r)
         sims[r.name] = ys
