@@ -8,7 +8,7 @@ import numpy as np
 
 from servofunnel.core.model import ModelError, MultibodyModel
 
-__all__ = ["check_parameters", "positive"]
+__all__ = ["check_parameters", "check_square", "positive"]
 
 
 def positive(value, name: str) -> float:
@@ -28,6 +28,29 @@ def positive(value, name: str) -> float:
     if not (math.isfinite(x) and x > 0):
         raise ValueError(f"{name} must be a finite number > 0, got {x}")
     return x
+
+
+def check_square(model: MultibodyModel, reference) -> None:
+    """Raise ``ValueError`` unless ``model`` has as many outputs as inputs and the
+    reference as many components.
+
+    Parameters
+    ----------
+    model : MultibodyModel
+        The model.
+    reference : servofunnel.core.reference.Reference
+        The reference.
+    """
+    if model.n_out != model.m:
+        raise ValueError(
+            f"model {model.name}: servo-constraints need as many outputs as inputs, "
+            f"got n_out = {model.n_out}, m = {model.m}"
+        )
+    if getattr(reference, "m", None) != model.m:
+        raise ValueError(
+            f"reference must have m = {model.m} components (model {model.name}), "
+            f"got {getattr(reference, 'm', None)}"
+        )
 
 
 def check_parameters(model: MultibodyModel, p) -> np.ndarray:

@@ -32,7 +32,7 @@ import math
 import casadi as ca
 import numpy as np
 
-from servofunnel.core.feedforward.arguments import check_parameters, positive
+from servofunnel.core.feedforward.arguments import check_parameters, check_square, positive
 from servofunnel.core.feedforward.initial_values import InitialValueProblem
 from servofunnel.core.feedforward.newton import NewtonFailure
 from servofunnel.core.feedforward.residual import lie_structure
@@ -110,15 +110,7 @@ class HeldInputFeedforward:
         x0=None,
         t0: float = 0.0,
     ):
-        if model.n_out != model.m:
-            raise ValueError(
-                f"model {model.name}: need as many outputs as inputs, got n_out = "
-                f"{model.n_out}, m = {model.m}"
-            )
-        if getattr(reference, "m", None) != model.m:
-            raise ValueError(
-                f"reference must have m = {model.m} components, got {getattr(reference, 'm', None)}"
-            )
+        check_square(model, reference)
         self.dt = positive(dt, "dt")
         self.tol = positive(tol, "tol")
         for name, val in (("substeps", substeps), ("max_iter", max_iter)):

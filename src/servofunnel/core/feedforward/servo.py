@@ -53,7 +53,7 @@ import os
 
 import numpy as np
 
-from servofunnel.core.feedforward.arguments import check_parameters, positive
+from servofunnel.core.feedforward.arguments import check_parameters, check_square, positive
 from servofunnel.core.feedforward.initial_values import (
     InconsistentInitialValues,
     InitialValueProblem,
@@ -183,16 +183,7 @@ class ServoConstraintFeedforward:
         error_tol: float | None = None,
         unstable_zero_dynamics: str = "raise",
     ):
-        if model.n_out != model.m:
-            raise ValueError(
-                f"model {model.name}: servo-constraints need as many outputs as inputs, "
-                f"got n_out = {model.n_out}, m = {model.m}"
-            )
-        if getattr(reference, "m", None) != model.m:
-            raise ValueError(
-                f"reference must have m = {model.m} components (model {model.name}), "
-                f"got {getattr(reference, 'm', None)}"
-            )
+        check_square(model, reference)
         dt = positive(dt, "dt")
         if method not in COEF:
             raise ValueError(f"method must be 'euler' or 'bdf2', got {method!r}")

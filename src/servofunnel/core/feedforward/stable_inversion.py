@@ -42,7 +42,7 @@ import scipy.linalg
 import scipy.sparse
 import scipy.sparse.linalg
 
-from servofunnel.core.feedforward.arguments import check_parameters, positive
+from servofunnel.core.feedforward.arguments import check_parameters, check_square, positive
 from servofunnel.core.feedforward.initial_values import InitialValueProblem
 from servofunnel.core.feedforward.newton import COEF, NewtonFailure
 from servofunnel.core.feedforward.residual import build_residual, lie_structure
@@ -131,11 +131,7 @@ class StableInversionFeedforward:
         tol: float = 1e-10,
         max_iter: int = 10,
     ):
-        if model.n_out != model.m or getattr(reference, "m", None) != model.m:
-            raise ValueError(
-                f"model {model.name}: need n_out = m = reference components, got "
-                f"{model.n_out}, {model.m}, {getattr(reference, 'm', None)}"
-            )
+        check_square(model, reference)
         if method not in COEF:
             raise ValueError(f"method must be 'euler' or 'bdf2', got {method!r}")
         self.dt = positive(dt, "dt")
@@ -260,27 +256,16 @@ class StableInversionFeedforward:
             F = np.asarray(F, dtype=float).reshape(-1)
             norm = float(np.max(np.abs(F))) if F.size else 0.0
             if not math.isfinite(norm):
-                raise NewtonFailure(
-                    self.t_start + N * self.dt,
-                    N * self.dt,
-                    it,
-                    norm,
-                    self.tol,
-                    self.max_iter,
-                    "non-finite residual or Jacobian",
-                )
-            if norm <= self.tol and it >= 1:
+                reason = "non-finite residual or Jacobian"
+            elif norm <= self.tol and it >= 1:
                 break
-            if it >= self.max_iter:
-                raise NewtonFailure(
-                    self.t_start + N * self.dt,
-                    N * self.dt,
-                    it,
-                    norm,
-                    self.tol,
-                    self.max_iter,
-                    "maximum number of iterations reached",
-                )
+            elif it >= self.max_iter:
+                reason = "maximum number of iterations reached"
+            else:
+                reason = ""
+            if reason:
+                t_end = self.t_start + N * self.dt
+                raise NewtonFailure(t_end, N * self.dt, it, norm, self.tol, self.max_iter, reason)
             Js = scipy.sparse.csc_matrix(J.sparse() if hasattr(J, "sparse") else J)
             Wv = Wv - scipy.sparse.linalg.spsolve(Js, F)
             it += 1
