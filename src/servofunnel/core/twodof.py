@@ -31,11 +31,31 @@ step. The online feedforward advances one grid point per :meth:`~TwoDOFControlle
 and ``step(t, y)`` checks that ``t`` is that grid point (an error otherwise: the solver
 would silently run out of step); after skipped samples, :meth:`~TwoDOFController.resync`
 advances it explicitly.
+
+Fused online step
+-----------------
+With the online servo-constraint feedforward on its C driver (a compiled reference, no
+per-step well-posedness check), :meth:`TwoDOFController.step` is ONE ctypes call
+(:data:`_FUSED_C`): it checks ``t`` and ``y``, checks that ``t`` is the feedforward's
+grid point, takes the feedforward's Newton step on the feedforward's *own* context and
+state buffers (``sf_ffw_step``), writes ``[u_ffw, iters]`` into the law's exogenous
+input and evaluates the law with its checks (the controller's ``NAME_fast``). There is
+one state: the feedforward object's ``t``, ``steps_done``, ``last_iterations``, its
+catch-up :meth:`~servofunnel.core.feedforward.ServoConstraintFeedforward.step` (used by
+:meth:`~TwoDOFController.resync` and the real-time loop) and its failure policy all
+see the same numbers as after the two-call path. The fused call is the base's compiled
+step (:meth:`~servofunnel.core.controller.SampledController.step` is unchanged); a Newton
+failure or a time that is not the grid point is flagged by it and handled as the
+feedforward's own step handles it (same results, same errors). Any other feedforward
+takes the two-call path.
 """
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import math
+import string
 import warnings
 
 import casadi as ca
@@ -49,6 +69,8 @@ from servofunnel.core.controller import (
     relative_degree_mismatch,
 )
 from servofunnel.core.feedforward.learning import feedforward_signal, reset_feedforward
+from servofunnel.core.feedforward.newton import STATUS, NewtonFailure
+from servofunnel.core.kernels import compile_functions
 from servofunnel.core.protocols import Feedforward, FeedforwardLookup, expand_names, is_online
 from servofunnel.core.reference import Reference
 
@@ -67,6 +89,51 @@ LOG_FIELDS: tuple[tuple[str, bool], ...] = (
     ("u", True),
     ("newton_iters", False),
 )
+
+
+# One online step in one C call (module docstring): f[0] the law kernel's context,
+# f[1] its NAME_fast, f[2] the feedforward's sf_ctx, f[3] sf_ffw_step, f[4] u_ffw in the
+# feedforward's solution z, f[5] the law's [u_ffw, iters] input, f[6] the law's y input,
+# f[7] the sf_ctx itself read as (t0, dt), f[8] its step counter n, f[9] its iters and
+# f[10] its status (of the previous step). Returns the law's flags (bits 0-3, -1), or 4
+# (t or y not finite: nothing done), 16 (Newton step failed: the law not evaluated), 32
+# (t is not the feedforward's time t0 + n dt to 1e-9 dt: nothing done); plus 64 when
+# the previous step had failed and this one converged (``last_converged`` is then set
+# again: it always equals ``status == 0``).
+_FUSED_C = string.Template(
+    """
+#include <math.h>
+typedef int (*sf_fused_ffw_fn)(void*);
+typedef int (*sf_fused_law_fn)(void*, double);
+int sf_twodof_fused_${NY}_${M}(void** f, double t) {
+  const double* y = (const double*)f[6];
+  const double* c = (const double*)f[7];
+  long long n = *(const long long*)f[8];
+  double* w = (double*)f[5];
+  const double* u = (const double*)f[4];
+  int i;
+  if (!isfinite(t)) return 4;
+  for (i = 0; i < ${NY}; ++i) if (!isfinite(y[i])) return 4;
+  if (!(fabs(t - (c[0] + (double)n * c[1])) <= 1e-9 * c[1])) return 32;
+  int failed_before = *(const int*)f[10];
+  if (((sf_fused_ffw_fn)f[3])(f[2])) return 16;
+  for (i = 0; i < ${M}; ++i) w[i] = u[i];
+  w[${M}] = (double)*(const int*)f[9];
+  int flags = ((sf_fused_law_fn)f[1])(f[0], t);
+  return (failed_before && flags >= 0) ? (flags | 64) : flags;
+}
+"""
+)
+
+
+def _fusable(ffw) -> bool:
+    """Whether ``ffw`` is an online servo-constraint solver the fused step can drive."""
+    return (
+        getattr(ffw, "_ctx", None) is not None
+        and getattr(ffw, "_c_step", None) is not None
+        and getattr(ffw, "reference_compiled", False)
+        and not getattr(ffw, "_check_each_step", True)
+    )
 
 
 def _log_names(m: int) -> tuple[str, ...]:
@@ -173,6 +240,9 @@ class TwoDOFController(SampledController):
             f for f in (feedback.log_fields() if feedback is not None else ()) if f[0] not in fixed
         )
         self._signals = self._make_signals()
+        self._fused = None
+        self._fused_args: tuple = ()
+        self._law_fast = None
         model = getattr(feedforward, "model", None)
         if feedback is not None and model is not None:
             msg = relative_degree_mismatch(feedback, model)
@@ -311,6 +381,89 @@ class TwoDOFController(SampledController):
         """
         super().reset(t0, dt)
         reset_feedforward(self.feedforward, self.t0)
+        if self._fused is None:
+            self._fused = self._build_fused()
+
+    def _build_fused(self):
+        """The fused online step (module docstring), or ``None`` where it does not apply."""
+        ffw = self.feedforward
+        fast = self._fast
+        if (
+            fast is None
+            or not is_online(ffw)
+            or not _fusable(ffw)
+            or [s.name for s in self._runtime] != ["twodof_ffw"]
+        ):
+            return None
+        m, ny = self.m, self.n_in
+        lib = compile_functions([], _FUSED_C.substitute(NY=ny, M=m)).lib
+        if lib is None:  # pragma: no cover - a law kernel compiled, so this one does too
+            return None
+        fn = getattr(lib, f"sf_twodof_fused_{ny}_{m}")
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_double]
+        ctx = ffw._ctx
+        base = ctypes.addressof(ctx)
+        vp = ctypes.c_void_p
+        table = (vp * 11)(
+            fast.args[0],  # the law kernel's context (SampledController binds it first)
+            ctypes.cast(fast.func, vp).value,
+            base,
+            ctypes.cast(ffw._c_step, vp).value,
+            ffw._u.ctypes.data,
+            self._w.ctypes.data,
+            self._y.ctypes.data,
+            base,
+            base + type(ctx).n.offset,
+            base + type(ctx).iters.offset,
+            base + type(ctx).status.offset,
+        )
+        # the buffers the table points into are kept alive with it
+        self._fused_args = (table, ffw, ffw._u, self._w, self._y, lib)
+        self._law_fast = fast
+        fused = functools.partial(fn, ctypes.addressof(table))
+        # the base's step calls the fused function instead of the law's and no longer
+        # steps the feedforward through the signal's fill
+        self._fast = fused
+        self._rt = ()
+        return fused
+
+    def _flags(self, t: float, flags: int) -> None:
+        """The fused step's own flags (16, 32, 64), then the base's (bits 0-3, -1)."""
+        if flags > 0 and flags & 112:
+            flags = self._fused_flags(t, flags)
+            if not flags:
+                return
+        super()._flags(t, flags)
+
+    def _fused_flags(self, t: float, flags: int) -> int:
+        """Handle a declined fused step (16, 32) or a recovery (64); the law's flags."""
+        ffw = self.feedforward
+        if flags & 64:  # the previous step had failed (flagged), this one converged
+            ffw.last_converged = True
+            return flags & 15
+        if flags & 32:  # nothing advanced: the feedforward raises its own error
+            ffw.step(t)
+        else:  # 16: the Newton step failed
+            ctx = ffw._ctx
+            ffw.last_converged = False
+            ffw.any_failed = True
+            if ffw.on_failure == "raise":
+                k = int(ctx.n) - (1 if ctx.commit_failed else 0)
+                raise NewtonFailure(
+                    ffw.t0 + (k + 1) * ffw.dt,
+                    ffw.dt,
+                    int(ctx.iters),
+                    float(ctx.rnorm),
+                    ffw.tol,
+                    ffw.max_iter,
+                    STATUS[int(ctx.status)],
+                )
+        # on_failure="flag" (the committed failed step's input), then the law
+        w = self._w
+        w[: self.m] = ffw._u
+        w[self.m] = float(ffw.last_iterations)
+        return self._law_fast(t)
 
     def resync(self, t: float) -> int:
         """Advance the online feedforward to the grid point ``t`` (after skipped samples).
