@@ -231,6 +231,7 @@ class Simulator:
                 "backend='compiled': the controller has no symbolic sample block "
                 "(its sample_block returns None); use 'auto' or 'python'"
             )
+        _check_measurement_size(sensor, controller, cblock)
         self.backend = backend
         self.compiled_controller = cblock is not None
         if cblock is not None:
@@ -799,7 +800,59 @@ class Simulator:
             "controller": type(self.controller).__name__ if self.controller is not None else None,
             "versions": collect_versions(),
         }
+        estimate = feedforward_estimate(self.controller)
+        if estimate is not None:
+            meta["feedforward_estimate"] = estimate
         return Result(t=np.asarray(t), signals=signals, status=status, events=events, meta=meta)
+
+
+def _check_measurement_size(sensor: SampleBlock, controller: Any, cblock: Any) -> None:
+    """Refuse a controller whose measurement input differs in size from the sensor's output.
+
+    CasADi would otherwise broadcast a one-entry measurement over a longer input (a lone
+    ``y`` taken as ``[y, y, y]``), and the Python path would hand ``step`` the wrong size.
+    """
+    if controller is None:
+        return
+    n_in = cblock.n_in if cblock is not None else getattr(controller, "n_in", None)
+    if n_in is not None and int(n_in) != sensor.n_out:
+        raise ValueError(
+            f"the controller {type(controller).__name__} takes a measurement of {int(n_in)} "
+            f"entries, the bench's sensor delivers {sensor.n_out}; use a sensor that delivers "
+            "them or a controller that estimates them (e.g. derivatives='estimate')"
+        )
+
+
+def feedforward_estimate(controller: Any) -> dict[str, Any] | None:
+    """The step-doubling error estimate of a controller's offline feedforward solve.
+
+    Parameters
+    ----------
+    controller : Controller or None
+        A controller with a ``feedforward`` (a
+        :class:`~servofunnel.core.feedforward.ServoConstraintFeedforward` whose
+        ``last_trajectory`` is set, or a table with a ``trajectory``), or a feedforward
+        itself.
+
+    Returns
+    -------
+    dict or None
+        ``{"error_estimate_max", "estimate_exceeds", "error_tol", "method", "dt"}`` (the
+        maximum in input units, NaN written as ``None``), or ``None`` when there is no
+        solved trajectory with an estimate.
+    """
+    ffw = getattr(controller, "feedforward", controller)
+    traj = getattr(ffw, "last_trajectory", None) or getattr(ffw, "trajectory", None)
+    if traj is None or getattr(traj, "error_estimate", None) is None:
+        return None
+    est = float(traj.error_estimate_max)
+    return {
+        "error_estimate_max": est if np.isfinite(est) else None,
+        "estimate_exceeds": bool(traj.estimate_exceeds),
+        "error_tol": getattr(ffw, "error_tol", None),
+        "method": traj.method,
+        "dt": float(traj.dt),
+    }
 
 
 _CODE = "given in code"
