@@ -13,7 +13,9 @@ from servofunnel.paper.benches import (
     load_shipped_bench,
     readme_block,
     run_side_by_side,
+    side_by_side_html,
     side_by_side_markdown,
+    table_rows,
     update_readme,
     what_reproduces,
 )
@@ -46,6 +48,11 @@ def test_side_by_side_runs_both_benches(side_one_seed):
     assert all(f.n_seeds == 1 for f in side.documented + side.second)
     md = side_by_side_markdown(side)
     assert "| F14 |" in md and "counts_per_rev | 40000.0" in md
+    rows = table_rows(side)
+    assert [r for r, _ in rows] == ["2 kHz", "1 kHz"] and all(len(c) == 3 for _, c in rows)
+    assert "| 1 kHz |" in md
+    html = side_by_side_html(side, {})
+    assert "The documented and the closest bench" in html and html.count("<tr>") >= 14 + 2
 
 
 def test_what_reproduces_is_written_from_the_results(side_one_seed):

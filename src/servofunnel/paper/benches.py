@@ -27,7 +27,7 @@ from pathlib import Path
 from typing import Any
 
 from servofunnel.errors import UserError
-from servofunnel.paper.findings import FB6_RUNS, ROBUST_SEEDS, RobustFinding
+from servofunnel.paper.findings import FB6_RUNS, ROBUST_SEEDS, TABLE_COLUMNS, RobustFinding
 from servofunnel.sim.files import atomic_write_text, write_json_atomic
 from servofunnel.sim.results import Result
 
@@ -45,6 +45,7 @@ __all__ = [
     "side_by_side_html",
     "side_by_side_markdown",
     "side_by_side_rows",
+    "table_rows",
     "update_readme",
     "what_reproduces",
 ]
@@ -424,6 +425,21 @@ def side_by_side_rows(side: SideBySide) -> list[tuple[str, str, str, str]]:
     ]
 
 
+def table_rows(side: SideBySide) -> list[tuple[str, list[str]]]:
+    """The paper's qualitative table on both benches (seed 0): per rate, per column,
+    ``"<documented agreement> / <second agreement>"``."""
+    from servofunnel.paper.findings import TABLE_RATES, compare_table
+
+    maps = [
+        {(c.rate, c.column): c.agreement for c in compare_table(side.runs[k])}
+        for k in ("documented", side.label)
+    ]
+    return [
+        (rate, [" / ".join(m[(rate, col)] for m in maps) for col in TABLE_COLUMNS])
+        for rate in TABLE_RATES
+    ]
+
+
 def side_by_side_markdown(side: SideBySide) -> str:
     """The findings of both benches and the second bench's values, as Markdown."""
     rec = side.record
@@ -437,6 +453,9 @@ def side_by_side_markdown(side: SideBySide) -> str:
     ]
     for fid, st, a, b in side_by_side_rows(side):
         lines.append(f"| {fid} | {st} | {a} | {b} |")
+    lines += ["", f"The paper's table (seed 0), documented / {side.label}:", ""]
+    lines += ["| rate | " + " | ".join(TABLE_COLUMNS) + " |", "|---|---|---|---|"]
+    lines += [f"| {r} | " + " | ".join(cs) + " |" for r, cs in table_rows(side)]
     lines += ["", f"## Values of the {side.label} bench (source: {rec['source']})", ""]
     lines += ["| value | |", "|---|---|"]
     lines += [f"| {k} | {v} |" for k, v in sorted(rec["values"].items())]
@@ -462,6 +481,17 @@ def side_by_side_html(side: SideBySide, figures: Mapping[str, Path]) -> str:
             f'<tr><td>{e(fid)}</td><td>{e(st)}</td><td class="{cls[0]}">{e(a)}</td>'
             f'<td class="{cls[1]}">{e(b)}</td></tr>'
         )
+    h.append("</table>")
+    h.append(
+        "<p>The paper's qualitative table on both benches (seed 0): agreement of each cell "
+        "(documented / "
+        + e(side.label)
+        + ").</p><table><tr><th>rate</th>"
+        + "".join(f"<th>{e(c)}</th>" for c in TABLE_COLUMNS)
+        + "</tr>"
+    )
+    for rate, cells in table_rows(side):
+        h.append(f"<tr><th>{e(rate)}</th>" + "".join(f"<td>{e(c)}</td>" for c in cells) + "</tr>")
     h.append("</table>")
     h.append(f"<p>Values of the {e(side.label)} bench ({e(rec['source'])}):</p><table>")
     h += [f"<tr><td>{e(k)}</td><td>{e(str(v))}</td></tr>" for k, v in sorted(rec["values"].items())]
