@@ -22,6 +22,8 @@ Times outside ``[t_0, t_N + dt]`` (the span the table covers) raise ``ValueError
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from servofunnel.core.feedforward.trajectory import FeedforwardTrajectory
@@ -55,7 +57,9 @@ class FeedforwardTable:
         self.dt = float(trajectory.dt)
         self.t0 = float(trajectory.t[0])
         self.t_end = float(trajectory.t[-1]) + self.dt
-        self._u = np.asarray(trajectory.u, dtype=float)
+        # an own read-only copy: the scalar read-out returns views of its rows
+        self._u = np.array(trajectory.u, dtype=float)
+        self._u.setflags(write=False)
         self.m = self._u.shape[1]
 
     def __call__(self, t) -> np.ndarray:
@@ -76,6 +80,8 @@ class FeedforwardTable:
         ValueError
             If a time lies outside the table's span or is not finite.
         """
+        if isinstance(t, float):
+            return self._at(t)
         ta = np.asarray(t, dtype=float)
         scalar = ta.ndim == 0
         ta = ta.reshape(-1)
@@ -104,6 +110,28 @@ class FeedforwardTable:
             else:
                 out = (1.0 - frac) * self._u[k] + frac * self._u[k + 1]
         return out[0] if scalar else out
+
+    def _at(self, t: float) -> np.ndarray:
+        """The read-out at one float ``t``: the array path's arithmetic, bit for bit.
+
+        Returns a read-only row of the table (hold) or a new row (linear).
+        """
+        slack = 1e-9 * self.dt
+        if not (self.t0 - slack <= t <= self.t_end + slack):  # also false for NaN
+            raise ValueError(
+                f"t must lie in the table's span [{self.t0}, {self.t_end}], got values in "
+                f"[{t}, {t}]"
+            )
+        K = self._u.shape[0]
+        s = (t - self.t0) / self.dt
+        if self.interpolation == "hold":
+            return self._u[min(max(math.floor(s + 1e-9), 0), K - 1)]
+        if K == 1:
+            return self._u[0].copy()
+        x = s - 1.0
+        k = min(max(math.floor(x), 0), max(K - 2, 0))
+        frac = min(max(x - k, 0.0), 1.0)
+        return (1.0 - frac) * self._u[k] + frac * self._u[k + 1]
 
 
 def feedforward_on_grid(feedforward, t_grid: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
