@@ -20,6 +20,7 @@ from servofunnel import (
     torsional_oscillator,
 )
 from servofunnel.core.controller import NonFiniteMeasurement
+from servofunnel.core.feedforward import FeedforwardTable
 from servofunnel.core.feedforward.newton import NewtonFailure
 from servofunnel.core.kernels import backend
 
@@ -142,3 +143,32 @@ def test_steps_after_flagged_failures_report_convergence_again():
         assert a.feedforward.last_converged == (not 3 <= k <= 5)
         _same_state(a, b)
     assert a.feedforward.any_failed
+
+
+@pytest.mark.parametrize("interpolation", ["hold", "linear"])
+def test_fused_table_read_out_is_bit_identical(interpolation):
+    """A FeedforwardTable read in the fused call, at twice the table's rate, to its end."""
+    ref = paper_reference()
+    traj = ServoConstraintFeedforward(torsional_oscillator(), ref, DT).solve(4.0)
+    ctrls = []
+    for fused in (True, False):
+        fb = FunnelController(ref, ExponentialFunnel(5.0, 0.3, 0.3), on_boundary="saturate")
+        c = TwoDOFController(FeedforwardTable(traj, interpolation), fb, f_act=0.08)
+        if not fused:
+            c._build_fused = lambda: None
+        c.reset(0.0, DT / 2)
+        ctrls.append(c)
+    a, b = ctrls
+    assert a._fused is not None and b._fused is None
+    n = round(4.0 / (DT / 2)) + 2  # the table covers [0, 4 s + DT]
+    for k in range(n + 1):
+        t = k * DT / 2
+        y = np.array([0.1 * np.sin(5.0 * t)])
+        np.testing.assert_array_equal(a.step(t, y), b.step(t, y))
+        np.testing.assert_array_equal(a.last["u_ffw"], b.last["u_ffw"])
+    msgs = []
+    for c in (a, b):
+        with pytest.raises(ValueError, match="table's span") as info:
+            c.step((n + 3) * DT / 2, np.array([0.0]))
+        msgs.append(str(info.value))
+    assert msgs[0] == msgs[1]

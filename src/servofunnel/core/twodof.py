@@ -46,8 +46,9 @@ catch-up :meth:`~servofunnel.core.feedforward.ServoConstraintFeedforward.step` (
 see the same numbers as after the two-call path. The fused call is the base's compiled
 step (:meth:`~servofunnel.core.controller.SampledController.step` is unchanged); a Newton
 failure or a time that is not the grid point is flagged by it and handled as the
-feedforward's own step handles it (same results, same errors). Any other feedforward
-takes the two-call path.
+feedforward's own step handles it (same results, same errors). A
+:class:`~servofunnel.core.feedforward.FeedforwardTable` is read in the same C call (its
+scalar read-out, bit for bit); any other feedforward takes the two-call path.
 """
 
 from __future__ import annotations
@@ -70,6 +71,7 @@ from servofunnel.core.controller import (
 )
 from servofunnel.core.feedforward.learning import feedforward_signal, reset_feedforward
 from servofunnel.core.feedforward.newton import STATUS, NewtonFailure
+from servofunnel.core.feedforward.table import FeedforwardTable
 from servofunnel.core.kernels import compile_functions
 from servofunnel.core.protocols import Feedforward, FeedforwardLookup, expand_names, is_online
 from servofunnel.core.reference import Reference
@@ -121,6 +123,51 @@ int sf_twodof_fused_${NY}_${M}(void** f, double t) {
   w[${M}] = (double)*(const int*)f[9];
   int flags = ((sf_fused_law_fn)f[1])(f[0], t);
   return (failed_before && flags >= 0) ? (flags | 64) : flags;
+}
+"""
+)
+
+# The same for a FeedforwardTable: the read-out of FeedforwardTable._at in C (same
+# arithmetic; no floating-point contraction under the default flags, kernels.cflags),
+# then the law. f[0], f[1] as above, f[2] the table's u (K x m, row-major), f[3] the
+# law's [u_ffw, iters] input, f[4] its y input, f[5] (t0, dt, t_end, K, linear).
+# Returns the law's flags, 4 (t or y not finite) or 32 (t outside the span: nothing done).
+_TABLE_C = string.Template(
+    """
+#include <math.h>
+typedef int (*sf_table_law_fn)(void*, double);
+int sf_twodof_table_${NY}_${M}(void** f, double t) {
+  const double* y = (const double*)f[4];
+  const double* c = (const double*)f[5];
+  const double* u = (const double*)f[2];
+  double* w = (double*)f[3];
+  long long K = (long long)c[3], k, kmax;
+  int i;
+  if (!isfinite(t)) return 4;
+  for (i = 0; i < ${NY}; ++i) if (!isfinite(y[i])) return 4;
+  double slack = 1e-9 * c[1];
+  if (!(c[0] - slack <= t && t <= c[2] + slack)) return 32;
+  double s = (t - c[0]) / c[1];
+  if (c[4] == 0.0) {
+    k = (long long)floor(s + 1e-9);
+    if (k < 0) k = 0;
+    if (k > K - 1) k = K - 1;
+    for (i = 0; i < ${M}; ++i) w[i] = u[k * ${M} + i];
+  } else if (K == 1) {
+    for (i = 0; i < ${M}; ++i) w[i] = u[i];
+  } else {
+    double x = s - 1.0;
+    kmax = K - 2;
+    k = (long long)floor(x);
+    if (k < 0) k = 0;
+    if (k > kmax) k = kmax;
+    double fr = x - (double)k;
+    if (fr < 0.0) fr = 0.0;
+    if (fr > 1.0) fr = 1.0;
+    for (i = 0; i < ${M}; ++i) w[i] = (1.0 - fr) * u[k * ${M} + i] + fr * u[(k + 1) * ${M} + i];
+  }
+  w[${M}] = 0.0;
+  return ((sf_table_law_fn)f[1])(f[0], t);
 }
 """
 )
@@ -388,12 +435,11 @@ class TwoDOFController(SampledController):
         """The fused online step (module docstring), or ``None`` where it does not apply."""
         ffw = self.feedforward
         fast = self._fast
-        if (
-            fast is None
-            or not is_online(ffw)
-            or not _fusable(ffw)
-            or [s.name for s in self._runtime] != ["twodof_ffw"]
-        ):
+        if fast is None or [s.name for s in self._runtime] != ["twodof_ffw"]:
+            return None
+        if type(ffw) is FeedforwardTable:
+            return self._build_fused_table(ffw, fast)
+        if not is_online(ffw) or not _fusable(ffw):
             return None
         m, ny = self.m, self.n_in
         lib = compile_functions([], _FUSED_C.substitute(NY=ny, M=m)).lib
@@ -428,6 +474,36 @@ class TwoDOFController(SampledController):
         self._rt = ()
         return fused
 
+    def _build_fused_table(self, table: FeedforwardTable, fast):
+        """The fused step with a lookup table (:data:`_TABLE_C`)."""
+        m, ny = self.m, self.n_in
+        lib = compile_functions([], _TABLE_C.substitute(NY=ny, M=m)).lib
+        if lib is None:  # pragma: no cover - a law kernel compiled, so this one does too
+            return None
+        fn = getattr(lib, f"sf_twodof_table_{ny}_{m}")
+        fn.restype = ctypes.c_int
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_double]
+        u = np.ascontiguousarray(table._u, dtype=float)
+        consts = np.array(
+            [table.t0, table.dt, table.t_end, float(u.shape[0]), table.interpolation == "linear"],
+            dtype=float,
+        )
+        vp = ctypes.c_void_p
+        ptrs = (vp * 6)(
+            fast.args[0],
+            ctypes.cast(fast.func, vp).value,
+            u.ctypes.data,
+            self._w.ctypes.data,
+            self._y.ctypes.data,
+            consts.ctypes.data,
+        )
+        self._fused_args = (ptrs, u, consts, self._w, self._y, lib)
+        self._law_fast = fast
+        fused = functools.partial(fn, ctypes.addressof(ptrs))
+        self._fast = fused
+        self._rt = ()
+        return fused
+
     def _flags(self, t: float, flags: int) -> None:
         """The fused step's own flags (16, 32, 64), then the base's (bits 0-3, -1)."""
         if flags > 0 and flags & 112:
@@ -443,6 +519,10 @@ class TwoDOFController(SampledController):
             ffw.last_converged = True
             return flags & 15
         if flags & 32:  # nothing advanced: the feedforward raises its own error
+            if type(ffw) is FeedforwardTable:
+                self._w[: self.m] = ffw(t)
+                self._w[self.m] = 0.0
+                return self._law_fast(t)
             ffw.step(t)
         else:  # 16: the Newton step failed
             ctx = ffw._ctx
