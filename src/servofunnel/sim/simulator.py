@@ -36,6 +36,7 @@ Statuses and events are those of :mod:`servofunnel.sim.status`.
 from __future__ import annotations
 
 import ctypes
+import math
 import time
 from dataclasses import dataclass, replace
 from typing import Any
@@ -547,7 +548,9 @@ class Simulator:
         P[lay.p_slices["limit"]] = limit if limit is not None else 1e3 * (1.0 + y_ref_max)
         return P
 
-    def run(self, duration: float, seed: int = 0, *, q0=None, v0=None) -> Result:
+    def run(
+        self, duration: float, seed: int = 0, *, q0=None, v0=None, t_pre: float = 0.0
+    ) -> Result:
         """Simulate ``duration`` seconds; return a :class:`~servofunnel.sim.results.Result`.
 
         A run that leaves the funnel (when ``stop_on_exit``), diverges or produces a
@@ -564,23 +567,36 @@ class Simulator:
             Default 0.
         q0, v0 : array_like, shape (n,), optional
             Plant initial coordinates and velocities (default: the bench's, at rest).
+        t_pre : float
+            Pre-actuation (s, finite, >= 0; default 0): the run starts at
+            ``-K dt`` with ``K = ceil(t_pre / dt)`` and the plant at ``(q0, v0)`` there, so a
+            feedforward table that starts before ``t = 0`` (e.g.
+            :class:`~servofunnel.core.feedforward.stable_inversion.StableInversionFeedforward`)
+            is applied from its first entry while the reference is still at rest. The
+            samples before ``t = 0`` are logged; the metric windows are those of the
+            ``duration`` seconds from ``t = 0`` (unchanged).
 
         Raises
         ------
         ValueError
-            If ``duration`` is not a finite number > 0, ``seed`` not an integer >= 0, or
-            ``q0`` / ``v0`` not numbers (their shape and finiteness are checked by the
-            plant, :class:`~servofunnel.sim.bench.integrators.BenchError`).
+            If ``duration`` is not a finite number > 0, ``seed`` not an integer >= 0,
+            ``t_pre`` not a finite number >= 0, or ``q0`` / ``v0`` not numbers (their
+            shape and finiteness are checked by the plant,
+            :class:`~servofunnel.sim.bench.integrators.BenchError`).
         """
         duration = _real(duration, "duration")
         if not np.isfinite(duration) or duration <= 0:
             raise ValueError(f"duration must be > 0 s, got {duration}")
         if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
             raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+        t_pre = _real(t_pre, "t_pre")
+        if not np.isfinite(t_pre) or t_pre < 0:
+            raise ValueError(f"t_pre must be a finite number >= 0 s, got {t_pre}")
         q0, v0 = _vector(q0, "q0"), _vector(v0, "v0")
         self._t_start = time.perf_counter()
         lay = self._layout
-        N = round(duration / self.dt) + 1
+        k_pre = math.ceil(t_pre / self.dt - 1e-9) if t_pre > 0 else 0
+        N = k_pre + round(duration / self.dt) + 1
         need = 16.0 * N * (len(lay.names) + lay.n_w + 8)  # log + W (+ controller columns)
         if need > self.max_memory:
             raise ValueError(
@@ -588,7 +604,7 @@ class Simulator:
                 f"{need / 2**30:.3g} GiB, above max_memory = {self.max_memory / 2**30:.3g} GiB "
                 "(shorten the run or raise max_memory)"
             )
-        t_grid = np.arange(N) * self.dt
+        t_grid = (np.arange(N) - k_pre) * self.dt
         W = np.zeros((N, lay.n_w))
         events: list[Event] = []
         ref = getattr(self.controller, "reference", None)
@@ -791,6 +807,7 @@ class Simulator:
             "rate": self.rate,
             "dt": self.dt,
             "duration": float(duration),
+            "t_pre": float(-t[0]) if len(t) and t[0] < 0 else 0.0,
             "seed": int(seed),
             "compiled": bool(self.compiled_controller),
             "wall_time": time.perf_counter() - self._t_start,
