@@ -101,6 +101,12 @@ from servofunnel.core.protocols import expand_names
 from servofunnel.sim.bench.friction import CoulombFriction
 from servofunnel.sim.bench.integrators import BenchError, ButcherTable, butcher_table
 
+# The symbolic sample maps with friction by structure (Plant._structure_key): building
+# one takes most of a warm Simulator construction, and every bench of one structure
+# (any parameter values) shares it. Insertion-ordered, oldest dropped first.
+_BLOCK_CACHE: dict[tuple, ca.Function] = {}
+_BLOCK_CACHE_SIZE = 64
+
 __all__ = ["Plant"]
 
 
@@ -475,6 +481,43 @@ class Plant:
                 log_names=log_names,
             )
 
+        key = self._structure_key(dt, ns)
+        fn = _BLOCK_CACHE.get(key)
+        if fn is None:
+            fn = self._friction_sample_function(dt, ns)
+            if len(_BLOCK_CACHE) >= _BLOCK_CACHE_SIZE:
+                _BLOCK_CACHE.pop(next(iter(_BLOCK_CACHE)))
+            _BLOCK_CACHE[key] = fn
+        return SampleBlock(name="plant", fn=fn, x0=self.x0(), p=self.block_p, log_names=log_names)
+
+    def _structure_key(self, dt: float, ns: int) -> tuple:
+        """Everything the symbolic sample map depends on (parameter *values* do not).
+
+        The model's functions (serialised), which coordinates have friction and whether
+        each has a Stribeck term, the Butcher table, the substeps and the period.
+        """
+        fns = self.model.functions
+        tab = self.table
+        return (
+            tuple(fns[k].serialize() for k in ("M", "f", "B")),
+            self.model.p_default.size,
+            tuple(self.friction_index),
+            tuple(bool(f.Fs != f.Fc) for f in self.friction),
+            tab.name,
+            np.asarray(tab.A, dtype=float).tobytes(),
+            np.asarray(tab.b, dtype=float).tobytes(),
+            np.asarray(tab.c, dtype=float).tobytes(),
+            int(ns),
+            float(dt).hex(),
+        )
+
+    def _friction_sample_function(self, dt: float, ns: int) -> ca.Function:
+        """The sample map with stick-slip friction, built symbolically (cached by structure)."""
+        model = self.model
+        n, m = model.n, model.m
+        npm = model.p_default.size
+        nf = len(self.friction)
+        h = dt / ns
         sub = self._substep_function(h)
         t = ca.MX.sym("t")
         x = ca.MX.sym("x", self.n_x)
@@ -488,14 +531,13 @@ class Plant:
             out = sub(q, v, inp[k * m : (k + 1) * m], pm, pf)
             q, v = out[:n], out[n : 2 * n]
             stuck, J = out[2 * n : 2 * n + nf], J + out[2 * n + nf :]
-        fn = ca.Function(
+        return ca.Function(
             "plant",
             [t, x, inp, w, p],
             [ca.vertcat(q, v, stuck), ca.MX(0, 1), J / dt],
             ["t", "x", "inp", "w", "p"],
             ["x_next", "out", "log"],
         )
-        return SampleBlock(name="plant", fn=fn, x0=self.x0(), p=self.block_p, log_names=log_names)
 
     def __repr__(self) -> str:
         fr = ", ".join(
