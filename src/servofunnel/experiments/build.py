@@ -24,6 +24,7 @@ from typing import Any
 from servofunnel.config.schema import ConfigError, apply_overrides, dump_toml, load_toml, validate
 from servofunnel.core.feedforward import (
     FeedforwardTable,
+    IllPosedOutput,
     InconsistentInitialValues,
     LearningError,
     LearningFeedforward,
@@ -300,6 +301,9 @@ REFERENCES: dict[str, Callable[[dict], Reference]] = {
     "polynomial": lambda r: PolynomialTransition(
         r["y0"], r["yf"], r["t0"], r["tf"], smoothness=r["smoothness"]
     ),
+    "polynomial_vector": lambda r: PolynomialTransition(
+        r["y0"], r["yf"], r["t0"], r["tf"], smoothness=r["smoothness"]
+    ),
     "constant": lambda r: ConstantReference(r["value"]),
     **SIGNAL_BUILDERS,  # sine, multisine, chirp, spline (servofunnel.experiments.excitation)
 }
@@ -405,6 +409,8 @@ def _solver(f: dict, nominal: Any, ref: Reference, rate: float) -> ServoConstrai
         )
     except InconsistentInitialValues as exc:
         raise ConfigError("reference", f"the feedforward cannot start on it: {exc}") from None
+    except IllPosedOutput as exc:  # e.g. the single-input crane: the cause in one line
+        raise ConfigError("controller.feedforward", str(exc)) from None
 
 
 def _online_ffw(f: dict, nominal: Any, ref: Reference, cfg: dict) -> Any:

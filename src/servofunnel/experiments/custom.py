@@ -40,7 +40,13 @@ from typing import Any
 
 from servofunnel.config.schema import ConfigError
 from servofunnel.core.model import MultibodyModel
-from servofunnel.core.systems import mass_spring_chain, torsional_oscillator
+from servofunnel.core.systems import (
+    cart_pendulum_crane,
+    mass_spring_chain,
+    planar_crane,
+    torsional_oscillator,
+)
+from servofunnel.core.systems.three_mass import three_mass_chain
 
 __all__ = [
     "CUSTOM_BENCH_KEYS",
@@ -57,6 +63,9 @@ __all__ = [
 SYSTEMS: dict[str, Callable[..., MultibodyModel]] = {
     "torsional_oscillator": torsional_oscillator,
     "mass_spring_chain": mass_spring_chain,
+    "three_mass_chain": three_mass_chain,
+    "planar_crane": planar_crane,
+    "cart_pendulum_crane": cart_pendulum_crane,
 }
 """Shipped systems by name (``[model] system = NAME``)."""
 

@@ -113,6 +113,17 @@ _REFERENCE = Variant(
             },
             doc="smooth polynomial transition (the paper's: smoothness 7, degree 15)",
         ),
+        "polynomial_vector": Section(
+            {
+                "y0": Field(ListOf(float, 1, 12), doc="values before t0, one per output"),
+                "yf": Field(ListOf(float, 1, 12), doc="values after tf, one per output"),
+                "t0": Field(float, 0.0, ge=0, doc="s, start of the transition"),
+                "tf": Field(float, 10.0, gt=0, doc="s, end of the transition"),
+                "smoothness": Field(int, 7, ge=1, le=12, doc="vanishing derivatives at both ends"),
+            },
+            doc="the polynomial transition of a model with several outputs (e.g. a crane's "
+            "load position (x, y))",
+        ),
         "constant": Section({"value": Field(float, 0.0)}, doc="constant reference"),
         **SIGNAL_SECTIONS,  # sine, multisine, chirp, spline (servofunnel.experiments.excitation)
     },
