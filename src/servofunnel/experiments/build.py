@@ -33,7 +33,7 @@ from servofunnel.core.feedforward import (
 )
 from servofunnel.core.protocols import Controller
 from servofunnel.core.reference import ConstantReference, PolynomialTransition, Reference
-from servofunnel.core.systems import torsional_oscillator
+from servofunnel.core.systems import torsional_oscillator, torsional_relocated
 from servofunnel.core.twodof import TwoDOFController
 from servofunnel.errors import UserError
 from servofunnel.experiments.catalog import (
@@ -50,6 +50,7 @@ from servofunnel.experiments.custom import (
 )
 from servofunnel.experiments.excitation import SIGNAL_BUILDERS, OpenLoopInput, build_signal
 from servofunnel.experiments.feedbacks import FEEDBACKS, FUNNELS, build_feedback
+from servofunnel.experiments.inversion import check_stable_inversion, stable_inversion_ffw
 from servofunnel.experiments.runs import (
     DEFAULT_MAX_MEMORY,
     check_disk,
@@ -209,6 +210,8 @@ def _cross_check(cfg: dict, max_memory: float = DEFAULT_MAX_MEMORY) -> None:
     ffw = cfg["controller"]["feedforward"]
     if ffw is not None and ffw["mode"] == "online" and ffw["table_rate"] is not None:
         raise ConfigError("controller.feedforward.table_rate", "applies to mode = 'table' only")
+    if ffw is not None:
+        check_stable_inversion(cfg, ffw, output_kind(cfg))
     if cfg["controller"].get("open_loop") is not None:  # excitation: nothing else may act
         if ffw is not None or cfg["controller"]["feedback"] is not None:
             raise ConfigError("controller.open_loop", "excludes feedforward and feedback")
@@ -438,6 +441,7 @@ def _table_ffw(f: dict, nominal: Any, ref: Reference, cfg: dict) -> Any:
 FEEDFORWARD_MODES: dict[str, Callable[[dict, Any, Reference, dict], Any]] = {
     "online": _online_ffw,
     "table": _table_ffw,
+    "stable_inversion": stable_inversion_ffw,
 }
 """Feedforward ``mode`` -> builder ``(section, nominal model, reference, config)``."""
 
@@ -471,9 +475,15 @@ def build_controller(cfg: dict, reference: Reference | None = None) -> Controlle
     if f is not None:
         if cfg.get("model") is not None:
             nominal = nominal_model(cfg)
+        elif f["output_lambda"] is not None:
+            nominal = torsional_relocated(f["output_lambda"], **f["model"])
         else:
             nominal = torsional_oscillator(**f["model"], output=output_kind(cfg))
         ffw_part = FEEDFORWARD_MODES[f["mode"]](f, nominal, ref, cfg)
+        if f["mode"] == "stable_inversion":
+            # the feedback acts on the measured (collocated) phi1', whose reference is the
+            # inverse model's: the run's y_ref and e are those of phi1'
+            ref = ffw_part.reference
     fb = c["feedback"]
     fb_part = build_feedback(fb, ref) if fb is not None else None
     learn = f["learning"] if f is not None else None
@@ -535,7 +545,8 @@ def simulate_experiment(exp: Experiment, built: tuple[Any, Controller] | None = 
     sim = Simulator(
         bench, ctrl, cfg["rate"], stop_on_exit=cfg["stop_on_exit"], max_memory=exp.max_memory
     )
-    res = sim.run(cfg["duration"], cfg["seed"])
+    t_pre = float(getattr(getattr(ctrl, "feedforward", None), "t_pre", 0.0) or 0.0)
+    res = sim.run(cfg["duration"], cfg["seed"], t_pre=t_pre)
     meta = dict(res.meta)
     meta.update(
         name=exp.name,

@@ -146,8 +146,23 @@ _FEEDFORWARD = Section(
         "mode": Field(
             str,
             "online",
-            choices=("online", "table"),
-            doc="online: one Newton step per sample; table: precomputed lookup table",
+            choices=("online", "table", "stable_inversion"),
+            doc="online: one Newton step per sample; table: precomputed lookup table; "
+            "stable_inversion: the bounded non-causal inverse of a non-minimum-phase output "
+            "(a boundary value problem, pre-actuated: the run starts at -T_pre), its feedback "
+            "tracking the inverse model's phi1'",
+        ),
+        "T_pre": Field(
+            float, None, ge=0, doc="s, pre-actuation of stable_inversion (default: zero dynamics)"
+        ),
+        "T_post": Field(
+            float, None, ge=0, doc="s, post-actuation of stable_inversion (default: zero dynamics)"
+        ),
+        "output_lambda": Field(
+            float,
+            None,
+            doc="the nominal output y = phi1' + lambda (phi2' - phi1') of the torsional "
+            "feedforward (> 1: non-minimum phase, needs stable_inversion; default: phi1')",
         ),
         "method": Field(str, "euler", choices=("euler", "bdf2"), doc="DAE discretisation"),
         "table_rate": Field(float, None, gt=0, doc="Hz, rate of the lookup table (default: rate)"),
