@@ -18,8 +18,6 @@ Compared with the offline simulation of the same experiment (same bench, seed, r
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 from servofunnel.experiments.build import build_bench, load_experiment, simulate_experiment
@@ -95,7 +93,6 @@ def test_end_to_end_matches_offline_simulation(tmp_path):
 
 def test_self_clocked_against_polled_bench(tmp_path):
     bench, port = start_bench(tmp_path / "bench", "--duration", "1.5", "--polled")
-    time.sleep(0.1)
     ctrl = start_rt(tmp_path / "ctrl", port, "--duration", "1.5", "--self-clocked")
     rc_c, out_c = finish(ctrl)
     rc_b, out_b = finish(bench)

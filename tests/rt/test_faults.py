@@ -15,6 +15,7 @@ import numpy as np
 
 from servofunnel.rt.log import load_log
 from tests.rt.rt_procs import start_bench, start_rt
+from tests.rt.test_processes import rows, wait_for
 
 
 class Proxy(threading.Thread):
@@ -122,7 +123,8 @@ def test_controller_killed_bench_trips_and_log_readable(tmp_path):
         tmp_path / "bench", "--duration", "10", "--watchdog", "0.1", "--after-trip", "0.2"
     )
     ctrl = start_rt(tmp_path / "ctrl", port, "--duration", "10", "--chunk", "200")
-    time.sleep(4.0)  # start-up (imports, kernels from cache) plus about a second of running
+    # event-driven: wait until the controller's log holds two chunks (no fixed sleep)
+    wait_for(lambda: rows(tmp_path / "ctrl") >= 400, what="two chunks of the controller's log")
     os.kill(ctrl.pid, signal.SIGKILL)
     ctrl.wait()
     out_b, _ = bench.communicate(timeout=30)
