@@ -1,26 +1,31 @@
 """Benchmark of the sampled-data simulator against python-control, in one process.
 
-Run: ``python benchmarks/bench_sim.py [--repeat N]``.
+Run: ``python benchmarks/bench_sim.py [--rounds N] [--skip-baseline]``.
 
-* servofunnel: a 15 s run of the full torsional bench at 2 kHz (online feedforward
-  P_ffw5 + funnel P_fb6, encoder, velocity filter, delay, actuator lag, Coulomb friction
-  with stick-slip, RK4 with 4 substeps) with a prebuilt :class:`Simulator` (the
-  compiled sample map is reused; the first build is reported separately), and the same
-  run through the Python ``step()`` path (the real-time loop's path);
-* python-control: the same *linear* loop (reduced torsional model, no friction, ideal
+* servofunnel, full bench: a 15 s run at 2 kHz (online feedforward P_ffw5 + funnel P_fb6,
+  encoder, velocity filter, delay, actuator lag, Coulomb friction with stick-slip, RK4
+  with 4 substeps) with a prebuilt :class:`Simulator` (the compiled sample map and the
+  feedforward table are reused; the first build and run are reported separately);
+* servofunnel, equal physics: the same loop with the physics python-control simulates
+  (frictionless, ideal sensor, no delay, no saturation, no actuator lag, the funnel law
+  with the feedforward as an input), still the nonlinear 2-DOF model with RK4 substeps;
+* the same full-bench run through the Python ``step()`` path (the real-time loop's path);
+* python-control 0.10: the *linear* loop (reduced torsional model, no friction, ideal
   sensor, no delay) sampled at 2 kHz: ``c2d`` plant + discrete ``nlsys`` funnel
   controller with the feedforward as an input + ``input_output_response``.
 
-The baseline simulates less physics than servofunnel does; the ratio is therefore a
-lower bound on the speed-up for equal work. Peak memory is the process's max RSS.
+Times are CPU time of this process (``time.process_time``: the machine is shared, wall
+time includes other processes' turns), the two servofunnel rows interleaved in rounds;
+each row prints the median and the spread (min-max of the round medians), with the load
+average. Peak memory is the process's max RSS.
 
-Targets: <= 30 ms per run (500x faster than real time), >= 50x faster than
-python-control, peak memory <= 200 MB.
+Targets (issue 11): full bench >= 250x faster than python-control, equal physics >= 500x.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import time
 
@@ -93,55 +98,89 @@ def python_control_baseline(ref) -> tuple[float, float]:
     return elapsed, float(np.max(np.abs(resp.outputs - yref)))
 
 
+def equal_physics_bench():
+    """The bench reduced to what the python-control baseline simulates."""
+    return torsional_bench(Fc=0.0, Fs=0.0, sensor="ideal", delay=0, saturation=None, lag=None)
+
+
+def _cpu(fn) -> float:
+    t0 = time.process_time()
+    fn()
+    return time.process_time() - t0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--repeat", type=int, default=20)
+    ap.add_argument("--rounds", type=int, default=10)
+    ap.add_argument("--per-round", type=int, default=3)
     ap.add_argument("--skip-baseline", action="store_true")
     a = ap.parse_args()
     ref = paper_reference()
     bench = torsional_bench()
 
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     sim = Simulator(bench, controller(ref), RATE)
-    build = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    build = time.process_time() - t0
+    first = _cpu(lambda: sim.run(DURATION, seed=0))
+    eq = Simulator(equal_physics_bench(), controller(ref), RATE)
+    eq.run(DURATION, seed=0)
+
+    rows = {"full": [], "equal": []}
+    seed = 0
+    for _ in range(a.rounds):
+        for key, s_ in (("full", sim), ("equal", eq)):
+            ts = []
+            for _ in range(a.per_round):
+                seed += 1
+                ts.append(_cpu(lambda s_=s_, k=seed: s_.run(DURATION, seed=k)))
+            rows[key].append(ts)
     res = sim.run(DURATION, seed=0)
-    first = time.perf_counter() - t0
-    times = []
-    for k in range(a.repeat):
-        t0 = time.perf_counter()
-        res = sim.run(DURATION, seed=k)
-        times.append(time.perf_counter() - t0)
-    run = float(np.median(times))
+    stats = {}
+    for key, rr in rows.items():
+        flat = np.concatenate(rr)
+        meds = [np.median(r) for r in rr]
+        stats[key] = (float(np.median(flat)), min(meds), max(meds))
 
     py_sim = Simulator(
         bench,
         _PythonPath(controller(ref).feedforward, controller(ref).feedback, f_act=0.08, f_fric=0.16),
         RATE,
     )
-    t0 = time.perf_counter()
-    res_py = py_sim.run(DURATION, seed=a.repeat - 1)
-    py_run = time.perf_counter() - t0
+    py_run = _cpu(lambda: py_sim.run(DURATION, seed=0))
+    res_py = py_sim.run(DURATION, seed=0)
     same = np.allclose(res.u, res_py.u, rtol=1e-9, atol=1e-12)
 
-    print(f"servofunnel, 15 s at 2 kHz, full bench ({len(res.t)} samples, status {res.status})")
-    print(f"  build (codegen + compile or cache hit) : {build * 1e3:9.1f} ms")
-    print(f"  first run (includes solving the feedforward) : {first * 1e3:9.2f} ms")
+    load = os.getloadavg()
+    full, lo, hi = stats["full"]
+    eqm, elo, ehi = stats["equal"]
+    n_runs = a.rounds * a.per_round
+    print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; CPU time of this process")
+    print(f"servofunnel, 15 s at 2 kHz ({len(res.t)} samples, status {res.status})")
+    print(f"  build (warm kernel cache)              : {build * 1e3:9.1f} ms")
+    print(f"  first run (solves the feedforward)     : {first * 1e3:9.2f} ms")
     print(
-        f"  run, compiled sample map (median of {a.repeat} seeds, feedforward table reused): "
-        f"{run * 1e3:9.2f} ms = {DURATION / run:7.0f}x real time"
+        f"  run, full bench ({n_runs:3d} runs)          : {full * 1e3:9.2f} ms "
+        f"(round medians {lo * 1e3:.2f}-{hi * 1e3:.2f}) = {DURATION / full:6.0f}x real time"
     )
     print(
-        f"  run, Python step() path              : {py_run * 1e3:9.1f} ms "
-        f"({py_run / run:.0f}x the compiled map; same result: {same})"
+        f"  run, equal physics ({n_runs:3d} runs)       : {eqm * 1e3:9.2f} ms "
+        f"(round medians {elo * 1e3:.2f}-{ehi * 1e3:.2f})"
+    )
+    print(
+        f"  run, Python step() path                : {py_run * 1e3:9.1f} ms "
+        f"({py_run / full:.0f}x the compiled map; same u to 1e-9: {same})"
     )
     if not a.skip_baseline:
-        base, err = python_control_baseline(ref)
+        base = _cpu(lambda: python_control_baseline(ref))
+        _, err = python_control_baseline(ref)
         print("python-control 0.10, linear loop only (c2d + nlsys + input_output_response)")
-        print(f"  run                                  : {base * 1e3:9.1f} ms (max |e| {err:.3g})")
-        print(f"  ratio python-control / servofunnel   : {base / run:9.0f}x")
+        print(
+            f"  run                                    : {base * 1e3:9.1f} ms (max |e| {err:.3g})"
+        )
+        print(f"  ratio python-control / full bench      : {base / full:9.0f}x (target >= 250x)")
+        print(f"  ratio python-control / equal physics   : {base / eqm:9.0f}x (target >= 500x)")
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"peak memory (max RSS of this process)  : {rss:9.0f} MB")
+    print(f"peak memory (max RSS of this process)    : {rss:9.0f} MB")
 
 
 if __name__ == "__main__":

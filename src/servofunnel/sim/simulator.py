@@ -608,7 +608,7 @@ class Simulator:
         W = np.zeros((N, lay.n_w))
         events: list[Event] = []
         ref = getattr(self.controller, "reference", None)
-        y_ref_max = float(np.max(np.abs(ref(t_grid)))) if ref is not None else 0.0
+        y_ref_max = self._y_ref_max(ref, t_grid)
         failure: Event | None = None
         try:
             self._fill_exogenous(W, t_grid, np.random.default_rng(seed))
@@ -664,6 +664,18 @@ class Simulator:
             events.append(failure)
         res = self._result(t_grid[:k_done], log, status, events, seed, duration, names=names)
         return res
+
+    def _y_ref_max(self, ref, t_grid: np.ndarray) -> float:
+        """``max |y_ref|`` on the grid, kept for repeated runs on the same grid."""
+        if ref is None:
+            return 0.0
+        key = (id(ref), len(t_grid))  # the grid is arange(N) * dt: N fixes it
+        cached = getattr(self, "_y_ref_max_cache", None)
+        if cached is not None and cached[0] == key and cached[1] is ref:
+            return cached[2]
+        value = float(np.max(np.abs(ref(t_grid))))
+        self._y_ref_max_cache = (key, ref, value)
+        return value
 
     def _fill_exogenous(self, W: np.ndarray, t_grid: np.ndarray, rng) -> None:
         """Per-sample data of every block on ``t_grid``, into the columns of ``W``."""
