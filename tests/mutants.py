@@ -148,6 +148,14 @@ MUTATIONS: tuple[Mutation, ...] = (
         ("tests/rt/test_conformance.py", "-k", "serve and watchdog and bench-clocked"),
     ),
     Mutation(
+        "rt bench: watchdog judged before the socket is drained",
+        SERVER,
+        "        if self.ended or self.ep.drain(self.on_datagram):\n            return True\n",
+        "        self.check_watchdog(start, wd_ns)\n"
+        "        if self.ended or self.ep.drain(self.on_datagram):\n            return True\n",
+        ("tests/rt/test_safety.py", "-k", "drains"),
+    ),
+    Mutation(
         "rt bench: STOP dropped when the sample already had its command",
         SERVER,
         "if flags & P.CMD_STOP:  #",

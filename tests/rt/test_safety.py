@@ -231,3 +231,51 @@ def test_options_are_checked_with_their_names():
     ):
         with pytest.raises(RTRunError, match=name):
             layer(**kw)
+
+
+def test_bench_drains_its_socket_before_judging_the_watchdog(tmp_path):
+    """A command that waited in the socket while the bench was busy (here: 1 s, ten times
+    the watchdog) counts: the bench applies it and does not trip."""
+    import select
+    import socket
+    import time
+
+    from servofunnel.rt.log import ChunkLog
+    from servofunnel.rt.server import _Bench
+    from servofunnel.rt.transport import Endpoint
+
+    class Model:
+        m, n = 1, 1
+
+    class Twin:
+        model, dt = Model, DT
+
+        def __init__(self):
+            self.truth = {}
+
+        def apply(self, u):
+            self.u = float(u[0])
+
+        def measure(self):
+            return np.zeros(1)
+
+    ep = Endpoint(("127.0.0.1", 0))
+    ctrl = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    ctrl.bind(("127.0.0.1", 0))
+    cols = {"seq": 1, "held": 8, "watchdog": 9, "rt.start_ns": 10, "rt.send_ns": 11}
+    cols["rt.cmd_recv_ns"] = 12
+    for j, name in enumerate(("y", "y_true", "tau", "q", "v", "u"), start=2):
+        cols[name] = slice(j, j + 1)
+    log = ChunkLog(tmp_path / "b", [f"c{i}" if i else "t" for i in range(13)], chunk=10)
+    b = _Bench(Twin(), log, cols, ep, 1 / DT)
+    b.client = ctrl.getsockname()
+    ep.set_peer(b.client)
+    b.measure(0, time.perf_counter_ns())  # measurement 0 sent: the watchdog runs
+    ctrl.sendto(bytes(P.CommandPacker(1).pack(0, [0.5])), ep.address)
+    assert select.select([ep.sock], [], [], 10)[0]  # the command waits in the bench's socket
+    now = time.perf_counter_ns()
+    b.last_valid = now - 1_000_000_000  # nothing heard for 1 s, as if the bench had stalled
+    assert b.at_deadline(1, now, wd_ns=100_000_000) is False
+    assert not b.tripped and b.counts["accepted"] == 1 and b.twin.u == 0.5
+    ep.close()
+    ctrl.close()

@@ -327,6 +327,17 @@ class _Bench:
 
     ended = False
 
+    def at_deadline(self, k: int, start: int, wd_ns: int) -> bool:
+        """Sample instant ``k``: drain the socket first (commands that arrived while the
+        bench was busy count), then hold if command ``k-1`` is missing, then judge the
+        watchdog. True if the run must end (a STOP was among the datagrams)."""
+        if self.ended or self.ep.drain(self.on_datagram):
+            return True
+        if k > 0 and not self.applied and self.k == k - 1:
+            self.hold()
+        self.check_watchdog(start, wd_ns)
+        return False
+
     def poll(self) -> None:
         """Handle pending datagrams (called while spinning); sets :attr:`ended`."""
         if not self.ended and self.ep.drain(self.on_datagram):
@@ -344,11 +355,8 @@ def _clocked(b: _Bench, n: int, dt_ns: int, spin: int, wd_ns: int, after_trip: f
         if ep.receive_until(deadline - spin, b.on_datagram):
             return b.k
         start = wait_until(deadline, spin, b.poll)
-        if b.ended or ep.drain(b.on_datagram):  # drained before the watchdog is judged
+        if b.at_deadline(k, start, wd_ns):
             return b.k
-        if k > 0 and not b.applied and b.k == k - 1:
-            b.hold()
-        b.check_watchdog(start, wd_ns)
         if b.tripped:
             k_stop = min(k_stop, k + round(after_trip * 1e9 / dt_ns))
         if k >= min(n, k_stop):
