@@ -33,7 +33,7 @@ def test_shipped_files_validate_and_build(name):
     exp = load_experiment(experiment_path(name))
     assert exp.name == name
     ctrl = build_controller(exp.config)
-    assert ctrl.m == 1
+    assert ctrl.m == (2 if name.startswith("crane") else 1)  # the crane: load (x, y)
 
 
 def _cli(args, capsys):
