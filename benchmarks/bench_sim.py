@@ -9,6 +9,10 @@ Run: ``python benchmarks/bench_sim.py [--rounds N] [--skip-baseline]``.
 * servofunnel, equal physics: the same loop with the physics python-control simulates
   (frictionless, ideal sensor, no delay, no saturation, no actuator lag, the funnel law
   with the feedforward as an input), still the nonlinear 2-DOF model with RK4 substeps;
+* the hand-written C loop of the same full bench (``c_baseline/bench_loop.c``, compiled
+  with the kernels' flags, fed the simulator's feedforward table and noise; checked to
+  equal the simulator in ``tests/sim/test_c_baseline.py``), and the simulator's compiled
+  loop alone (its one ctypes call inside ``run``);
 * the same full-bench run through the Python ``step()`` path (the real-time loop's path);
 * python-control 0.10: the *linear* loop (reduced torsional model, no friction, ideal
   sensor, no delay) sampled at 2 kHz: ``c2d`` plant + discrete ``nlsys`` funnel
@@ -19,7 +23,8 @@ time includes other processes' turns), the two servofunnel rows interleaved in r
 each row prints the median and the spread (min-max of the round medians), with the load
 average. Peak memory is the process's max RSS.
 
-Targets (issue 11): full bench >= 250x faster than python-control, equal physics >= 500x.
+Targets (issue 11): a run within 1.5x of the C loop; full bench >= 250x faster than
+python-control, equal physics >= 500x.
 """
 
 from __future__ import annotations
@@ -27,7 +32,9 @@ from __future__ import annotations
 import argparse
 import os
 import resource
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -40,8 +47,12 @@ from servofunnel import (
     torsional_oscillator,
     torsional_reduced_linear,
 )
+from servofunnel.core.kernels import cflags
 from servofunnel.sim.bench import torsional_bench
 from servofunnel.sim.simulator import Simulator
+
+sys.path.insert(0, str(Path(__file__).parent))
+from c_baseline.driver import compile_loop, exogenous, parameters, run_c
 
 RATE, DURATION = 2000.0, 15.0
 
@@ -122,10 +133,36 @@ def main() -> None:
     sim = Simulator(bench, controller(ref), RATE)
     build = time.process_time() - t0
     first = _cpu(lambda: sim.run(DURATION, seed=0))
+    # a second simulator of the same structure (other values): the symbolic plant block
+    # comes from the structural cache, the kernels from the kernel cache
+    t0 = time.process_time()
+    Simulator(torsional_bench(I1=0.15, Fc=1.5), controller(ref), RATE)
+    build2 = time.process_time() - t0
     eq = Simulator(equal_physics_bench(), controller(ref), RATE)
     eq.run(DURATION, seed=0)
 
-    rows = {"full": [], "equal": []}
+    # the hand-written C loop of the same physics, same flags, on the simulator's data
+    c_loop = compile_loop()
+    c_ctrl = controller(ref)
+    c_par = parameters(bench, c_ctrl, RATE)
+    c_exo = exogenous(c_ctrl, RATE, DURATION, 0)
+    u_c, y_c = run_c(c_loop, c_par, c_exo)
+    res0 = sim.run(DURATION, seed=0)
+    c_dev = max(np.max(np.abs(u_c - res0.u)), np.max(np.abs(y_c - res0.y)))
+    c_same_len = len(u_c) == len(res0.u)
+    # the simulator's compiled loop alone (its one ctypes call), timed inside run()
+    inner: list[float] = []
+    run_c_sim = sim._run_c
+
+    def timed(*args):
+        t0 = time.process_time()
+        out = run_c_sim(*args)
+        inner.append(time.process_time() - t0)
+        return out
+
+    sim._run_c = timed
+
+    rows = {"full": [], "equal": [], "c": [], "inner": []}
     seed = 0
     for _ in range(a.rounds):
         for key, s_ in (("full", sim), ("equal", eq)):
@@ -134,6 +171,10 @@ def main() -> None:
                 seed += 1
                 ts.append(_cpu(lambda s_=s_, k=seed: s_.run(DURATION, seed=k)))
             rows[key].append(ts)
+            if key == "full":
+                rows["inner"].append(inner[-a.per_round :])
+        rows["c"].append([_cpu(lambda: run_c(c_loop, c_par, c_exo)) for _ in range(a.per_round)])
+    sim._run_c = run_c_sim
     res = sim.run(DURATION, seed=0)
     stats = {}
     for key, rr in rows.items():
@@ -157,6 +198,7 @@ def main() -> None:
     print(f"load average {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}; CPU time of this process")
     print(f"servofunnel, 15 s at 2 kHz ({len(res.t)} samples, status {res.status})")
     print(f"  build (warm kernel cache)              : {build * 1e3:9.1f} ms")
+    print(f"  build, same structure, other values    : {build2 * 1e3:9.1f} ms")
     print(f"  first run (solves the feedforward)     : {first * 1e3:9.2f} ms")
     print(
         f"  run, full bench ({n_runs:3d} runs)          : {full * 1e3:9.2f} ms "
@@ -170,6 +212,20 @@ def main() -> None:
         f"  run, Python step() path                : {py_run * 1e3:9.1f} ms "
         f"({py_run / full:.0f}x the compiled map; same u to 1e-9: {same})"
     )
+    cm, clo, chi = stats["c"]
+    im, ilo, ihi = stats["inner"]
+    print(f"hand-written C loop, same physics, flags {' '.join(cflags())}")
+    print(
+        f"  run                                    : {cm * 1e3:9.2f} ms "
+        f"(round medians {clo * 1e3:.2f}-{chi * 1e3:.2f}); max |u, y - simulator| {c_dev:.1e}, "
+        f"same samples: {c_same_len}"
+    )
+    print(
+        f"  simulator's compiled loop alone        : {im * 1e3:9.2f} ms "
+        f"(round medians {ilo * 1e3:.2f}-{ihi * 1e3:.2f})"
+    )
+    print(f"  ratio simulator run / C loop           : {full / cm:9.2f}x (target <= 1.5x)")
+    print(f"  ratio compiled loop / C loop           : {im / cm:9.2f}x")
     if not a.skip_baseline:
         base = _cpu(lambda: python_control_baseline(ref))
         _, err = python_control_baseline(ref)
