@@ -46,6 +46,7 @@ from servofunnel.core.systems import (
     planar_crane,
     torsional_oscillator,
 )
+from servofunnel.core.systems.nonminimum import passive_joint_arm
 from servofunnel.core.systems.three_mass import three_mass_chain
 
 __all__ = [
@@ -66,6 +67,7 @@ SYSTEMS: dict[str, Callable[..., MultibodyModel]] = {
     "three_mass_chain": three_mass_chain,
     "planar_crane": planar_crane,
     "cart_pendulum_crane": cart_pendulum_crane,
+    "passive_joint_arm": passive_joint_arm,
 }
 """Shipped systems by name (``[model] system = NAME``)."""
 

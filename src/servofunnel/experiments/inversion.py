@@ -15,6 +15,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 from servofunnel.config.schema import ConfigError
 from servofunnel.core.feedforward import (
     FeedforwardTable,
@@ -23,6 +25,7 @@ from servofunnel.core.feedforward import (
     StableInversionFeedforward,
 )
 from servofunnel.core.feedforward.collocated import collocated_plan
+from servofunnel.experiments.custom import build_model
 
 __all__ = ["check_stable_inversion", "stable_inversion_ffw"]
 
@@ -78,6 +81,26 @@ def check_stable_inversion(cfg: dict, ffw: dict, kind: str) -> None:
         )
 
 
+def _measured_coordinate(cfg: dict, nominal: Any) -> int | None:
+    """The coordinate whose velocity the bench measures (``None``: another output).
+
+    The torsional preset measures ``phi1'``; a custom bench measures its model's output,
+    which is a coordinate's velocity if ``h(q, v) = v[c]`` (checked at two random points).
+    """
+    if cfg.get("model") is None:
+        return 0
+    bench_model = build_model(cfg["model"])
+    if bench_model.n_out != 1 or bench_model.n != nominal.n:
+        return None
+    h, p = bench_model.functions["h"], bench_model.p_default
+    rng = np.random.default_rng(0)
+    points = [(rng.normal(size=nominal.n), rng.normal(size=nominal.n)) for _ in range(2)]
+    for c in range(nominal.n):
+        if all(abs(float(h(q, v, p)) - v[c]) <= 1e-12 * (1 + abs(v[c])) for q, v in points):
+            return c
+    return None
+
+
 def stable_inversion_ffw(f: dict, nominal: Any, ref: Any, cfg: dict) -> FeedforwardTable:
     """Feedforward mode ``stable_inversion``: the pre-actuated table of the bounded inverse.
 
@@ -96,7 +119,10 @@ def stable_inversion_ffw(f: dict, nominal: Any, ref: Any, cfg: dict) -> Feedforw
     -------
     FeedforwardTable
         Read one bench delay ahead, extended at rest to the run's end; with attributes
-        ``reference`` (the inverse model's ``phi1'``, the feedback's reference), ``t_pre``
+        ``reference`` (the run's and the feedback's reference: the inverse model's
+        velocity of the measured coordinate, ``phi1'`` on the torsional preset or
+        ``bench.sensor_coordinate`` on a custom bench with an encoder; the output's own
+        reference on a custom bench with the ideal sensor), ``t_pre``
         (where the run starts before ``t0``) and ``truncation``.
 
     Raises
@@ -118,13 +144,23 @@ def stable_inversion_ffw(f: dict, nominal: Any, ref: Any, cfg: dict) -> Feedforw
     except (InconsistentInitialValues, ValueError) as exc:
         raise ConfigError("controller.feedforward", f"stable inversion: {exc}") from None
     t_end = float(cfg["duration"]) + 2.0 / rate
+    coordinate = _measured_coordinate(cfg, nominal)
     table, collocated = collocated_plan(
         traj,
+        coordinate=0 if coordinate is None else coordinate,
         t_end=max(t_end, float(traj.t[-1] + traj.dt)),
         advance=int(cfg["bench"].get("delay") or 0),
         interpolation=f["interpolation"],
     )
-    table.reference = collocated
+    if coordinate is None and cfg["controller"]["feedback"] is not None:
+        raise ConfigError(
+            "controller.feedback",
+            "with mode = 'stable_inversion' the feedback needs a minimum-phase measurement: "
+            "a bench model whose output is a coordinate's velocity (e.g. [model.params] "
+            "output = 'joint_velocity'), the feedforward's nominal output in "
+            "[controller.feedforward.model]",
+        )
+    table.reference = ref if coordinate is None else collocated
     table.m = ref.m
     table.t_pre = float(ref.t0 - traj.t[0])  # the run starts there (Simulator.run t_pre)
     table.truncation = si.truncation

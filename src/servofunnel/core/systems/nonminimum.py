@@ -31,6 +31,8 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 import casadi as ca
 import numpy as np
 
@@ -127,27 +129,46 @@ def arm_tip_angle(q1, q2, l1: float, l2: float):
     return np.asarray(q1) + np.arctan2(l2 * np.sin(q2), l1 + l2 * np.cos(q2))
 
 
-def passive_joint_arm(**params: float) -> MultibodyModel:
+def passive_joint_arm(
+    l1: float = ARM_NOMINAL["l1"],
+    l2: float = ARM_NOMINAL["l2"],
+    m1: float = ARM_NOMINAL["m1"],
+    m2: float = ARM_NOMINAL["m2"],
+    J1: float = ARM_NOMINAL["J1"],
+    k: float = ARM_NOMINAL["k"],
+    d: float = ARM_NOMINAL["d"],
+    output: Literal["tip_angle", "joint_velocity"] = "tip_angle",
+) -> MultibodyModel:
     """Planar two-link arm, joint 1 driven, joint 2 passive (spring-damper); tip-angle output.
 
     Parameters
     ----------
-    **params : float
-        Any of :data:`ARM_NOMINAL`: link lengths ``l1, l2`` (m), rod masses ``m1, m2``
-        (kg), hub inertia ``J1`` (kg m^2), passive joint stiffness ``k`` (N m/rad) and
-        damping ``d`` (N m s/rad, >= 0); all others > 0.
+    l1, l2 : float
+        Link lengths, m (> 0).
+    m1, m2 : float
+        Rod masses, kg (> 0).
+    J1 : float
+        Hub inertia at joint 1, kg m^2 (> 0).
+    k : float
+        Passive joint stiffness, N m/rad (> 0).
+    d : float
+        Passive joint damping, N m s/rad (>= 0). Defaults: :data:`ARM_NOMINAL`.
+    output : {"tip_angle", "joint_velocity"}
+        ``"tip_angle"``: :func:`arm_tip_angle` (non-minimum phase, relative degree 2);
+        ``"joint_velocity"``: ``q1'``, the collocated measurement (minimum phase,
+        relative degree 1), e.g. for a bench whose feedback measures the driven joint.
 
     Returns
     -------
     MultibodyModel
         ``q = (q1, q2)``: the angle of link 1 and the relative angle of link 2; input
-        ``'torque'`` on joint 1; output ``'tip_angle'``
-        (:func:`arm_tip_angle`). Parameters are symbols with the given values as defaults.
+        ``'torque'`` on joint 1; output ``'tip_angle'`` or ``'q1_dot'``. Parameters
+        are symbols with the given values as defaults.
 
     Raises
     ------
     ModelError
-        For an unknown name or a value out of range.
+        For a value out of range or an unknown ``output``.
 
     Notes
     -----
@@ -159,12 +180,9 @@ def passive_joint_arm(**params: float) -> MultibodyModel:
     ``f = (h (2 q1' q2' + q2'^2), -h q1'^2 - k q2 - d q2')``; ``B = (1, 0)``. The energy
     ``q'^T M q' / 2 + k q2^2 / 2`` is conserved for ``d = 0``, ``u = 0`` (tested).
     """
-    unknown = sorted(set(params) - set(ARM_NOMINAL))
-    if unknown:
-        raise ModelError(
-            f"passive_joint_arm: unknown parameter(s) {unknown}; known: {sorted(ARM_NOMINAL)}"
-        )
-    vals = {**ARM_NOMINAL, **params}
+    if output not in ("tip_angle", "joint_velocity"):
+        raise ModelError(f"output must be 'tip_angle' or 'joint_velocity', got {output!r}")
+    vals = {"l1": l1, "l2": l2, "m1": m1, "m2": m2, "J1": J1, "k": k, "d": d}
     vals = {n: _value(n, x, positive=n != "d") for n, x in vals.items()}
     sym = {n: ca.SX.sym(n) for n in vals}
     l1, l2, m1, m2, J1, k, d = (sym[n] for n in ("l1", "l2", "m1", "m2", "J1", "k", "d"))
@@ -184,10 +202,10 @@ def passive_joint_arm(**params: float) -> MultibodyModel:
         M,
         f,
         ca.vertcat(1, 0),
-        arm_tip_angle(q[0], q[1], l1, l2),
+        arm_tip_angle(q[0], q[1], l1, l2) if output == "tip_angle" else v[0],
         params=[(sym[n], vals[n]) for n in vals],
         name="passive_joint_arm",
         coordinate_names=("q1", "q2"),
         input_names=("torque",),
-        output_names=("tip_angle",),
+        output_names=("tip_angle",) if output == "tip_angle" else ("q1_dot",),
     )
