@@ -266,7 +266,9 @@ class Problem:
         st = solver.stats()
         w = np.array(sol["x"]).reshape(-1)
         nc = len(self.specs)
-        x = w[:nc] * self.scale
+        # IPOPT may end a hair outside a bound (its bound relaxation): clip back
+        lo, hi = [s.lower for s in self.specs], [s.upper for s in self.specs]
+        x = np.clip(w[:nc] * self.scale, lo, hi)
         status = str(st.get("return_status", "unknown"))
         ok = bool(st.get("success", False)) or status == "Solved_To_Acceptable_Level"
         return FitOutcome(
