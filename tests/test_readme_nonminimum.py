@@ -12,7 +12,7 @@ from tests.test_readme import _env, _run_lines, _section
 def test_readme_non_minimum_phase_commands_run(tmp_path):
     sec = _section("## Non-minimum-phase outputs")
     _run_lines(re.findall(r"```sh\n(.*?)```", sec, flags=re.S)[0], tmp_path)
-    for name in ("nmp", "nmp_pre"):
+    for name in ("nmp", "nmp_pre", "arm"):
         run = json.loads((tmp_path / "runs" / name / "run.json").read_text())
         assert run["status"] == "ok"
     cmd = (
