@@ -15,7 +15,7 @@ turn the system into
 
     y^{(r)} = R\\,\\xi + S\\,\\eta + \\Gamma u, \\qquad \\eta' = Q\\,\\eta + P\\,\\xi .
 
-For ``r = 1``: ``y' = R y + S eta + Gamma u``, ``eta' = Q eta + P y`` (SPEC §5).
+For ``r = 1``: ``y' = R y + S eta + Gamma u``, ``eta' = Q eta + P y``.
 ``eta' = Q eta`` (the output held at zero) are the zero dynamics; the eigenvalues of
 ``Q`` are the invariant zeros of ``(A, B, C)``. With all of them in the open left half
 plane the system is minimum phase, and the servo-constraint (inverse-model) feedforward

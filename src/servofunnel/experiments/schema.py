@@ -28,7 +28,7 @@
     funnel = { type = "exponential", s = 5.0, q = 0.3, c = 0.3 }
 
 Every key, its type, default and accepted range is in :data:`EXPERIMENT`;
-``servofunnel validate FILE`` prints the resolved file, ``docs/experiment-file.md`` is
+``servofunnel validate FILE`` prints the resolved file; the reference of every key is
 generated from the schema by :func:`~servofunnel.config.schema.describe`.
 """
 
@@ -167,8 +167,8 @@ _FEEDFORWARD = Section(
         "method": Field(str, "euler", choices=("euler", "bdf2"), doc="DAE discretisation"),
         "table_rate": Field(float, None, gt=0, doc="Hz, rate of the lookup table (default: rate)"),
         "interpolation": Field(str, "hold", choices=("hold", "linear"), doc="table read-out"),
-        "f_act": Field(float, 1.0, doc="actuator scale (SPEC P_ffw sets)"),
-        "f_fric": Field(float, 0.0, doc="friction offset (SPEC P_ffw sets)"),
+        "f_act": Field(float, 1.0, doc="actuator scale (the paper's P_ffw sets)"),
+        "f_fric": Field(float, 0.0, doc="friction offset (the paper's P_ffw sets)"),
         "friction_mode": Field(
             str,
             "constant",
@@ -255,7 +255,7 @@ _FEEDBACK = Variant(
                 ),
                 "max_gain": Field(float, 1e3, gt=1, doc="gain cap at the boundary"),
             },
-            doc="funnel controller, relative degree one (SPEC section 4)",
+            doc="funnel controller, relative degree one (the paper's)",
         ),
         "sampled_funnel": Section(
             {
@@ -281,11 +281,11 @@ _FEEDBACK = Variant(
                         ),
                     },
                     optional=True,
-                    doc="worst-case design (SPEC A.2): beta from the bounds unless given, "
+                    doc="worst-case design (Lanza et al.): beta from the bounds unless given, "
                     "and the sampling time checked against tau_max",
                 ),
             },
-            doc="sampled-data funnel controller (SPEC A.2, servofunnel.core.feedback.sampled)",
+            doc="sampled-data funnel controller (Lanza et al., servofunnel.core.feedback.sampled)",
         ),
         "funnel_r": Section(
             {
@@ -298,7 +298,7 @@ _FEEDBACK = Variant(
                 ),
                 "max_gain": Field(float, 1e3, gt=1, doc="clamp of every alpha"),
             },
-            doc="funnel controller of relative degree r (SPEC A.1, servofunnel.core.feedback."
+            doc="funnel controller of relative degree r (Berger et al., servofunnel.core.feedback."
             "higher_order), output derivatives estimated",
         ),
     },

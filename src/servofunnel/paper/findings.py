@@ -6,7 +6,7 @@ experiments (``ffw_P1_1kHz`` ... ``combined_P6_2kHz``, see
 :class:`Finding` whose ``holds`` is decided by a criterion stated in its docstring, and
 whose ``evidence`` gives the numbers the verdict rests on. The only text written by hand
 is the paper's own statements (:data:`PAPER_TABLE` and the ``statement`` of each finding,
-quoted or restated from the paper, SPEC section 7).
+quoted or restated from the paper's experiments).
 
 The thresholds of the criteria are module constants, chosen before looking at the runs
 from what the paper's sentence means, and documented where they are defined.
@@ -74,7 +74,7 @@ FB6_RUNS: tuple[str, str] = ("fb_P6_1kHz", "fb_P6_2kHz")
 COMBINED_RUNS: tuple[str, str] = ("combined_P6_1kHz", "combined_P6_2kHz")
 """P_fb6 + P_ffw5: online feedforward at 1 kHz, lookup table at 2 kHz."""
 PAPER_RUNS: tuple[str, ...] = FFW_RUNS + FB_RUNS + FB6_RUNS + COMBINED_RUNS
-"""Every run of the paper (SPEC section 7); other shipped experiments go beyond it."""
+"""Every run of the paper (the paper's experiments); other shipped experiments go beyond it."""
 
 FALLBACK_FRACTION = 0.1
 """F1: 'falls back towards zero speed' = mean measured speed over the last second of the run
@@ -106,7 +106,7 @@ class Finding:
     id : str
         Short identifier (``"F1"`` ... ``"F14"``).
     statement : str
-        What the paper reports (restated from the paper, SPEC section 7).
+        What the paper reports (restated from the paper's experiments).
     holds : bool
         Whether the runs show it, by the criterion in the finding's function.
     evidence : str

@@ -37,8 +37,8 @@ _FIGURE_CAPTIONS: dict[str, str] = {
     "performance_transient": "Transient regime: e_sum_t over u_sum_t, one marker per run.",
     "performance_stationary": "Stationary regime: e_sum_s over sigma2_s(u), one marker per run.",
     "sensitivity": "Sensitivity: which finding holds with one bench value changed at a time.",
-    "group_sampled": "Beyond the paper: sampled-data funnel controller (SPEC A.2), P_fb6 funnel.",
-    "group_higher_order": "Beyond the paper: angle output, relative degree two (SPEC A.1).",
+    "group_sampled": "Beyond the paper: sampled-data funnel (Lanza et al.), P_fb6 funnel.",
+    "group_higher_order": "Beyond the paper: angle output, relative degree two (Berger et al.).",
     "group_learning": "Beyond the paper: feedforward parameters learned during the run.",
 }
 

@@ -1,6 +1,6 @@
 """``servofunnel reproduce``: every run of the paper on the simulated bench, and the report.
 
-:func:`reproduce` runs the shipped experiment files (SPEC section 7) in a process pool,
+:func:`reproduce` runs the shipped experiment files (the paper's experiments) in a process pool,
 writes each run directory, draws the paper's figures from the runs, evaluates the paper's
 findings (:mod:`servofunnel.paper.findings`) and its qualitative table, runs a one-at-a-time
 sensitivity study over the bench values the paper does not give, and writes

@@ -1,4 +1,4 @@
-"""Performance metrics of sampled signals (SPEC §8).
+"""Performance metrics of sampled signals (the paper's metrics).
 
 All functions are pure functions of arrays sampled on a time grid ``t`` (shape ``(N,)``).
 Signals are scalar (shape ``(N,)``) or vector valued (shape ``(N, m)``); for vector signals

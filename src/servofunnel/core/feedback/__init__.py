@@ -2,11 +2,11 @@
 
 * :mod:`.funnel`: funnel functions ``psi(t)`` (the paper's exponential funnel and its
   parameter sets, constant and user-defined funnels);
-* :mod:`.controller`: the funnel controller for relative degree one (SPEC section 4);
-* :mod:`.higher_order`: the funnel controller of any relative degree (SPEC A.1), with
+* :mod:`.controller`: the funnel controller for relative degree one (the paper's);
+* :mod:`.higher_order`: the funnel controller of any relative degree (Berger et al. 2021), with
   measured or observer-estimated output derivatives (:class:`HigherOrderFunnelController`;
   ``FunnelControllerR`` is its deprecated name);
-* :mod:`.sampled`: the sampled-data (zero-order-hold) funnel controller (SPEC A.2) and its
+* :mod:`.sampled`: the sampled-data (zero-order-hold) funnel controller (Lanza et al.) and its
   design helper.
 """
 

@@ -1,6 +1,6 @@
 """The funnel controller for systems of relative degree one (the paper's feedback part).
 
-The law (SPEC section 4, MIMO with the Euclidean norm)
+The paper's law (MIMO with the Euclidean norm)
 
 .. math::
 

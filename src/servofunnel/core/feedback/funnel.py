@@ -1,13 +1,13 @@
 """Funnel functions ``psi(t)``: the prescribed, time-varying bound on the tracking error.
 
-The funnel controller keeps ``||e(t)|| < psi(t)``; the theory (SPEC section 4) asks for
+The funnel controller keeps ``||e(t)|| < psi(t)``; the theory asks for
 ``psi`` bounded, Lipschitz, with ``inf psi > 0``. Like references, funnel functions have a
 numpy face (``psi(t)``, ``psi.derivative(t, order)``) and a symbolic face
 (``psi.symbolic(t)``, a CasADi ``SX`` expression, or ``None`` for user callables, which
 then take the slow path in compiled code: values computed in numpy and passed in).
 
 The paper's funnel is ``psi(t) = s exp(-q t) + c`` (:class:`ExponentialFunnel`) with the
-parameter sets of SPEC section 4 in :data:`PAPER_FUNNELS` (:func:`paper_funnel`).
+the paper's parameter sets in :data:`PAPER_FUNNELS` (:func:`paper_funnel`).
 """
 
 from __future__ import annotations
@@ -291,7 +291,7 @@ class CallableFunnel(Funnel):
         return out
 
 
-#: The paper's funnel parameter sets ``(s, q, c)`` (SPEC section 4); ``P_fb6`` is the
+#: The paper's funnel parameter sets ``(s, q, c)``; ``P_fb6`` is the
 #: aggressive one that went unstable in feedback-only operation.
 PAPER_FUNNELS: dict[str, tuple[float, float, float]] = {
     "P_fb1": (5.0, 0.1, 0.3),

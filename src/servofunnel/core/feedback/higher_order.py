@@ -1,4 +1,4 @@
-"""Funnel control of any relative degree (SPEC Appendix A.1), MIMO.
+"""Funnel control of any relative degree (Berger, Ilchmann and Ryan 2021), MIMO.
 
 For an output of relative degree ``r`` (``y^(r) = f(x) + G(x) u`` with ``G`` sign definite)
 the error variables are built recursively from the error ``e = y - y_ref`` and its first
@@ -13,7 +13,7 @@ the error variables are built recursively from the error ``e = y - y_ref`` and i
 In continuous time every ``||w_k(t)||`` stays below 1 if it starts below 1; in particular
 ``||e(t)|| < psi(t)``. For ``r = 1`` the law is ``-scale * psi e / (psi^2 - ||e||^2)``, the
 paper's law (:class:`~servofunnel.core.feedback.FunnelController`) divided by ``psi(t)``
-(SPEC A.1 calls them equal; they differ by this positive factor, which keeps the funnel
+(the literature calls them equal; they differ by this positive factor, which keeps the funnel
 property); ``scale = psi`` would give the paper's law exactly.
 
 Reference and output derivatives
@@ -122,7 +122,7 @@ def funnel_alpha(s: ca.SX, max_gain: ca.SX | float) -> ca.SX:
 def error_variables(
     derivs: list[ca.SX], psi: ca.SX, max_gain: ca.SX | float
 ) -> tuple[list[ca.SX], ca.SX]:
-    """Return the error variables ``w_1 .. w_r`` of SPEC A.1 and the ``outside`` flag.
+    """Return the error variables ``w_1 .. w_r`` and the ``outside`` flag.
 
     Parameters
     ----------
@@ -289,7 +289,7 @@ class DerivativeObserver:
 
 
 class ErrorVariableController(SampledController):
-    """The error variables of SPEC A.1 and a subclass's input law ``u(w_r)``.
+    """The error variables of Berger et al. (2021) and a subclass's input law ``u(w_r)``.
 
     Builds ``e, e', ..., e^(r-1)`` (measured or estimated by :class:`DerivativeObserver`)
     and the error variables of :func:`error_variables`; a subclass adds only its input law
@@ -487,7 +487,7 @@ class ErrorVariableController(SampledController):
 
 
 class HigherOrderFunnelController(ErrorVariableController):
-    """Funnel controller of relative degree ``r`` (SPEC A.1): ``u = -scale alpha(||w_r||^2) w_r``.
+    """Funnel controller of relative degree ``r``: ``u = -scale alpha(||w_r||^2) w_r``.
 
     Parameters
     ----------

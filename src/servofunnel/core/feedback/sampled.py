@@ -1,4 +1,4 @@
-"""Sampled-data (zero-order-hold) funnel control (SPEC Appendix A.2), relative degree 1 and 2.
+"""Sampled-data (zero-order-hold) funnel control (Lanza et al.), relative degree 1 and 2.
 
 Measurements only at ``t_k = k tau``; with the error variable ``w_r(t_k)`` formed from the
 samples as in A.1 (:mod:`servofunnel.core.feedback.higher_order`: ``w_1 = e / psi``,
@@ -106,7 +106,7 @@ def _lambda(value, name: str) -> float:
 
 @dataclass(frozen=True)
 class SampledFunnelDesign:
-    """The numbers of the sampled-data design (SPEC A.2).
+    """The numbers of the sampled-data design (Lanza et al.).
 
     Attributes
     ----------
@@ -246,7 +246,7 @@ def sampled_funnel_design(
 
 
 class SampledFunnelController(ErrorVariableController):
-    """Sampled-data funnel controller (SPEC A.2), relative degree 1 or 2.
+    """Sampled-data funnel controller (Lanza et al.), relative degree 1 or 2.
 
     ``u_k = 0`` if ``||w_r(t_k)|| < lambda``, else ``-sign beta w_r / ||w_r||^2``, held over
     the sample (the simulator's zero-order hold). A drop-in feedback part of

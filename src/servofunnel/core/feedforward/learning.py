@@ -1,6 +1,6 @@
-"""Learning feedforward, safeguarded by the funnel (SPEC section 10).
+"""Learning feedforward, safeguarded by the funnel (beyond the paper).
 
-The paper tunes the feedforward's two factors by hand (SPEC section 3):
+The paper tunes the feedforward's two factors by hand:
 ``u = f_act u_ffw + f_fric + u_fb``. :class:`LearningFeedforward` estimates them online
 instead, from the data the loop already has, while a funnel feedback keeps the error in
 its funnel whatever the current estimate is:

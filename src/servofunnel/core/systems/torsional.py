@@ -1,4 +1,4 @@
-"""The paper's test bench: a two-flywheel torsional oscillator (SPEC §5).
+"""The paper's test bench: a two-flywheel torsional oscillator.
 
 Two flywheels (inertias ``I1``, ``I2``) on an elastic shaft (stiffness ``k``, damping
 ``d``); the torque ``u`` acts on flywheel 1:
@@ -27,7 +27,7 @@ from servofunnel.core.model import ModelError, MultibodyModel
 
 __all__ = ["TORSIONAL_NOMINAL", "torsional_oscillator", "torsional_reduced_linear"]
 
-#: Nominal parameters of the bench (SPEC §5): kg m^2, kg m^2, N m/rad, N m s/rad.
+#: Nominal parameters of the bench (the paper's): kg m^2, kg m^2, N m/rad, N m s/rad.
 TORSIONAL_NOMINAL = MappingProxyType({"I1": 0.136, "I2": 0.12, "k": 33.6, "d": 0.016})
 
 #: ``(dphi, phi1', phi2') = W (phi1, phi2, phi1', phi2')``: removes the rigid-body rotation.
@@ -114,7 +114,7 @@ def torsional_oscillator(
 def torsional_reduced_linear(
     I1: float = 0.136, I2: float = 0.12, k: float = 33.6, d: float = 0.016
 ) -> LinearSystem:
-    """The reduced linear model of SPEC §5, ``x = (dphi, phi1', phi2')``, ``y = phi1'``.
+    """The paper's reduced linear model, ``x = (dphi, phi1', phi2')``, ``y = phi1'``.
 
     Derived, not typed: the 4-state linearisation of :func:`torsional_oscillator`
     (``x4 = (phi1, phi2, phi1', phi2')``) has the rigid-body rotation ``(1, 1, 0, 0)`` in

@@ -60,7 +60,7 @@ class Actuator:
     gain : float or sequence of float
         Torque per input unit (N m per unit), finite and non-zero; one value or one per
         input. Default 12.5 N m per unit: the hypothesis ``1 / f_act`` of the paper's best
-        feedforward tuning ``P_ffw5`` (``f_act = 0.08``, SPEC section 9), i.e. the value
+        feedforward tuning ``P_ffw5`` (``f_act = 0.08``, an assumption), i.e. the value
         for which that tuning is an exact motor-constant compensation. It is an inference,
         not a measured constant.
     saturation : float or sequence of float or None

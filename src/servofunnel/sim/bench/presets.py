@@ -1,7 +1,7 @@
 """Ready-made benches: the paper's torsional oscillator as a documented digital twin.
 
 The paper gives the plant parameters but not the friction level, actuator constant,
-encoder resolution, velocity filter, delays, noise or input limits (SPEC section 9).
+encoder resolution, velocity filter, delays, noise or input limits.
 :func:`torsional_bench` models each of them explicitly. Every value it uses is listed in
 ``Bench.description`` with its unit and its *source*:
 
@@ -106,7 +106,7 @@ TORSIONAL_DEFAULTS: dict[str, tuple[Any, str, str]] = {
         12.5,
         "N m per input unit",
         "inferred: hypothesis 1/f_act = 1/0.08 of the best feedforward tuning P_ffw5 "
-        "(SPEC section 9), exact only if P_ffw5 is an exact motor-constant compensation",
+        "(not in the paper), exact only if P_ffw5 is an exact motor-constant compensation",
     ),
     "saturation": (
         10.0,
@@ -129,7 +129,7 @@ TORSIONAL_DEFAULTS: dict[str, tuple[Any, str, str]] = {
     "Fc": (
         2.0,
         "N m",
-        "inferred: hypothesis f_fric/f_act = 0.16/0.08 of P_ffw5 (SPEC section 9); Coulomb "
+        "inferred: hypothesis f_fric/f_act = 0.16/0.08 of P_ffw5 (not in the paper); Coulomb "
         "friction on phi1 (actuator bearing), direction opposite to the motion",
     ),
     "Fs": (
@@ -149,7 +149,7 @@ TORSIONAL_DEFAULTS: dict[str, tuple[Any, str, str]] = {
         "N m s/rad",
         "assumed: no bearing viscous friction identified; the shaft damping d is in the model",
     ),
-    # the paper: angular encoders plus filtering give the velocity (SPEC section 7)
+    # the paper: angular encoders plus filtering give the velocity
     "sensor": ("encoder", "-", "paper"),
     "counts_per_rev": (
         10000.0,

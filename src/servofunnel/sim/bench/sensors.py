@@ -12,7 +12,7 @@ the noise level can be swept without recompiling.
 
 :class:`EncoderVelocitySensor`
     The paper's bench measures angles with encoders and obtains the velocity by filtering
-    (resolution and filter unpublished, SPEC section 7). Per sample:
+    (resolution and filter unpublished). Per sample:
 
     1. **quantise**: ``c_k = floor(q_i(t_k) * cpr / (2 pi))`` counts. ``floor`` models an
        incremental encoder's counter: the count is the number of line edges passed, so
