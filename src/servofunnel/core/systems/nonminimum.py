@@ -13,20 +13,21 @@
     ``lam = 2``). Tested against the normal form
     (:func:`~servofunnel.core.normal_form.byrnes_isidori`).
 :func:`passive_joint_arm`
-    A nonlinear non-minimum-phase multibody system: the planar two-link manipulator with a
-    passive (spring-damper) second joint of Seifried (2012), *Two approaches for
-    feedforward control and optimal design of underactuated multibody systems*, Multibody
-    System Dynamics 27, 75-93, and Seifried (2014), *Dynamics of Underactuated Multibody
-    Systems*, Springer, Sect. 5.4; the stable-inversion BVP for it follows Brüls, Bastos
-    and Seifried (2013), *A stable inversion method for feedforward control of constrained
-    flexible multibody systems*, J. Comput. Nonlinear Dyn. 9(1). Two uniform rods move in
-    the horizontal plane (no gravity); joint 1 is driven by the torque ``u`` through a hub
-    of inertia ``J1``, joint 2 is passive with stiffness ``k`` and damping ``d``. The output
-    is the end effector's angle seen from the base,
-    ``y = q1 + atan2(l2 sin q2, l1 + l2 cos q2)``, relative degree 2; its zero dynamics are
-    unstable (the classic non-minimum-phase behaviour of a flexible arm's tip). The
-    parameter values are ours, of the size of a laboratory arm; the equations are the
-    textbook two-link equations (derivation in the function's notes).
+    A nonlinear non-minimum-phase multibody system: a planar two-link manipulator with a
+    passive (spring-damper) second joint, the example class of Seifried (2012), *Two
+    approaches for feedforward control and optimal design of underactuated multibody
+    systems*, Multibody System Dynamics 27, 75-93, and Seifried (2014), *Dynamics of
+    Underactuated Multibody Systems*, Springer; the stable-inversion BVP for such systems
+    follows Brüls, Bastos and Seifried (2013), *A stable inversion method for feedforward
+    control of constrained flexible multibody systems*, J. Comput. Nonlinear Dyn. 9(1).
+    Two uniform rods move in the horizontal plane (no gravity); joint 1 is driven by the
+    torque ``u`` through a hub of inertia ``J1``, joint 2 is passive with stiffness ``k``
+    and damping ``d``. The output is the end effector's angle seen from the base,
+    ``y = q1 + atan2(l2 sin q2, l1 + l2 cos q2)``, relative degree 2, with unstable zero
+    dynamics (the classic non-minimum-phase behaviour of a flexible arm's tip), or, for a
+    bench that measures the driven joint, its velocity ``q1'``. This is a variant, not a
+    copy: the parameter values (:data:`ARM_NOMINAL`) and the exact tip-angle output are
+    ours; the equations are the two-link equations derived in the function's notes.
 """
 
 from __future__ import annotations
