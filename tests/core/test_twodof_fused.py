@@ -19,7 +19,7 @@ from servofunnel import (
     paper_reference,
     torsional_oscillator,
 )
-from servofunnel.core.controller import NonFiniteMeasurement
+from servofunnel.core.controller import NonFiniteMeasurement, NonFiniteOutput
 from servofunnel.core.feedforward import FeedforwardTable
 from servofunnel.core.feedforward.newton import NewtonFailure
 from servofunnel.core.kernels import backend
@@ -171,4 +171,26 @@ def test_fused_table_read_out_is_bit_identical(interpolation):
         with pytest.raises(ValueError, match="table's span") as info:
             c.step((n + 3) * DT / 2, np.array([0.0]))
         msgs.append(str(info.value))
+    assert msgs[0] == msgs[1]
+
+
+def test_non_finite_table_value_is_reported_like_the_two_call_path():
+    ref = paper_reference()
+    traj = ServoConstraintFeedforward(torsional_oscillator(), ref, DT).solve(0.05)
+    traj.u[10, 0] = np.nan
+    msgs = []
+    for fused in (True, False):
+        fb = FunnelController(ref, ExponentialFunnel(5.0, 0.3, 0.3), on_boundary="saturate")
+        c = TwoDOFController(FeedforwardTable(traj), fb, f_act=0.08)
+        if not fused:
+            c._build_fused = lambda: None
+        c.reset(0.0, DT)
+        assert (c._fused is not None) == fused
+        for k in range(10):
+            c.step(k * DT, np.array([0.0]))
+        with pytest.raises(NonFiniteOutput, match="twodof_ffw") as info:
+            c.step(10 * DT, np.array([0.0]))
+        msgs.append(str(info.value))
+        with pytest.raises(NonFiniteMeasurement):
+            c.step(11 * DT, np.array([np.inf]))
     assert msgs[0] == msgs[1]

@@ -290,6 +290,7 @@ class TwoDOFController(SampledController):
         self._fused = None
         self._fused_args: tuple = ()
         self._law_fast = None
+        self._fused_runtime: tuple = ()
         model = getattr(feedforward, "model", None)
         if feedback is not None and model is not None:
             msg = relative_degree_mismatch(feedback, model)
@@ -468,11 +469,20 @@ class TwoDOFController(SampledController):
         self._fused_args = (table, ffw, ffw._u, self._w, self._y, lib)
         self._law_fast = fast
         fused = functools.partial(fn, ctypes.addressof(table))
-        # the base's step calls the fused function instead of the law's and no longer
-        # steps the feedforward through the signal's fill
+        self._take_over(fused)
+        return fused
+
+    def _take_over(self, fused) -> None:
+        """Make ``fused`` the base's compiled step.
+
+        The base's step then calls it instead of the law's, no longer steps the
+        feedforward through the signal's fill, and leaves the finiteness checks of ``t``
+        and ``y`` before the feedforward advances to the C call (bit 4).
+        """
         self._fast = fused
         self._rt = ()
-        return fused
+        self._fused_runtime = self._runtime
+        self._runtime = ()
 
     def _build_fused_table(self, table: FeedforwardTable, fast):
         """The fused step with a lookup table (:data:`_TABLE_C`)."""
@@ -500,8 +510,7 @@ class TwoDOFController(SampledController):
         self._fused_args = (ptrs, u, consts, self._w, self._y, lib)
         self._law_fast = fast
         fused = functools.partial(fn, ctypes.addressof(ptrs))
-        self._fast = fused
-        self._rt = ()
+        self._take_over(fused)
         return fused
 
     def _flags(self, t: float, flags: int) -> None:
@@ -510,7 +519,14 @@ class TwoDOFController(SampledController):
             flags = self._fused_flags(t, flags)
             if not flags:
                 return
-        super()._flags(t, flags)
+        if self._fused is None:
+            super()._flags(t, flags)
+            return
+        self._runtime = self._fused_runtime  # the names in the base's messages
+        try:
+            super()._flags(t, flags)
+        finally:
+            self._runtime = ()
 
     def _fused_flags(self, t: float, flags: int) -> int:
         """Handle a declined fused step (16, 32) or a recovery (64); the law's flags."""
