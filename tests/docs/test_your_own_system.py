@@ -46,6 +46,7 @@ def test_the_guide_runs_as_written(tmp_path, monkeypatch):
     assert run["status"] == "ok"
     assert run["config"]["model"]["system"] == "three_mass_chain"
     assert run["meta"]["bench"]["friction[0].Fc"]["value"] == 0.5
+    assert run["meta"]["feedforward_estimate"]["error_estimate_max"] > 0  # the text says so
     report = outs[-1]
     assert "| 0.00179 | 2 | 1 |" in report  # the file's scale held for both seeds
     assert "| 0.0286 | 2 | 0 |" in report
