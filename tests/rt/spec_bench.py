@@ -99,6 +99,7 @@ class SpecBench(threading.Thread):
         self.u = [0.0] * m  # input held
         self.echo = [0.0] * m  # input over the last interval
         self.got = None  # command accepted for sample `sent`
+        self.last_cmd = -1  # seq of the last command accepted
         self.held_last = False
         self.tripped = False
         self.stopped = False
@@ -216,8 +217,8 @@ class SpecBench(threading.Thread):
                 self.got = u
             return
         if flags & STOP:
-            if "strict_stop" in self.broken and self.got is not None:
-                return
+            if "strict_stop" in self.broken and seq <= self.last_cmd:
+                return  # version 1's literal rule: STOP only for a seq not yet commanded
             self.counts["stop"] += 1
             self.stopped = True
             return
@@ -228,6 +229,7 @@ class SpecBench(threading.Thread):
         fresh = seq == self.sent and self.got is None
         if fresh or (seq == self.sent and "accept_duplicate" in self.broken):
             self.got = u
+            self.last_cmd = seq
             self.last_valid = time.monotonic()
         elif seq < self.sent and "accept_late" in self.broken:
             self.got = u

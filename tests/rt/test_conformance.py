@@ -26,9 +26,11 @@ def outcomes(results):
     return {r.rule: r.outcome for r in results}
 
 
-def check(bench, end="stop"):
+def check(bench, end="stop", samples=100):
     try:
-        return outcomes(run_check(("127.0.0.1", bench.port), end=end, samples=100, timeout=TIMEOUT))
+        return outcomes(
+            run_check(("127.0.0.1", bench.port), end=end, samples=samples, timeout=TIMEOUT)
+        )
     finally:
         bench.halt = True
         bench.join(5)
@@ -83,8 +85,10 @@ def test_every_rule_has_a_broken_variant():
 def test_kit_catches_the_broken_bench(broken):
     polled = broken == "polled_unasked"
     end = "watchdog" if "watchdog" in broken or "trip" in broken else "stop"
-    b = spec_bench.start(polled=polled, broken=(broken,))
-    got = check(b, end)
+    # 200 Hz and 300 samples: each injected case happens three times, 5 ms before the next
+    # sample, so that a loaded machine does not make every instance arrive late
+    b = spec_bench.start(rate=200.0, polled=polled, broken=(broken,))
+    got = check(b, end, samples=300)
     failed = {r for r, o in got.items() if o == "FAIL"}
     assert failed & CAUGHT_BY[broken], (broken, got)
 

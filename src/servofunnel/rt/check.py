@@ -340,7 +340,17 @@ def _hello_repeat(kit: _Kit, busy: socket.socket, k: int) -> None:
 
 
 def _stop(kit: _Kit, d: _Drive, k: int) -> None:
-    d.answer(k, _value(k, kit.m))
+    # STOP for a sample whose command the bench has applied (seen: the next measurement is
+    # not HELD), the case a literal reading of the version-1 acceptance rule dropped
+    for _ in range(50):
+        d.answer(k, _value(k, kit.m))
+        meas = d.next(k + 1)
+        if meas is None or meas[2] & P.MEAS_END:
+            kit.verdict("stop-accepted", False, "the run ended before the STOP could be sent")
+            return
+        if not meas[2] & P.MEAS_HELD:
+            break
+        k = meas[0]
     kit.send(kit.command(k, np.zeros(kit.m), P.CMD_STOP | P.CMD_ZERO))
     end = None
     t_end = time.monotonic() + kit.timeout

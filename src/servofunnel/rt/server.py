@@ -555,7 +555,7 @@ def serve(
                 b.tx(b.packer.buffer)
         if b.tripped and status == "ok":
             status = "watchdog"
-        elif b.stop and status == "ok":
+        elif b.stop and status == "ok" and b.k < n:  # a STOP after the last sample: ok
             status = "controller_stop"
             log.event(
                 Event(
