@@ -20,6 +20,11 @@ as not identifiable from these runs.
 
 from __future__ import annotations
 
+import atexit
+import functools
+import os
+import shutil
+import tempfile
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -31,6 +36,15 @@ from servofunnel.ident.model import THETA, TwinModel
 from servofunnel.ident.params import ParamSpec, bench_key
 
 __all__ = ["SINGULAR", "FitOutcome", "Problem"]
+
+
+@functools.cache
+def _jit_dir() -> str:
+    """A private directory for CasADi's JIT files (its default is the working directory),
+    removed when the process exits."""
+    d = tempfile.mkdtemp(prefix="servofunnel-jit-")
+    atexit.register(shutil.rmtree, d, True)
+    return d + os.sep
 
 #: relative eigenvalue of the normalised Fisher information below which it is near-singular
 SINGULAR = 1e-8
@@ -148,7 +162,9 @@ class Problem:
         }
         if jit:
             opts.update(
-                jit=True, compiler="shell", jit_options={"flags": ["-O1"], "verbose": False}
+                jit=True,
+                compiler="shell",
+                jit_options={"flags": ["-O1"], "verbose": False, "directory": _jit_dir()},
             )
         if hessian == "limited-memory":
             opts["ipopt"]["hessian_approximation"] = "limited-memory"
