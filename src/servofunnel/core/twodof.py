@@ -10,8 +10,9 @@ sample, or read from a precomputed :class:`~servofunnel.core.feedforward.Feedfor
 ``u_fb`` from a feedback controller such as
 :class:`~servofunnel.core.feedback.FunnelController`. Either part may be omitted.
 
-The tuning factors are the paper's (SPEC §3): ``f_act`` scales the nominal torque to the
-actuator's input unit, ``f_fric`` is a constant offset compensating Coulomb friction.
+The tuning factors are the paper's (its feedforward tuning sets): ``f_act`` scales the
+nominal torque to the actuator's input unit, ``f_fric`` is a constant offset compensating
+Coulomb friction.
 The paper writes ``f_fric`` as a constant, and so does this class by default
 (``friction_mode="constant"``); physically it compensates friction *in the direction of
 motion*, which ``friction_mode="reference"`` implements as
@@ -203,7 +204,7 @@ class TwoDOFController(SampledController):
         Feedback controller with a ``reference`` attribute (e.g. ``FunnelController``);
         its law becomes part of this controller's law, its ``on_boundary`` policy applies.
     f_act : float
-        Actuator scale applied to ``u_ffw`` (SPEC §3, P_ffw sets). Default 1.
+        Actuator scale applied to ``u_ffw`` (the paper's P_ffw sets). Default 1.
     f_fric : float
         Friction offset added when a feedforward is present. Default 0.
     friction_mode : {"constant", "reference"}
