@@ -27,15 +27,26 @@ DT = 1e-3
 
 
 class Feedforward:
-    """Counts its steps (an online feedforward has ``solve`` and ``step``)."""
+    """Counts its steps; an online feedforward by the core's ``Feedforward`` protocol."""
+
+    m = 1
+    dt = DT
+    last_iterations = 0
 
     def __init__(self):
         self.steps = 0
 
-    def solve(self):  # pragma: no cover - only its presence matters
+    @property
+    def t(self):
+        return self.steps * DT
+
+    def reset(self, t0=None):  # pragma: no cover - only its presence matters
+        self.steps = 0
+
+    def solve(self, t_end):  # pragma: no cover - only its presence matters
         raise AssertionError
 
-    def step(self):
+    def step(self, t=None):
         self.steps += 1
 
 

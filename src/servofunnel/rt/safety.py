@@ -39,6 +39,7 @@ import numpy as np
 from servofunnel.core.controller import NonFiniteMeasurement, NonFiniteOutput
 from servofunnel.core.feedback import FunnelViolation
 from servofunnel.core.feedforward import NewtonFailure
+from servofunnel.core.protocols import is_online
 from servofunnel.rt import protocol as P
 from servofunnel.rt.transport import RTRunError
 from servofunnel.sim.results import Event
@@ -105,7 +106,7 @@ class SafetyOptions:
 def _online_feedforward(ctrl: Any) -> Any:
     """The controller's feedforward if it is solved online (stepped once per sample)."""
     ffw = getattr(ctrl, "feedforward", None)
-    return ffw if ffw is not None and callable(getattr(ffw, "solve", None)) else None
+    return ffw if is_online(ffw) else None
 
 
 class SafetyLayer:
