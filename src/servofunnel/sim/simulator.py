@@ -4,7 +4,8 @@ Sampling semantics
 ------------------
 This module owns the one definition (also in ``docs/architecture.md``; the real-time
 loop in :mod:`servofunnel.rt` follows it). Samples are taken at ``t_k = k * dt``,
-``k = 0 .. N-1`` with ``N = round(duration / dt) + 1``. At every ``t_k``, in this order:
+``k = 0 .. N-1`` with ``N = round(duration / dt) + 1`` (with pre-actuation,
+``run(t_pre=...)``, ``k`` starts at ``-ceil(t_pre / dt)``). At every ``t_k``, in this order:
 
 1. **measure** - the sensor chain reads the plant's continuous state at ``t_k`` and
    produces ``y_k`` (quantisation, finite-difference velocity, filter, noise);
