@@ -41,3 +41,37 @@ def test_rt_loop_runs_the_exported_step(exported, tmp_path):
             py.feedforward.step()
         k_next = k + 1
         assert py.step(k * ex.dt, np.array([yk]))[0] == uk, k
+
+
+def test_rt_command_runs_the_exported_package(exported, tmp_path):
+    """``servofunnel rt FILE --exported DIR``: the same loop, the C step, a complete run."""
+    from servofunnel.rt.log import load_log
+    from tests.rt.rt_procs import start_rt
+
+    ex = exported("combined_P6_1kHz")
+    bench, port = start_bench(tmp_path / "twin", "--duration", "1")
+    try:
+        rt = start_rt(tmp_path / "rt", port, "--duration", "1", "--exported", str(ex.directory))
+        out, _ = rt.communicate(timeout=120)
+    finally:
+        bench.wait(30)
+    assert rt.returncode == 0, out
+    log = load_log(tmp_path / "rt")
+    assert log.status == "ok" and len(log.t) == 1001, (log.status, len(log.t))
+    assert log.meta["controller_code"] == str(ex.directory)
+
+
+def test_rt_refuses_a_package_exported_for_another_rate(exported, tmp_path):
+    import subprocess
+    import sys
+
+    ex = exported("combined_P6_1kHz")
+    p = subprocess.run(
+        [sys.executable, "-m", "servofunnel.cli.rt", "rt", "combined_P6_2kHz", "--bench",
+         "udp://127.0.0.1:9", "--out", str(tmp_path / "rt"), "--exported", str(ex.directory)],
+        capture_output=True, text=True, timeout=120,
+    )
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and "exported for a period of 0.001 s" in lines[0], p.stderr
+    assert not (tmp_path / "rt").exists()

@@ -68,6 +68,14 @@ def add_rt_commands(subparsers: Any) -> None:
     r.add_argument("--bench", required=True, metavar="udp://HOST:PORT", help="the bench's address")
     r.add_argument("--bind", default=None, metavar="HOST:PORT", help="local address (default: any)")
     r.add_argument(
+        "--exported",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="run the exported C step of this package (servofunnel export) instead of the "
+        "Python controller; its sampling period must be the experiment's",
+    )
+    r.add_argument(
         "--self-clocked",
         action="store_true",
         help="keep the period here (absolute deadlines) and request measurements",
@@ -208,6 +216,20 @@ def _exit(status: str) -> int:
     return exit_code(status)
 
 
+def _exported(directory: Path, rate: float):
+    """The exported C controller of ``directory``, checked against the experiment's rate."""
+    from servofunnel.errors import UserError
+    from servofunnel.export.native import ExportedController, load_manifest
+
+    dt = float(load_manifest(directory)["dt"])
+    if abs(dt * rate - 1.0) > 1e-12:
+        raise UserError(
+            f"--exported {directory}: exported for a period of {dt:g} s, the experiment runs "
+            f"at {rate:g} Hz (period {1.0 / rate:g} s); export it from the same experiment"
+        )
+    return ExportedController(directory)
+
+
 def cmd_rt(a: argparse.Namespace) -> int:
     """Handle ``servofunnel rt``.
 
@@ -246,12 +268,13 @@ def cmd_rt(a: argparse.Namespace) -> int:
         bind=bind,
         key=_key(a),
     )
-    ctrl = build_controller(cfg)
+    ctrl = _exported(a.exported, exp.rate) if a.exported else build_controller(cfg)
     meta = {
         "name": exp.name,
         "config": cfg,
         "transient": list(cfg["transient"]),
         "stationary": list(cfg["stationary"]),
+        "controller_code": str(a.exported) if a.exported else "python",
     }
     print(f"{exp.name}: controller at {exp.rate:g} Hz -> {a.bench}", flush=True)
     res, report = run_controller(
