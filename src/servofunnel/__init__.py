@@ -43,10 +43,14 @@ from servofunnel.core.feedback import (
 )
 from servofunnel.core.feedforward import (
     FeedforwardTable,
+    HeldInputFeedforward,
+    IllPosedOutput,
     InconsistentInitialValues,
     LearningFeedforward,
     NewtonFailure,
     ServoConstraintFeedforward,
+    StableInversionFeedforward,
+    UnstableZeroDynamics,
 )
 from servofunnel.core.linear import LinearSystem
 from servofunnel.core.model import ModelError, MultibodyModel
@@ -54,9 +58,13 @@ from servofunnel.core.normal_form import byrnes_isidori
 from servofunnel.core.protocols import Controller, Feedforward, FeedforwardLookup
 from servofunnel.core.reference import (
     CallableReference,
+    ChirpReference,
     ConstantReference,
+    MultisineReference,
     PolynomialTransition,
     Reference,
+    SineReference,
+    SplineReference,
     paper_reference,
 )
 from servofunnel.core.systems import (
@@ -76,6 +84,8 @@ _SIM = {
     "Result": "servofunnel.sim.results",
     "Bench": "servofunnel.sim.bench",
     "torsional_bench": "servofunnel.sim.bench",
+    "identify": "servofunnel.ident",
+    "export_controller": "servofunnel.export",
 }
 __getattr__, __dir__ = lazy_exports(__name__, _SIM, globals())
 
@@ -83,6 +93,7 @@ __all__ = [
     "Bench",
     "BenchTwin",
     "CallableReference",
+    "ChirpReference",
     "ConstantFunnel",
     "ConstantReference",
     "Controller",
@@ -93,13 +104,16 @@ __all__ = [
     "FunnelController",
     "FunnelControllerR",
     "FunnelViolation",
+    "HeldInputFeedforward",
     "HigherOrderFunnelController",
+    "IllPosedOutput",
     "InconsistentInitialValues",
     "LearningFeedforward",
     "LinearSystem",
     "MeasurementError",
     "ModelError",
     "MultibodyModel",
+    "MultisineReference",
     "NewtonFailure",
     "NonFiniteMeasurement",
     "NonFiniteOutput",
@@ -111,10 +125,16 @@ __all__ = [
     "SampledFunnelController",
     "ServoConstraintFeedforward",
     "Simulator",
+    "SineReference",
+    "SplineReference",
+    "StableInversionFeedforward",
     "TwoDOFController",
+    "UnstableZeroDynamics",
     "UserError",
     "__version__",
     "byrnes_isidori",
+    "export_controller",
+    "identify",
     "mass_spring_chain",
     "paper_funnel",
     "paper_reference",

@@ -80,4 +80,5 @@ class _LegacyFinder(importlib.abc.MetaPathFinder):
 def install() -> None:
     """Put the finder on ``sys.meta_path`` (once)."""
     if not any(isinstance(f, _LegacyFinder) for f in sys.meta_path):
-        sys.meta_path.append(_LegacyFinder())
+        sys.meta_path.insert(0, _LegacyFinder())  # before the path finders: an old
+        # submodule path (servofunnel.bench.presets) must not load a second copy of the module
