@@ -12,51 +12,27 @@ import importlib
 import inspect
 import re
 from dataclasses import is_dataclass
+from pathlib import Path
 
 import pytest
 
-MODULES = [
-    "servofunnel.core.model",
-    "servofunnel.core.normal_form",
-    "servofunnel.core.reference",
-    "servofunnel.core.feedback.funnel",
-    "servofunnel.core.feedback.controller",
-    "servofunnel.core.feedforward.servo",
-    "servofunnel.core.feedforward.table",
-    "servofunnel.core.twodof",
-    "servofunnel.core.kernels",
-    "servofunnel.core.blocks",
-    "servofunnel.core.systems.torsional",
-    "servofunnel.core.systems.chain",
-    "servofunnel.sim.bench.plant",
-    "servofunnel.sim.bench.friction",
-    "servofunnel.sim.bench.actuator",
-    "servofunnel.sim.bench.sensors",
-    "servofunnel.sim.bench.presets",
-    "servofunnel.sim.simulator",
-    "servofunnel.sim.metrics",
-    "servofunnel.sim.results",
-    "servofunnel.sim.files",
-    "servofunnel.core.feedback.sampled",
-    "servofunnel.core.feedback.higher_order",
-    "servofunnel.core.feedforward.learning",
-    "servofunnel.config.schema",
-    "servofunnel.experiments.build",
-    "servofunnel.paper.findings",
-    "servofunnel.paper.figures",
-    "servofunnel.paper.report",
-    "servofunnel.paper.reproduce",
-    "servofunnel.rt.protocol",
-    "servofunnel.rt.loop",
-    "servofunnel.rt.server",
-    "servofunnel.rt.timing",
-    "servofunnel.rt.log",
-    "servofunnel.studies.schema",
-    "servofunnel.studies.plan",
-    "servofunnel.studies.execute",
-    "servofunnel.studies.store",
-    "servofunnel.studies.report",
-]
+
+def _public_modules() -> list[str]:
+    """Every module of the package whose dotted path has no private component."""
+    import servofunnel
+
+    root = Path(servofunnel.__file__).parent
+    out = []
+    for path in sorted(root.rglob("*.py")):
+        rel = path.relative_to(root.parent).with_suffix("")
+        parts = [p for p in rel.parts if p != "__init__"]
+        if any(p.startswith("_") for p in parts) or parts[-1] == "__main__":
+            continue
+        out.append(".".join(parts))
+    return out
+
+
+MODULES = _public_modules()
 
 _SECTION = re.compile(r"^\s*(Parameters|Other Parameters)\s*\n\s*-{3,}\s*\n", re.M)
 _ATTRS = re.compile(r"^\s*(Attributes)\s*\n\s*-{3,}\s*\n", re.M)
@@ -103,7 +79,11 @@ def cases():
         for name in getattr(mod, "__all__", []):
             obj = getattr(mod, name)
             if inspect.isclass(obj):
-                if obj.__init__ is not object.__init__ and "__init__" in obj.__dict__:
+                if obj.__module__ != modname:  # checked where it is defined
+                    continue
+                protocol = getattr(obj, "_is_protocol", False)  # typing's synthetic __init__
+                own_init = obj.__init__ is not object.__init__ and "__init__" in obj.__dict__
+                if own_init and not protocol:
                     yield f"{modname}.{name}", obj.__init__, (obj.__doc__ or "", is_dataclass(obj))
                 for mname, meth in vars(obj).items():
                     if mname.startswith("_") or not inspect.isfunction(meth):

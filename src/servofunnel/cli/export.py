@@ -61,7 +61,21 @@ def add_export_command(subparsers: Any) -> None:
 
 
 def cmd_export(a: argparse.Namespace) -> int:
-    """Run ``servofunnel export`` (see :func:`add_export_command`)."""
+    """Run ``servofunnel export`` (see :func:`add_export_command`).
+
+    Parameters
+    ----------
+    a : argparse.Namespace
+        The parsed arguments of the ``export`` sub-command: the experiment ``file`` and its
+        ``overrides``, the output directory ``out``, the C symbol ``prefix``, the input
+        limits ``u_max`` and ``du_max``, the ``on_fault`` policy and the ``build`` and
+        ``fmu`` switches.
+
+    Returns
+    -------
+    int
+        The exit code, 0 once the package (and the requested library or FMUs) is written.
+    """
     import time
 
     from servofunnel.experiments.build import build_controller, load_experiment

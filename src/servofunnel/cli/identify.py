@@ -78,7 +78,21 @@ def _columns(items: list[str]) -> dict[str, str]:
 
 
 def cmd_identify(a: argparse.Namespace) -> int:
-    """Run ``identify`` and print the estimates; 0 ok, 1 flagged."""
+    """Run ``identify`` and print the estimates; 0 ok, 1 flagged.
+
+    Parameters
+    ----------
+    a : argparse.Namespace
+        The parsed arguments of the ``identify`` sub-command: the recorded ``runs``, the
+        ``params`` to estimate, the ``validate`` runs, the ``bench`` file, ``init`` and
+        ``bounds`` assignments, ``columns``, ``interval``, ``smoothing`` (comma-separated
+        positive numbers), ``hessian``, the output directory ``out`` and ``no_figure``.
+
+    Returns
+    -------
+    int
+        0 when the identification status is ``"ok"``, 1 when it is flagged.
+    """
     from servofunnel.ident import identify
     from servofunnel.ident.params import IdentError, parse_assignments, parse_bounds
 

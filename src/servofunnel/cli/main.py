@@ -192,7 +192,19 @@ def _warning_line(message, category, filename, lineno, file=None, line=None) -> 
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``servofunnel`` command."""
+    """Entry point of the ``servofunnel`` command.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The command-line arguments without the program name; ``None`` reads ``sys.argv``.
+
+    Returns
+    -------
+    int
+        The exit code: 0 success, 1 a run that did not succeed, 2 bad input (one line on
+        stderr), 130 interrupted, 141 the reader of stdout went away.
+    """
     import warnings
 
     warnings.showwarning = _warning_line

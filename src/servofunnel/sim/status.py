@@ -88,15 +88,63 @@ def _get(status: str) -> Status:
 
 
 def exit_code(status: str) -> int:
-    """The exit code of a command whose run ended with ``status``."""
+    """The exit code of a command whose run ended with ``status``.
+
+    Parameters
+    ----------
+    status : str
+        A run status, one of the keys of :data:`STATUSES`.
+
+    Returns
+    -------
+    int
+        0, 1 or 130, as in the table above.
+
+    Raises
+    ------
+    ValueError
+        If ``status`` is not a known status.
+    """
     return _get(status).exit
 
 
 def is_success(status: str) -> bool:
-    """Whether ``status`` is a normal end."""
+    """Whether ``status`` is a normal end.
+
+    Parameters
+    ----------
+    status : str
+        A run status, one of the keys of :data:`STATUSES`.
+
+    Returns
+    -------
+    bool
+        True for ``ok`` and ``controller_stop``.
+
+    Raises
+    ------
+    ValueError
+        If ``status`` is not a known status.
+    """
     return _get(status).success
 
 
 def message(status: str) -> str:
-    """One line describing ``status``."""
+    """One line describing ``status``.
+
+    Parameters
+    ----------
+    status : str
+        A run status, one of the keys of :data:`STATUSES`.
+
+    Returns
+    -------
+    str
+        The status's one-line message for the user.
+
+    Raises
+    ------
+    ValueError
+        If ``status`` is not a known status.
+    """
     return _get(status).message
