@@ -45,11 +45,33 @@ class Controller(ABC):
 
     @abstractmethod
     def reset(self, t0: float = 0.0, dt: float | None = None) -> None:
-        """Prepare a run starting at ``t0`` with sampling period ``dt``."""
+        """Prepare a run starting at ``t0`` with sampling period ``dt``.
+
+        Parameters
+        ----------
+        t0 : float, default 0.0
+            Start time of the run, in s.
+        dt : float, optional
+            Sampling (control) period in s, ``> 0`` (required by controllers that need
+            it); ``None`` leaves it unset.
+        """
 
     @abstractmethod
     def step(self, t: float, y: np.ndarray) -> np.ndarray:
-        """Return the input for ``[t, t + dt)`` given the measurement ``y`` at ``t``."""
+        """Return the input for ``[t, t + dt)`` given the measurement ``y`` at ``t``.
+
+        Parameters
+        ----------
+        t : float
+            Sample instant in s.
+        y : numpy.ndarray
+            Measured outputs at ``t``, shape ``(m,)``.
+
+        Returns
+        -------
+        numpy.ndarray
+            The input held on ``[t, t + dt)``, shape ``(m,)``.
+        """
 
     @property
     @abstractmethod
@@ -61,6 +83,16 @@ class Controller(ABC):
 
         The block's ``inp`` is the measurement ``y_k`` (m entries), its ``out`` the input
         ``u_k`` (m entries), its ``log`` the signals named ``log_names`` in that order.
+
+        Parameters
+        ----------
+        dt : float
+            Sampling period in s (> 0) the block is built for.
+
+        Returns
+        -------
+        SampleBlock or None
+            The block, or ``None`` when the controller has no symbolic form (the default).
         """
         return None
 
@@ -99,13 +131,42 @@ class Feedforward(Protocol):
         ...
 
     def reset(self, t0: float | None = None) -> None:
-        """Restart the online solve (at ``t0`` if given)."""
+        """Restart the online solve (at ``t0`` if given).
+
+        Parameters
+        ----------
+        t0 : float, optional
+            New start time in s; ``None`` restarts at the solver's own start time.
+        """
 
     def step(self, t: float | None = None) -> np.ndarray:
-        """Solve ``t_n -> t_{n+1}``; ``t`` (if given) must equal :attr:`t`; return ``u_n``."""
+        """Solve ``t_n -> t_{n+1}``; ``t`` (if given) must equal :attr:`t`; return ``u_n``.
+
+        Parameters
+        ----------
+        t : float, optional
+            The caller's sample instant in s, checked against :attr:`t`; ``None`` skips
+            the check.
+
+        Returns
+        -------
+        numpy.ndarray
+            The feedforward input ``u_n``, shape ``(m,)``.
+        """
 
     def solve(self, t_end: float) -> Any:
-        """Solve offline on ``t0 .. t_end`` (a trajectory with ``t``, ``u``, ``iterations``)."""
+        """Solve offline on ``t0 .. t_end`` (a trajectory with ``t``, ``u``, ``iterations``).
+
+        Parameters
+        ----------
+        t_end : float
+            End time of the grid in s (>= the start time).
+
+        Returns
+        -------
+        object
+            The trajectory, with arrays ``t``, ``u`` and ``iterations``.
+        """
 
 
 @runtime_checkable
@@ -136,5 +197,18 @@ def is_online(feedforward: Any) -> bool:
 
 
 def expand_names(base: str, k: int) -> list[str]:
-    """Return ``[base]`` for ``k == 1`` and ``[base[0], base[1], ...]`` otherwise."""
+    """Return ``[base]`` for ``k == 1`` and ``[base[0], base[1], ...]`` otherwise.
+
+    Parameters
+    ----------
+    base : str
+        The signal name, e.g. ``"u"``.
+    k : int
+        Number of entries of the signal (>= 1).
+
+    Returns
+    -------
+    list of str
+        ``k`` flattened names.
+    """
     return [base] if k == 1 else [f"{base}[{i}]" for i in range(k)]

@@ -184,7 +184,15 @@ class OpenLoopInput(Controller):
         return f"OpenLoopInput({self.signal!r})"
 
     def reset(self, t0: float = 0.0, dt: float | None = None) -> None:
-        """Nothing to reset (the command depends on ``t`` only)."""
+        """Nothing to reset (the command depends on ``t`` only).
+
+        Parameters
+        ----------
+        t0 : float, default 0.0
+            Start time of the run in s (unused).
+        dt : float, optional
+            Sampling period in s (unused).
+        """
         self._last["u"][:] = 0.0
 
     def step(self, t: float, y: np.ndarray) -> np.ndarray:

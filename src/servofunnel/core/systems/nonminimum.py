@@ -124,6 +124,22 @@ def arm_tip_angle(q1, q2, l1: float, l2: float):
     """The end effector's angle seen from the base, ``q1 + atan2(l2 sin q2, l1 + l2 cos q2)``.
 
     Works on numpy arrays and CasADi expressions alike.
+
+    Parameters
+    ----------
+    q1 : float, numpy.ndarray or casadi.SX or casadi.MX
+        Angle of the actuated first link, in rad.
+    q2 : float, numpy.ndarray or casadi.SX or casadi.MX
+        Angle of the passive second link relative to the first, in rad.
+    l1 : float
+        Length of the first link, in m (> 0).
+    l2 : float
+        Length of the second link, in m (> 0).
+
+    Returns
+    -------
+    numpy.ndarray or casadi.SX or casadi.MX
+        The tip angle in rad, of the same kind as the inputs.
     """
     if isinstance(q1, (ca.SX, ca.MX)) or isinstance(q2, (ca.SX, ca.MX)):
         return q1 + ca.atan2(l2 * ca.sin(q2), l1 + l2 * ca.cos(q2))
