@@ -39,6 +39,7 @@ from servofunnel.core.feedback import (
     HigherOrderFunnelController,
     SampledFunnelController,
     paper_funnel,
+    propose_funnel,
     sampled_funnel_design,
 )
 from servofunnel.core.feedforward import (
@@ -69,6 +70,7 @@ from servofunnel.core.reference import (
 )
 from servofunnel.core.systems import (
     mass_spring_chain,
+    three_mass_chain,
     torsional_oscillator,
     torsional_reduced_linear,
 )
@@ -138,8 +140,10 @@ __all__ = [
     "mass_spring_chain",
     "paper_funnel",
     "paper_reference",
+    "propose_funnel",
     "sampled_funnel_design",
     "simulate",
+    "three_mass_chain",
     "torsional_bench",
     "torsional_oscillator",
     "torsional_reduced_linear",

@@ -35,6 +35,12 @@ from servofunnel.core.feedback.sampled import (
     SamplingTimeWarning,
     sampled_funnel_design,
 )
+from servofunnel.core.feedback.tuning import (
+    FunnelProposal,
+    TuningTry,
+    derivative_noise,
+    propose_funnel,
+)
 
 __all__ = [
     "PAPER_FUNNELS",
@@ -47,15 +53,19 @@ __all__ = [
     "FunnelController",
     "FunnelControllerR",
     "FunnelError",
+    "FunnelProposal",
     "FunnelViolation",
     "HigherOrderFunnelController",
     "SampledFunnelController",
     "SampledFunnelDesign",
     "SamplingTimeError",
     "SamplingTimeWarning",
+    "TuningTry",
+    "derivative_noise",
     "error_variables",
     "funnel_alpha",
     "funnel_law",
     "paper_funnel",
+    "propose_funnel",
     "sampled_funnel_design",
 ]

@@ -1,4 +1,4 @@
-"""Ready-made models: the paper's torsional oscillator, a mass-spring chain, planar cranes,
+"""Ready-made models: the paper's torsional oscillator, mass-spring chains, planar cranes,
 non-minimum-phase examples (relocated-output oscillator, passive-joint arm)."""
 
 from servofunnel.core.systems.chain import chain_flat_input, chain_flat_state, mass_spring_chain
@@ -9,6 +9,7 @@ from servofunnel.core.systems.nonminimum import (
     passive_joint_arm,
     torsional_relocated,
 )
+from servofunnel.core.systems.three_mass import three_mass_chain
 from servofunnel.core.systems.torsional import (
     TORSIONAL_NOMINAL,
     torsional_oscillator,
@@ -26,6 +27,7 @@ __all__ = [
     "passive_joint_arm",
     "planar_crane",
     "planar_crane_flat",
+    "three_mass_chain",
     "torsional_oscillator",
     "torsional_reduced_linear",
     "torsional_relocated",
