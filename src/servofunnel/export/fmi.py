@@ -39,14 +39,50 @@ def fmi_headers() -> Path:
 
 
 def platform_dir(version: str) -> str:
-    """The binaries folder: ``linux64`` style for FMI 2.0, ``x86_64-linux`` for 3.0."""
+    """The binaries folder: ``linux64`` style for FMI 2.0, ``x86_64-linux`` for 3.0.
+
+    Parameters
+    ----------
+    version : str
+        FMI version, ``"2.0"`` or ``"3.0"`` (any other value is treated as 3.0).
+
+    Returns
+    -------
+    str
+        The folder name under ``binaries/`` for this platform, as fmpy names it.
+    """
     import fmpy
 
     return fmpy.platform if version == "2.0" else fmpy.platform_tuple
 
 
 def variable(name, vr, kind, causality, variability, *, initial=None, start=None, desc=""):
-    """One scalar variable (``kind`` "Real" or "Integer"), written per FMI version later."""
+    """One scalar variable (``kind`` "Real" or "Integer"), written per FMI version later.
+
+    Parameters
+    ----------
+    name : str
+        Variable name, e.g. ``"y[0]"`` or ``"fb.k"``.
+    vr : int
+        Value reference (>= 0), unique within the FMU.
+    kind : str
+        ``"Real"`` or ``"Integer"`` (``Float64`` / ``Int32`` in FMI 3.0).
+    causality : str
+        FMI causality: ``"input"``, ``"output"`` or ``"parameter"``.
+    variability : str
+        FMI variability: ``"continuous"``, ``"discrete"``, ``"tunable"`` or ``"fixed"``.
+    initial : str, optional
+        FMI ``initial`` attribute (``"exact"``, ``"calculated"``, ...); omitted if ``None``.
+    start : str or int or float, optional
+        Start value written as is; omitted if ``None``.
+    desc : str, default ""
+        Description; omitted if empty.
+
+    Returns
+    -------
+    dict
+        The fields above, read by :func:`model_description`.
+    """
     return {
         "name": name,
         "vr": vr,
@@ -72,7 +108,33 @@ def _attrs(v: dict) -> str:
 
 
 def model_description(version, name, ident, guid, variables, dt, stop, desc) -> str:
-    """``modelDescription.xml`` for FMI ``version`` "2.0" or "3.0" (co-simulation)."""
+    """``modelDescription.xml`` for FMI ``version`` "2.0" or "3.0" (co-simulation).
+
+    Parameters
+    ----------
+    version : str
+        ``"2.0"`` or ``"3.0"`` (any other value writes 3.0).
+    name : str
+        ``modelName``.
+    ident : str
+        ``modelIdentifier``: the name of the shared library and the C symbol prefix.
+    guid : str
+        The ``guid`` (2.0) or ``instantiationToken`` (3.0).
+    variables : list of dict
+        Scalar variables made by :func:`variable`; the outputs are listed in the model
+        structure.
+    dt : float
+        The fixed communication step size in s (> 0), also the default experiment's step.
+    stop : float
+        Stop time of the default experiment, in s.
+    desc : str
+        Model description.
+
+    Returns
+    -------
+    str
+        The XML document.
+    """
     outs = [v for v in variables if v["causality"] == "output"]
     common = (
         f'modelName="{escape(name)}" description="{escape(desc)}" '

@@ -263,7 +263,35 @@ def write_package(
     du_max: float = math.inf,
     on_fault: str = "stop",
 ) -> Path:
-    """Write the C package of ``spec`` into ``out`` (see :func:`export_controller`)."""
+    """Write the C package of ``spec`` into ``out`` (see :func:`export_controller`).
+
+    Parameters
+    ----------
+    spec : ControllerSpec
+        The controller's CasADi functions and dimensions.
+    out : str or os.PathLike
+        Output directory, created if missing.
+    prefix : str, default "sfc"
+        Lower-case C identifier prefixed to every symbol (``<prefix>_step``).
+    u_max : float, default inf
+        Default command limit of the safety policy, in input units (> 0; ``inf`` for none).
+    du_max : float, default inf
+        Default rate limit of the safety policy, in input units per s (> 0; ``inf`` for
+        none).
+    on_fault : {"hold", "zero", "stop"}, default "stop"
+        Default fault policy.
+
+    Returns
+    -------
+    pathlib.Path
+        The output directory.
+
+    Raises
+    ------
+    ExportError
+        If ``prefix``, ``u_max``, ``du_max`` or ``on_fault`` is out of range, or ``out``
+        cannot be created.
+    """
     try:
         from importlib.metadata import version
 

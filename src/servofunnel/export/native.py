@@ -37,7 +37,19 @@ F_NEWTON = 512
 
 
 def find_compiler(cxx: bool = False) -> str | None:
-    """The C (or C++) compiler to use: ``$CC``/``$CXX``, else ``cc``/``gcc`` (``c++``/``g++``)."""
+    """The C (or C++) compiler to use: ``$CC``/``$CXX``, else ``cc``/``gcc`` (``c++``/``g++``).
+
+    Parameters
+    ----------
+    cxx : bool, default False
+        Look for a C++ compiler (``$CXX``, ``c++``, ``g++``, ``clang++``) instead of a C one
+        (``$CC``, ``cc``, ``gcc``, ``clang``).
+
+    Returns
+    -------
+    str or None
+        The compiler command, or ``None`` if none is on the ``PATH``.
+    """
     env = os.environ.get("CXX" if cxx else "CC")
     if env and shutil.which(env.split()[0]):
         return env
@@ -49,6 +61,16 @@ def find_compiler(cxx: bool = False) -> str | None:
 
 def load_manifest(directory: str | os.PathLike[str]) -> dict[str, Any]:
     """The ``manifest.json`` of an exported package.
+
+    Parameters
+    ----------
+    directory : str or os.PathLike
+        The package directory written by :func:`~servofunnel.export.export_controller`.
+
+    Returns
+    -------
+    dict
+        The parsed manifest (format ``servofunnel-c-export/1``).
 
     Raises
     ------
@@ -349,5 +371,16 @@ class ExportedController:
         return self._views
 
     def sample_block(self, dt: float) -> None:
-        """No symbolic form (compiled C): the simulator calls :meth:`step` from Python."""
+        """No symbolic form (compiled C): the simulator calls :meth:`step` from Python.
+
+        Parameters
+        ----------
+        dt : float
+            Sampling period in s (unused).
+
+        Returns
+        -------
+        None
+            Always.
+        """
         return None

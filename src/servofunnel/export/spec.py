@@ -63,10 +63,47 @@ class ControllerSpec:
         Names of ``log_fb``.
     funnel : tuple of float
         Default ``(s, q, c)``.
+    funnel_kind : {"exponential", "constant"}
+        Shape of the funnel radius: ``psi = s exp(-q t) + c`` or ``psi = c``.
+    f_act : float
+        Actuator scaling of the feedforward input (the paper's tuning factor).
+    f_fric : float
+        Friction offset added with the feedforward, in input units.
+    friction_mode : {"constant", "reference"}
+        ``f_fric`` added as is, or as ``f_fric * sign(y_ref(t))``.
     log_names : tuple of str
         The controller's log, in the Python controller's order.
     log_sources : list of str
         C expression of each log entry (filled by the generator's conventions).
+    iters_index : int
+        Index in ``log_names`` of ``newton_iters`` (-1 when there is none).
+    ffw_res, ffw_jac : casadi.Function or None
+        Residual and Jacobian of the online feedforward's step
+        ``f(z, hist, coef, t, yr, dt, p)`` (online mode only).
+    ffw_st0 : numpy.ndarray or None
+        Initial history of the online feedforward, ``[q0, v0, q0, v0, u0]``.
+    ffw_rs : numpy.ndarray or None
+        Row scaling of the feedforward residual.
+    ffw_p : numpy.ndarray or None
+        Model parameters of the feedforward (one zero when it has none).
+    ffw_bdf2 : bool
+        Whether the feedforward's ``method`` is ``"bdf2"`` (else ``"euler"``).
+    nq : int
+        Number of coordinates ``n`` of the feedforward model (0 without one).
+    nz : int
+        Size of the Newton unknown of one feedforward step (``2 n + m`` by default).
+    n_yr : int
+        Number of reference entries the residual reads (its input ``yr``).
+    max_iter : int
+        Newton iteration limit per step (>= 1).
+    tol : float
+        Newton tolerance on the scaled residual (> 0).
+    table_u : numpy.ndarray or None
+        Feedforward table, shape ``(N, m)`` (table mode only).
+    table_t0, table_dt, table_t_end : float
+        Start time, grid spacing and end time of the table, in s.
+    table_linear : bool
+        ``interpolation == "linear"`` of the table (else ``"hold"``).
     """
 
     name: str
