@@ -782,22 +782,13 @@ class Simulator:
         if "y_ref" in signals and "y_true" in signals:
             signals["e_true"] = signals["y_true"] - signals["y_ref"]
         if not self.stop_on_exit and "outside" in signals and len(t):
-            crossings = _funnel_crossings(np.asarray(t), signals)
+            crossings = _funnel_crossings(np.asarray(t), signals, self.controller)
             events.extend(crossings)
             if crossings and status == "ok":
                 status = "left_funnel"
         elif status == "left_funnel" and len(t):
-            e = np.atleast_2d(signals["e"].T).T
-            psi = signals.get("psi", np.full(len(t), np.nan))
-            events.append(
-                Event(
-                    t=float(t[-1]),
-                    kind="left_funnel",
-                    message=f"|e| = {np.linalg.norm(e[-1]):.6g} reached psi = {psi[-1]:.6g} "
-                    f"at t = {t[-1]:.6g} s",
-                    values={"e_norm": float(np.linalg.norm(e[-1])), "psi": float(psi[-1])},
-                )
-            )
+            msg, values = _exit_description(np.asarray(t), signals, len(t) - 1, self.controller)
+            events.append(Event(t=float(t[-1]), kind="left_funnel", message=msg, values=values))
         if status == "diverged" and len(t):
             yt = np.atleast_2d(signals["y_true"].T).T
             events.append(
@@ -978,10 +969,41 @@ def _vector(value: Any, name: str) -> np.ndarray | None:
     return arr
 
 
-def _funnel_crossings(t: np.ndarray, signals: dict[str, np.ndarray]) -> list[Event]:
+def _exit_description(
+    t: np.ndarray, signals: dict[str, np.ndarray], k: int, controller: Any
+) -> tuple[str, dict[str, float]]:
+    """Message and values of a funnel exit at sample ``k``: the controller names the error
+    variable that reached its bound (``||w_3|| = 1`` for a higher-order funnel), else
+    ``||e||`` against ``psi``."""
+    e = np.asarray(signals["e"]).reshape(len(t), -1)
+    psi = np.asarray(signals.get("psi", np.full(len(t), np.nan))).reshape(len(t), -1)[:, 0]
+    values = {"e_norm": float(np.linalg.norm(e[k])), "psi": float(psi[k])}
+    describe = getattr(controller, "violation", None)
+    if callable(describe):
+        at_k = {n: np.asarray(v).reshape(len(t), -1)[k] for n, v in signals.items()}
+        try:
+            v = describe(float(t[k]), signals=at_k)
+        except (KeyError, IndexError, TypeError, ValueError):  # signals it does not log
+            v = None
+        if v is not None and getattr(v, "variable", "||e||") != "||e||":
+            values.update(value=float(v.value), bound=float(v.bound))
+            return (
+                f"{v.variable} = {v.value:.6g} reached its bound {v.bound:.6g} at "
+                f"t = {t[k]:.6g} s (|e| = {values['e_norm']:.6g}, psi = {values['psi']:.6g})",
+                values,
+            )
+    return (
+        f"|e| = {values['e_norm']:.6g} reached psi = {values['psi']:.6g} at t = {t[k]:.6g} s",
+        values,
+    )
+
+
+def _funnel_crossings(
+    t: np.ndarray, signals: dict[str, np.ndarray], controller: Any = None
+) -> list[Event]:
     """Every exit from the funnel (``left_funnel``) and re-entry (``reentered_funnel``).
 
-    Uses the controller's ``outside`` flag; ``e`` and ``psi`` give the values reported.
+    Uses the controller's ``outside`` flag; the controller names the variable at an exit.
     """
     out = np.asarray(signals["outside"]).reshape(len(t), -1)[:, 0] != 0.0
     prev = np.concatenate([[False], out[:-1]])
@@ -991,7 +1013,7 @@ def _funnel_crossings(t: np.ndarray, signals: dict[str, np.ndarray]) -> list[Eve
     for k in np.flatnonzero(out != prev):
         en, pk, tk = float(np.linalg.norm(e[k])), float(psi[k]), float(t[k])
         if out[k]:
-            kind, msg = "left_funnel", f"|e| = {en:.6g} reached psi = {pk:.6g} at t = {tk:.6g} s"
+            kind, msg = "left_funnel", _exit_description(t, signals, int(k), controller)[0]
             msg += " (the run continued: stop_on_exit = false)"
         else:
             kind, msg = "reentered_funnel", f"|e| = {en:.6g} back below psi = {pk:.6g}"
