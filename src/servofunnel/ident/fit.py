@@ -52,7 +52,31 @@ SINGULAR = 1e-8
 
 @dataclass
 class FitOutcome:
-    """One solve for one delay."""
+    """One solve for one delay.
+
+    Attributes
+    ----------
+    delay : int
+        Input delay in samples (>= 0) the solve assumed.
+    theta : numpy.ndarray
+        The full physical parameter vector, in ``THETA`` order.
+    values : dict of str to float
+        Fitted canonical parameter name -> value, in physical units.
+    cost : float
+        Mean squared normalised output error at the solution.
+    status : str
+        IPOPT's return status.
+    success : bool
+        Whether IPOPT reported success.
+    iterations : int
+        IPOPT iterations.
+    x_nodes : numpy.ndarray
+        Fitted node states of the shooting intervals, shape ``(n_x, J)``.
+    wall : float
+        Wall time of the solve, in s.
+    notes : list of str
+        Remarks for the user.
+    """
 
     delay: int
     theta: np.ndarray  # full physical vector (THETA order)
@@ -85,6 +109,12 @@ class Problem:
         ``eps`` of the smoothed friction (rad/s).
     jit : bool
         Compile the NLP's functions to C (faster solves, a few seconds to build).
+    hessian : {"exact", "limited-memory", "gauss-newton"}
+        IPOPT's Hessian: exact second derivatives, its L-BFGS approximation (history 20),
+        or the Gauss-Newton matrix of the output residual.
+    substeps : int, optional
+        Runge-Kutta substeps per sample of the twin (default: the bench's), see
+        :class:`~servofunnel.ident.model.TwinModel`.
     """
 
     def __init__(
@@ -212,7 +242,19 @@ class Problem:
         return ca.vertcat(*parts)
 
     def theta_full(self, x: np.ndarray) -> np.ndarray:
-        """The physical vector (THETA order) for fitted values ``x`` (physical units)."""
+        """The physical vector (THETA order) for fitted values ``x`` (physical units).
+
+        Parameters
+        ----------
+        x : numpy.ndarray
+            Values of the fitted parameters, in the order of ``specs``, physical units.
+
+        Returns
+        -------
+        numpy.ndarray
+            The full vector, fixed entries from the ``[bench]`` values (``Fs`` tied to
+            ``Fc`` when neither is given nor fitted).
+        """
         th = self.theta0.copy()
         for i, s in enumerate(self.specs):
             th[THETA.index(bench_key(s.name))] = x[i]
@@ -222,7 +264,22 @@ class Problem:
 
     # --------------------------------------------------------------------- data
     def data(self, delay: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """``U, Ym, Wt`` for one delay (flattened interval-major), and the output scale."""
+        """``U, Ym, Wt`` for one delay (flattened interval-major), and the output scale.
+
+        Parameters
+        ----------
+        delay : int
+            Input delay in samples (>= 0): the input acting on ``[t_k, t_{k+1})`` is
+            ``u_{k-delay}``.
+
+        Returns
+        -------
+        U, Ym, Wt : numpy.ndarray
+            Applied inputs, measured outputs and residual weights
+            ``1 / (std(y) sqrt(n_valid))``, each ``(J * L,)`` (zero past a segment's end).
+        float
+            The output scale ``std(y)`` over the valid samples (1 if it is zero).
+        """
         L, J = self.L, self.J
         U, Ym, Wt = np.zeros((J, L)), np.zeros((J, L)), np.zeros((J, L))
         ua = [applied_input(r, delay) for r in self.records]
@@ -236,7 +293,20 @@ class Problem:
         return U.reshape(-1), Ym.reshape(-1), Wt.reshape(-1), sy
 
     def initial_nodes(self, Ym: np.ndarray, U: np.ndarray) -> np.ndarray:
-        """Node states from the data: both velocities = the measured output, no twist."""
+        """Node states from the data: both velocities = the measured output, no twist.
+
+        Parameters
+        ----------
+        Ym : numpy.ndarray
+            Measured outputs as returned by :meth:`data`, ``(J * L,)``.
+        U : numpy.ndarray
+            Applied inputs as returned by :meth:`data`, ``(J * L,)`` (starts the lag state).
+
+        Returns
+        -------
+        numpy.ndarray
+            Initial node states, shape ``(n_x, J)``.
+        """
         m = self.model
         S = np.zeros((m.n_x, self.J))
         y0 = Ym.reshape(self.J, self.L)[:, 0]
@@ -301,7 +371,20 @@ class Problem:
 
     # --------------------------------------------------------------- statistics
     def statistics(self, out: FitOutcome) -> dict[str, Any]:
-        """Standard errors, correlation and identifiability at a solution (see module doc)."""
+        """Standard errors, correlation and identifiability at a solution (see module doc).
+
+        Parameters
+        ----------
+        out : FitOutcome
+            A solution of :meth:`solve`.
+
+        Returns
+        -------
+        dict
+            ``per_record`` (NRMSE of each record), ``std_error``, ``correlation``,
+            ``residual_std``, ``n_samples``, ``condition``, ``relative_eigenvalues`` and
+            ``near_singular`` (weakly identified directions).
+        """
         m, specs = self.model, self.specs
         nc, nx = len(specs), m.n_x
         th_s = ca.MX.sym("th", nc)

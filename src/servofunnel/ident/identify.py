@@ -81,7 +81,21 @@ class Identification:
 
 
 def nrmse(y: np.ndarray, y_sim: np.ndarray) -> float:
-    """``rms(y - y_sim) / std(y)`` over the samples where both are finite."""
+    """``rms(y - y_sim) / std(y)`` over the samples where both are finite.
+
+    Parameters
+    ----------
+    y : numpy.ndarray
+        Measured output, shape ``(N,)``.
+    y_sim : numpy.ndarray
+        Simulated output on the same samples, shape ``(N,)``.
+
+    Returns
+    -------
+    float
+        The normalised RMS error (the RMS itself when ``std(y) == 0``); NaN when fewer
+        than two samples are finite in both.
+    """
     ok = np.isfinite(y) & np.isfinite(y_sim)
     if ok.sum() < 2:
         return math.nan

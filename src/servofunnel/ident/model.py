@@ -128,7 +128,19 @@ class TwinModel:
         return ca.Function("twin_sample", [x, u, th], [ca.vertcat(*parts), y_k])
 
     def interval(self, length: int) -> ca.Function:
-        """``Phi(x0, U (length,), theta) -> (x_end, Y (length,))``: ``length`` samples."""
+        """``Phi(x0, U (length,), theta) -> (x_end, Y (length,))``: ``length`` samples.
+
+        Parameters
+        ----------
+        length : int
+            Number of samples of the interval (>= 1).
+
+        Returns
+        -------
+        casadi.Function
+            The map from the initial state, the inputs and ``theta`` (``THETA`` order) to
+            the final state and the outputs.
+        """
         acc = self.F.mapaccum("twin_acc", int(length), [0], [0])
         x0 = ca.MX.sym("x0", self.n_x)
         U = ca.MX.sym("U", 1, int(length))

@@ -65,6 +65,16 @@ _ALIASES = {v: k for k, v in CONTINUOUS.items()}
 def canonical_name(name: str) -> str:
     """The canonical parameter name of ``name`` (a canonical name or its ``[bench]`` key).
 
+    Parameters
+    ----------
+    name : str
+        One of :data:`PARAMETERS` or its ``[bench]`` key; surrounding blanks are ignored.
+
+    Returns
+    -------
+    str
+        The canonical name.
+
     Raises
     ------
     IdentError
@@ -79,7 +89,23 @@ def canonical_name(name: str) -> str:
 
 
 def bench_key(name: str) -> str:
-    """The ``[bench]`` key (``torsional_bench`` keyword) of a canonical name."""
+    """The ``[bench]`` key (``torsional_bench`` keyword) of a canonical name.
+
+    Parameters
+    ----------
+    name : str
+        A canonical name, one of :data:`PARAMETERS`.
+
+    Returns
+    -------
+    str
+        The ``[bench]`` key (``"delay"`` for the delay).
+
+    Raises
+    ------
+    KeyError
+        If ``name`` is not canonical.
+    """
     return "delay" if name == "delay" else CONTINUOUS[name]
 
 
