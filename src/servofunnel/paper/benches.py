@@ -338,7 +338,19 @@ def update_readme(path: str | os.PathLike[str], paragraph: str) -> bool:
 
 
 def readme_block(path: str | os.PathLike[str]) -> str | None:
-    """The paragraph currently between the markers of the README at ``path``."""
+    """The paragraph currently between the markers of the README at ``path``.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The README file (UTF-8).
+
+    Returns
+    -------
+    str or None
+        The text between :data:`README_BEGIN` and :data:`README_END`, or ``None`` if the
+        markers are absent.
+    """
     text = Path(path).read_text(encoding="utf-8")
     m = re.search(re.escape(README_BEGIN) + r"\n(.*?)\n" + re.escape(README_END), text, re.S)
     return m.group(1) if m else None
@@ -418,7 +430,18 @@ def draw_side_figures(side: SideBySide, figdir: str | os.PathLike[str]) -> dict[
 
 
 def side_by_side_rows(side: SideBySide) -> list[tuple[str, str, str, str]]:
-    """``(id, statement, documented verdict, second verdict)`` per finding."""
+    """``(id, statement, documented verdict, second verdict)`` per finding.
+
+    Parameters
+    ----------
+    side : SideBySide
+        The paper's runs and robust findings on the documented and the second bench.
+
+    Returns
+    -------
+    list of tuple of str
+        One row per finding, in the paper's order.
+    """
     return [
         (a.id, a.statement, a.verdict, b.verdict)
         for a, b in zip(side.documented, side.second, strict=True)
@@ -427,7 +450,18 @@ def side_by_side_rows(side: SideBySide) -> list[tuple[str, str, str, str]]:
 
 def table_rows(side: SideBySide) -> list[tuple[str, list[str]]]:
     """The paper's qualitative table on both benches (seed 0): per rate, per column,
-    ``"<documented agreement> / <second agreement>"``."""
+    ``"<documented agreement> / <second agreement>"``.
+
+    Parameters
+    ----------
+    side : SideBySide
+        The paper's runs and robust findings on the documented and the second bench.
+
+    Returns
+    -------
+    list of (str, list of str)
+        Per sampling rate of the table, its cells in :data:`TABLE_COLUMNS` order.
+    """
     from servofunnel.paper.findings import TABLE_RATES, compare_table
 
     maps = [
@@ -441,7 +475,18 @@ def table_rows(side: SideBySide) -> list[tuple[str, list[str]]]:
 
 
 def side_by_side_markdown(side: SideBySide) -> str:
-    """The findings of both benches and the second bench's values, as Markdown."""
+    """The findings of both benches and the second bench's values, as Markdown.
+
+    Parameters
+    ----------
+    side : SideBySide
+        The paper's runs and robust findings on the documented and the second bench.
+
+    Returns
+    -------
+    str
+        The Markdown document (ends with a newline).
+    """
     rec = side.record
     lines = [
         f"# The documented and the {side.label} bench",
@@ -463,7 +508,21 @@ def side_by_side_markdown(side: SideBySide) -> str:
 
 
 def side_by_side_html(side: SideBySide, figures: Mapping[str, Path]) -> str:
-    """The report's section on both benches (findings, values, key figures), as HTML."""
+    """The report's section on both benches (findings, values, key figures), as HTML.
+
+    Parameters
+    ----------
+    side : SideBySide
+        The paper's runs and robust findings on the documented and the second bench.
+    figures : Mapping of str to pathlib.Path
+        PNG figures by key; those whose key starts with ``"<label>_"`` (the second
+        bench's label) are embedded inline.
+
+    Returns
+    -------
+    str
+        The HTML fragment.
+    """
     import base64
     import html
 
