@@ -279,7 +279,18 @@ class Evaluation:
         return score([self.seeds[s] for s in sorted(self.seeds)])
 
     def n_holds(self, fid: str) -> int:
-        """On how many evaluated seeds finding ``fid`` holds."""
+        """On how many evaluated seeds finding ``fid`` holds.
+
+        Parameters
+        ----------
+        fid : str
+            A finding id, one of :data:`FINDING_IDS`.
+
+        Returns
+        -------
+        int
+            The number of seeds without an error on which the finding holds.
+        """
         return sum(bool(r["holds"].get(fid)) for r in self.seeds.values() if not r.get("error"))
 
     def robust(self) -> dict[str, bool]:

@@ -120,7 +120,19 @@ class Axis:
         return bool(self.choices)
 
     def value(self, x: float) -> Any:
-        """The value at unit-cube coordinate ``x`` in ``[0, 1]`` (clipped)."""
+        """The value at unit-cube coordinate ``x`` in ``[0, 1]`` (clipped).
+
+        Parameters
+        ----------
+        x : float
+            Coordinate; values outside ``[0, 1]`` are clipped to it.
+
+        Returns
+        -------
+        object
+            A choice of a discrete axis (``[0, 1]`` split into equal intervals), else a
+            float in ``[low, high]``, linear or logarithmic in ``x``.
+        """
         x = min(max(float(x), 0.0), 1.0)
         if self.discrete:
             return self.choices[min(int(x * len(self.choices)), len(self.choices) - 1)]
@@ -129,7 +141,24 @@ class Axis:
         return float(self.low + x * (self.high - self.low))
 
     def coordinate(self, value: Any) -> float:
-        """The unit-cube coordinate of ``value`` (the middle of a choice's interval)."""
+        """The unit-cube coordinate of ``value`` (the middle of a choice's interval).
+
+        Parameters
+        ----------
+        value : object
+            One of :attr:`choices` for a discrete axis, else a number (``> 0`` on a log
+            axis); values outside ``[low, high]`` give coordinates outside ``[0, 1]``.
+
+        Returns
+        -------
+        float
+            The inverse of :meth:`value`.
+
+        Raises
+        ------
+        ValueError
+            If ``value`` is not one of the choices of a discrete axis.
+        """
         if self.discrete:
             return (self.choices.index(value) + 0.5) / len(self.choices)
         if self.scale == "log":
@@ -157,7 +186,23 @@ class Space:
         return tuple(a.key for a in self.axes)
 
     def point(self, x: Sequence[float]) -> dict[str, Any]:
-        """Axis values at unit-cube point ``x`` (one coordinate per axis)."""
+        """Axis values at unit-cube point ``x`` (one coordinate per axis).
+
+        Parameters
+        ----------
+        x : sequence of float
+            One coordinate in ``[0, 1]`` per axis (clipped), in :attr:`axes` order.
+
+        Returns
+        -------
+        dict
+            Axis key -> value.
+
+        Raises
+        ------
+        CalibrationError
+            If ``x`` does not have one coordinate per axis.
+        """
         if len(x) != len(self.axes):
             raise CalibrationError(f"point: need {len(self.axes)} coordinates, got {len(x)}")
         return {a.key: a.value(xi) for a, xi in zip(self.axes, x, strict=True)}
@@ -199,12 +244,34 @@ class Space:
         return out
 
     def structure(self, point: Mapping[str, Any]) -> str:
-        """A label of the point's discrete choices (what changes the compiled code)."""
+        """A label of the point's discrete choices (what changes the compiled code).
+
+        Parameters
+        ----------
+        point : mapping
+            Axis key -> value (from :meth:`point`), with every discrete axis.
+
+        Returns
+        -------
+        str
+            ``"key=value,..."`` over the discrete axes, ``"-"`` if there are none.
+        """
         return ",".join(f"{a.key}={point[a.key]}" for a in self.axes if a.discrete) or "-"
 
 
 def bench_id(values: Mapping[str, Any]) -> str:
-    """A stable 16-hex-digit id of a set of bench values (key order does not matter)."""
+    """A stable 16-hex-digit id of a set of bench values (key order does not matter).
+
+    Parameters
+    ----------
+    values : mapping
+        ``torsional_bench`` keyword arguments (values JSON-serialisable, else by ``str``).
+
+    Returns
+    -------
+    str
+        The first 16 hex digits of the SHA-256 of the sorted JSON.
+    """
     text = json.dumps({k: values[k] for k in sorted(values)}, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
@@ -354,6 +421,16 @@ def load_calibration(source: str | os.PathLike[str]) -> CalibrationStudy:
 
 def shipped_calibration_path(name: str) -> Path:
     """The path of a shipped calibration study (``servofunnel/paper/data/<name>.toml``).
+
+    Parameters
+    ----------
+    name : str
+        The study's file stem, e.g. ``"calibration"``.
+
+    Returns
+    -------
+    pathlib.Path
+        The TOML file.
 
     Raises
     ------
