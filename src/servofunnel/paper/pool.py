@@ -46,7 +46,14 @@ def _work(task: tuple[str, tuple[str, ...], str | None]) -> tuple[Result, float]
 
 
 class RunPool:
-    """A process pool over ``jobs`` workers, or in-process execution for ``jobs == 1``."""
+    """A process pool over ``jobs`` workers, or in-process execution for ``jobs == 1``.
+
+    Parameters
+    ----------
+    jobs : int
+        Number of worker processes (>= 1, see :func:`resolve_jobs`); 1 runs every task
+        in this process.
+    """
 
     def __init__(self, jobs: int):
         self.jobs = jobs
@@ -59,6 +66,20 @@ class RunPool:
             self._ex = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx)
 
     def submit(self, task: tuple[str, tuple[str, ...], str | None]) -> Future:
+        """Run one experiment on a worker, or here for one job.
+
+        Parameters
+        ----------
+        task : tuple of (str, tuple of str, str or None)
+            The shipped experiment's name, its ``key=value`` overrides, and the run
+            directory to write (``None``: simulate only, write nothing).
+
+        Returns
+        -------
+        concurrent.futures.Future
+            Resolves to ``(result, wall time in s)``; the result keeps only the signals
+            ``y, y_ref, e, psi, u``. An exception of the run is set on the future.
+        """
         if self._ex is not None:
             return self._ex.submit(_work, task)
         fut: Future = Future()
@@ -69,7 +90,20 @@ class RunPool:
         return fut
 
     def submit_call(self, fn: Callable[..., Any], *args: Any) -> Future:
-        """Run ``fn(*args)`` (a module-level function) on a worker, or here for one job."""
+        """Run ``fn(*args)`` (a module-level function) on a worker, or here for one job.
+
+        Parameters
+        ----------
+        fn : callable
+            A module-level (picklable) function.
+        *args : object
+            Its positional arguments (picklable).
+
+        Returns
+        -------
+        concurrent.futures.Future
+            Resolves to ``fn(*args)``, or carries its exception.
+        """
         if self._ex is not None:
             return self._ex.submit(fn, *args)
         fut: Future = Future()
@@ -85,6 +119,23 @@ class RunPool:
 
 
 def resolve_jobs(jobs: int) -> int:
+    """The number of workers to use for a ``jobs`` setting.
+
+    Parameters
+    ----------
+    jobs : int
+        Number of workers, >= 0; 0 means all cores this process may run on.
+
+    Returns
+    -------
+    int
+        The number of workers, >= 1.
+
+    Raises
+    ------
+    UserError
+        If ``jobs`` is not an integer >= 0.
+    """
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 0:
         raise UserError(f"jobs: must be an integer >= 0 (0: all cores), got {jobs!r}")
     if jobs == 0:
@@ -98,6 +149,27 @@ def resolve_jobs(jobs: int) -> int:
 def gather(
     futures: Sequence[Future], what: Sequence[str], progress: Progress
 ) -> list[tuple[Result, float]]:
+    """Wait for every future, in order, and close the progress display.
+
+    Parameters
+    ----------
+    futures : sequence of concurrent.futures.Future
+        Futures of :meth:`RunPool.submit`.
+    what : sequence of str
+        A label per future, named in the error of a failed run.
+    progress : Progress
+        The progress display, closed once all have finished.
+
+    Returns
+    -------
+    list of (Result, float)
+        Each run's result and wall time in s, in the order of ``futures``.
+
+    Raises
+    ------
+    RuntimeError
+        If a run failed, naming its label and the exception (chained).
+    """
     out = []
     for fut, label in zip(futures, what):
         try:
@@ -109,5 +181,15 @@ def gather(
 
 
 def with_progress(futures: Iterable[Future], progress: Progress) -> None:
+    """Advance ``progress`` by one as each future finishes.
+
+    Parameters
+    ----------
+    futures : iterable of concurrent.futures.Future
+        The futures to watch.
+    progress : Progress
+        The progress display; :meth:`~servofunnel.paper.progress.Progress.update` is
+        called once per finished future.
+    """
     for fut in futures:
         fut.add_done_callback(lambda _f: progress.update())
