@@ -40,6 +40,25 @@ SENSITIVITY_RATIONALE: dict[str, str] = {
 
 
 def sensitivity_settings(grid: Mapping[str, Sequence[Any]]) -> list[tuple[str, Any, bool]]:
+    """The bench settings of a sensitivity study: each grid value, plus the default.
+
+    Parameters
+    ----------
+    grid : mapping of str to sequence
+        Bench value name (a key of
+        :data:`~servofunnel.sim.bench.presets.TORSIONAL_DEFAULTS`) -> values to try.
+
+    Returns
+    -------
+    list of (str, object, bool)
+        ``(name, value, is_default)`` per setting, sorted by value within each name; the
+        default is added when the grid lacks it.
+
+    Raises
+    ------
+    UserError
+        If a name is not a bench value.
+    """
     from servofunnel.sim.bench.presets import TORSIONAL_DEFAULTS
 
     rows = []
@@ -64,6 +83,17 @@ def bench_table(used: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, An
     The run's own description marks every value passed by the experiment builder as an
     override; the unit and the documented source come from
     :data:`~servofunnel.sim.bench.presets.TORSIONAL_DEFAULTS` wherever the value is the default.
+
+    Parameters
+    ----------
+    used : mapping of str to mapping
+        The run's bench description: value name -> ``{"value", "unit", "source"}``
+        (unit and source optional).
+
+    Returns
+    -------
+    dict of str to dict
+        Value name -> ``{"value", "unit", "source"}``.
     """
     from servofunnel.sim.bench.presets import TORSIONAL_DEFAULTS
 
@@ -90,4 +120,17 @@ def bench_table(used: Mapping[str, Mapping[str, Any]]) -> dict[str, dict[str, An
 
 
 def override_literal(v: Any) -> str:
+    """The ``key=value`` override text of a bench value.
+
+    Parameters
+    ----------
+    v : int or float
+        The value; an ``int`` (not a ``bool``) is written as an integer, anything else as
+        ``repr(float(v))``.
+
+    Returns
+    -------
+    str
+        A literal that the override parser reads back as ``v``.
+    """
     return str(int(v)) if isinstance(v, int) and not isinstance(v, bool) else repr(float(v))
