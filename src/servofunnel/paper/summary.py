@@ -145,6 +145,24 @@ class ReproduceSummary:
 
 
 def run_row(name: str, res: Result, wall: float) -> RunRow:
+    """The summary row of one run.
+
+    Parameters
+    ----------
+    name : str
+        The experiment's name (a run of the paper when it is in ``PAPER_RUNS``).
+    res : Result
+        Its result; ``meta`` supplies the group and the sampling rate.
+    wall : float
+        Wall time of the run, in s.
+
+    Returns
+    -------
+    RunRow
+        Group, controller type, control rate in Hz (NaN if unknown), status, the
+        metrics, the time the error first left the funnel (``None`` if it never did or
+        there is no funnel) and the wall time.
+    """
     m = res.metrics()
     rate = float(res.meta.get("rate", (res.meta.get("config") or {}).get("rate", math.nan)))
     return RunRow(
@@ -209,7 +227,21 @@ def write_metrics_csv(rows: Sequence[RunRow], path: Path) -> Path:
 
 
 def write_sensitivity_csv(study: SensitivityStudy, path: Path) -> Path:
-    """Write the study's verdicts: one row per setting, one column per finding."""
+    """Write the study's verdicts: one row per setting, one column per finding.
+
+    Parameters
+    ----------
+    study : SensitivityStudy
+        The sensitivity study's settings and verdicts.
+    path : Path
+        Target CSV file (written atomically); columns ``parameter, value, default`` and
+        one ``holds``/``fails`` column per finding.
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
     with atomic_writer(path, "w") as fh:
         w = csv.writer(fh, lineterminator="\n")
         w.writerow(["parameter", "value", "default", *study.finding_ids])
