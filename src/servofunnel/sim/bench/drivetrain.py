@@ -103,6 +103,19 @@ def coupling_frequencies(I_r: float, I1f: float, I2: float, k_c: float, k: float
     ``w^2`` solve ``w^4 - b w^2 + c = 0`` with ``b = k_c (1/I_r + 1/I1f) + k (1/I1f + 1/I2)``
     and ``c = k_c k (I_r + I1f + I2) / (I_r I1f I2)``.
 
+    Parameters
+    ----------
+    I_r : float
+        Rotor inertia, kg m^2 (> 0).
+    I1f : float
+        Inertia of flywheel 1 alone (without the rotor), kg m^2 (> 0).
+    I2 : float
+        Inertia of flywheel 2, kg m^2 (> 0).
+    k_c : float
+        Hub stiffness between rotor and flywheel 1, N m/rad (> 0).
+    k : float
+        Shaft stiffness between the flywheels, N m/rad (> 0).
+
     Returns
     -------
     tuple of float

@@ -187,6 +187,17 @@ METHODS: dict[str, ButcherTable] = {t.name: t for t in (EULER, HEUN, RK3, RK4)}
 def butcher_table(method: str | ButcherTable) -> ButcherTable:
     """Return the table for a method name (``euler``, ``heun``, ``rk3``, ``rk4``) or table.
 
+    Parameters
+    ----------
+    method : str or ButcherTable
+        A name of :data:`METHODS` (case and surrounding blanks ignored), or a table,
+        returned as is.
+
+    Returns
+    -------
+    ButcherTable
+        The explicit Runge-Kutta table.
+
     Raises
     ------
     BenchError
