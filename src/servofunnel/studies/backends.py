@@ -181,7 +181,23 @@ class LocalBackend(Backend):
         self.slots = max(1, n)
 
     def run(self, payloads: Iterable[Any], on_result: OnResult, fn: Callable) -> None:
-        """See :meth:`Backend.run`."""
+        """Compute ``fn(payload)`` for every payload, in worker processes when ``slots > 1``.
+
+        Parameters
+        ----------
+        payloads : iterable
+            The batches (all read up front).
+        on_result : callable
+            ``on_result(index, result)``, called in this process as batches finish (in
+            completion order); an exception from it stops the study and propagates.
+        fn : callable
+            The function run on each payload (picklable).
+
+        Raises
+        ------
+        ClusterError
+            If a worker process dies; the batches delivered so far are kept.
+        """
         items = list(payloads) if not isinstance(payloads, list) else payloads
         if self.slots <= 1 or len(items) <= 1:
             super().run(items, on_result, fn)
@@ -264,7 +280,17 @@ class DaskBackend(Backend):
         self.slots = max(1, threads) if threads else 2
 
     def run(self, payloads: Iterable[Any], on_result: OnResult, fn: Callable) -> None:
-        """See :meth:`Backend.run`.
+        """Compute ``fn(payload)`` for every payload on the Dask cluster.
+
+        Parameters
+        ----------
+        payloads : iterable
+            The batches (consumed lazily, a window of them in flight).
+        on_result : callable
+            ``on_result(index, result)``, called in this process as batches finish (in
+            completion order); an exception from it stops the study and propagates.
+        fn : callable
+            The function shipped to the workers (picklable); a batch is retried twice.
 
         Raises
         ------
