@@ -23,20 +23,8 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from servofunnel.config.schema import (
-    REQUIRED,
-    ConfigError,
-    Field,
-    ListOf,
-    Section,
-    Variant,
-    apply_overrides,
-    describe,
-    dump_toml,
-    load_config,
-    load_toml,
-    validate,
-)
+from servofunnel.config import schema as _schema
+from servofunnel.config.schema import *  # noqa: F403  (re-exported: the schema framework)
 
 _LAZY = {
     "EXPERIMENT": "schema",
@@ -56,21 +44,7 @@ _LAZY = {
     "simulate_experiment": "build",
 }
 
-__all__ = [
-    "REQUIRED",
-    "ConfigError",
-    "Field",
-    "ListOf",
-    "Section",
-    "Variant",
-    "apply_overrides",
-    "describe",
-    "dump_toml",
-    "load_config",
-    "load_toml",
-    "validate",
-    *_LAZY,
-]
+__all__ = [*_schema.__all__, *_LAZY]
 
 
 def __getattr__(name: str) -> Any:
