@@ -8,7 +8,7 @@ import numpy as np
 
 from servofunnel.core.model import ModelError, MultibodyModel
 
-__all__ = ["check_parameters", "check_square", "positive"]
+__all__ = ["check_parameters", "check_square", "grid_steps", "positive"]
 
 
 def positive(value, name: str) -> float:
@@ -28,6 +28,38 @@ def positive(value, name: str) -> float:
     if not (math.isfinite(x) and x > 0):
         raise ValueError(f"{name} must be a finite number > 0, got {x}")
     return x
+
+
+def grid_steps(t_end, t0: float, dt: float) -> int:
+    """The number of steps ``N`` with ``t0 + N dt = t_end``, else ``ValueError``.
+
+    Parameters
+    ----------
+    t_end : float
+        The last grid point asked for.
+    t0 : float
+        The grid's first point, s.
+    dt : float
+        Its step, s (> 0).
+
+    Returns
+    -------
+    int
+        ``N >= 0``.
+
+    Raises
+    ------
+    ValueError
+        If ``t_end`` is not finite, before ``t0``, or off the grid by more than
+        ``1e-9 max(1, |t_end|)``; the message names ``t0`` and ``dt``.
+    """
+    t_end = float(t_end)
+    N = round((t_end - t0) / dt) if math.isfinite(t_end) else -1
+    if N < 0 or abs(t0 + N * dt - t_end) > 1e-9 * max(1.0, abs(t_end)):
+        raise ValueError(
+            f"t_end must be a grid point t0 + N dt >= t0 (t0 = {t0}, dt = {dt}), got {t_end}"
+        )
+    return N
 
 
 def check_square(model: MultibodyModel, reference) -> None:

@@ -32,7 +32,12 @@ import math
 import casadi as ca
 import numpy as np
 
-from servofunnel.core.feedforward.arguments import check_parameters, check_square, positive
+from servofunnel.core.feedforward.arguments import (
+    check_parameters,
+    check_square,
+    grid_steps,
+    positive,
+)
 from servofunnel.core.feedforward.initial_values import InitialValueProblem
 from servofunnel.core.feedforward.newton import NewtonFailure
 from servofunnel.core.feedforward.residual import lie_structure
@@ -252,13 +257,7 @@ class HeldInputFeedforward:
         NewtonFailure
             If a sample's Newton iteration misses the tolerance.
         """
-        t_end = float(t_end)
-        N = round((t_end - self.t0) / self.dt) if math.isfinite(t_end) else -1
-        if N < 0 or abs(self.t0 + N * self.dt - t_end) > 1e-9 * max(1.0, abs(t_end)):
-            raise ValueError(
-                f"t_end must be a grid point t0 + N dt >= t0 (t0 = {self.t0}, dt = {self.dt}), "
-                f"got {t_end}"
-            )
+        N = grid_steps(t_end, self.t0, self.dt)
         n, m = self.model.n, self.model.m
         steps = N + 1
         t = self.t0 + np.arange(steps + 1) * self.dt

@@ -53,7 +53,12 @@ import os
 
 import numpy as np
 
-from servofunnel.core.feedforward.arguments import check_parameters, check_square, positive
+from servofunnel.core.feedforward.arguments import (
+    check_parameters,
+    check_square,
+    grid_steps,
+    positive,
+)
 from servofunnel.core.feedforward.initial_values import (
     InconsistentInitialValues,
     InitialValueProblem,
@@ -538,14 +543,7 @@ class ServoConstraintFeedforward:
 
     # ----------------------------------------------------------------- offline
     def _grid_steps(self, t_end: float) -> int:
-        t_end = float(t_end)
-        N = round((t_end - self.t0) / self.dt) if math.isfinite(t_end) else -1
-        if N < 0 or abs(self.t0 + N * self.dt - t_end) > 1e-9 * max(1.0, abs(t_end)):
-            raise ValueError(
-                f"t_end must be a grid point t0 + N dt >= t0 (t0 = {self.t0}, dt = {self.dt}), "
-                f"got {t_end}"
-            )
-        return N
+        return grid_steps(t_end, self.t0, self.dt)
 
     def _integrate(self, steps: int, dt: float):
         """Run ``steps`` steps of size ``dt`` from the initial state (C or numpy loop)."""
