@@ -48,13 +48,15 @@ from typing import Any, TextIO
 
 from servofunnel.errors import UserError
 from servofunnel.paper.calibration_space import (
+    FINDING_IDS,
+    TIMING_TARGETS,
     CalibrationError,
     CalibrationStudy,
     bench_id,
     load_calibration,
     unit_points,
 )
-from servofunnel.paper.findings import FB6_RUNS, FINDINGS, PAPER_RUNS, evaluate_findings, exit_time
+from servofunnel.paper.findings import FB6_RUNS, PAPER_RUNS, evaluate_findings, exit_time
 from servofunnel.sim.files import write_json_atomic
 from servofunnel.sim.results import Result
 
@@ -69,10 +71,6 @@ __all__ = [
     "simulate_paper_runs",
 ]
 
-FINDING_IDS: tuple[str, ...] = tuple(f"F{i + 1}" for i in range(len(FINDINGS)))
-"""The findings every bench is evaluated on."""
-TIMING_TARGETS: tuple[float, float] = (5.0, 10.0)
-"""The paper's exit times of P_fb6 feedback only at 1 kHz and 2 kHz, s."""
 TIMING_WIDTH = 0.2
 """Relative width of the timing term's Gaussian (1 s at 5 s, 2 s at 10 s)."""
 _KEEP = ("y", "y_ref", "e", "psi", "u")

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from servofunnel.paper.calibration import FINDING_IDS, TIMING_TARGETS, CalibrationResult
+from servofunnel.paper.calibration_space import FINDING_IDS, TIMING_TARGETS
 from servofunnel.paper.findings import FB6_RUNS, FINDINGS
 from servofunnel.sim.files import atomic_write_text, write_json_atomic
 
@@ -66,7 +66,7 @@ def _mechanism(rec: Mapping[str, Any]) -> bool:
     return bool(_timed(rec) and h.get("F4") and h.get("F5") and h.get("F2"))
 
 
-def _coords(res: CalibrationResult, points: Sequence[Mapping[str, Any]]) -> np.ndarray:
+def _coords(res: Any, points: Sequence[Mapping[str, Any]]) -> np.ndarray:
     axes = res.study.space.axes
     return np.array([[a.coordinate(p[a.key]) for a in axes] for p in points]).reshape(
         len(points), len(axes)
@@ -147,12 +147,13 @@ def _parts(recs: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, float]]:
     return {k: v / n for k, v in cnt.items()}
 
 
-def analyse(res: CalibrationResult) -> dict[str, Any]:
+def analyse(res: Any) -> dict[str, Any]:
     """The study's findings as plain numbers (see the module docstring).
 
     Parameters
     ----------
     res : CalibrationResult
+        From :func:`.calibration.run_calibration`.
 
     Returns
     -------
@@ -497,12 +498,13 @@ def bench_record(a: Mapping[str, Any]) -> dict[str, Any]:
     }
 
 
-def write_report(res: CalibrationResult, out: str | os.PathLike[str]) -> str:
+def write_report(res: Any, out: str | os.PathLike[str]) -> str:
     """Write ``calibration.json``, ``calibration.md`` and the figures under ``out``.
 
     Parameters
     ----------
     res : CalibrationResult
+        From :func:`.calibration.run_calibration`.
     out : str or path
         The study's output directory.
 

@@ -50,11 +50,14 @@ from typing import Any
 import numpy as np
 
 from servofunnel.errors import UserError
+from servofunnel.paper.findings import FINDINGS
 from servofunnel.sim.bench.presets import DRIVE_TRAIN_DEFAULTS, MAX_OMEGA_H, TORSIONAL_DEFAULTS
 
 __all__ = [
+    "FINDING_IDS",
     "REL_KEYS",
     "ROTOR_SUBSTEPS",
+    "TIMING_TARGETS",
     "Axis",
     "CalibrationError",
     "CalibrationStudy",
@@ -64,6 +67,11 @@ __all__ = [
     "shipped_calibration_path",
     "unit_points",
 ]
+
+FINDING_IDS: tuple[str, ...] = tuple(f"F{i + 1}" for i in range(len(FINDINGS)))
+"""The findings every bench is evaluated on."""
+TIMING_TARGETS: tuple[float, float] = (5.0, 10.0)
+"""The paper's exit times of P_fb6 feedback only at 1 kHz and 2 kHz, s."""
 
 REL_KEYS: dict[str, str] = {"I1_rel": "I1", "I2_rel": "I2", "k_rel": "k", "d_rel": "d"}
 """Axis keys that multiply the paper's nominal value of a plant parameter."""
