@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import argparse
 import math
-from pathlib import Path
 from typing import Any
+
+from servofunnel.cli.rt import add_experiment_arguments
 
 __all__ = ["add_export_command", "cmd_export"]
 
@@ -37,16 +38,7 @@ def add_export_command(subparsers: Any) -> None:
     e = subparsers.add_parser(
         "export", help="export an experiment's controller as a standalone C99 package (and FMUs)"
     )
-    e.add_argument("file", help="experiment file (path or shipped name)")
-    e.add_argument("--out", type=Path, required=True, help="directory of the C package")
-    e.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a field of the experiment by dotted path",
-    )
+    add_experiment_arguments(e, "directory of the C package")
     e.add_argument("--prefix", default="sfc", help="C symbol prefix (lower-case identifier)")
     e.add_argument("--u-max", type=_positive, default=math.inf, help="default command limit")
     e.add_argument("--du-max", type=_positive, default=math.inf, help="default rate limit per s")

@@ -21,12 +21,21 @@ import sys
 from pathlib import Path
 from typing import Any
 
-__all__ = ["RT_HANDLERS", "add_rt_commands", "cmd_bench", "cmd_rt"]
+__all__ = ["RT_HANDLERS", "add_experiment_arguments", "add_rt_commands", "cmd_bench", "cmd_rt"]
 
 
-def _common(p: argparse.ArgumentParser) -> None:
+def add_experiment_arguments(p: argparse.ArgumentParser, out_help: str) -> None:
+    """Add the arguments every command on one experiment takes: ``file``, ``--out``, ``--set``.
+
+    Parameters
+    ----------
+    p : argparse.ArgumentParser
+        The sub-command's parser.
+    out_help : str
+        What ``--out`` names for this command (its help text).
+    """
     p.add_argument("file", help="experiment file (path or shipped name)")
-    p.add_argument("--out", type=Path, required=True, help="run directory for the log")
+    p.add_argument("--out", type=Path, required=True, help=out_help)
     p.add_argument(
         "--set",
         dest="overrides",
@@ -35,6 +44,10 @@ def _common(p: argparse.ArgumentParser) -> None:
         metavar="KEY=VALUE",
         help="override a field of the experiment by dotted path",
     )
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    add_experiment_arguments(p, "run directory for the log")
     p.add_argument("--duration", type=float, default=None, help="s (default: the experiment's)")
     p.add_argument("--cpu", type=int, default=None, help="pin the process to this CPU")
     p.add_argument(
