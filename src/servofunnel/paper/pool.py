@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import signal
+import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -12,6 +14,7 @@ from typing import Any
 from servofunnel.errors import UserError
 from servofunnel.paper.progress import Progress
 from servofunnel.sim.results import Result
+from servofunnel.studies.backends import die_with_parent
 
 __all__ = ["RunPool", "gather", "resolve_jobs", "with_progress"]
 
@@ -45,6 +48,12 @@ def _work(task: tuple[str, tuple[str, ...], str | None]) -> tuple[Result, float]
     return _strip(res), time.perf_counter() - t0
 
 
+def _init_worker(parent_pid: int) -> None:
+    """A worker ends with the reproduction that started it; Ctrl-C is the parent's to handle."""
+    die_with_parent(parent_pid)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 class RunPool:
     """A process pool over ``jobs`` workers, or in-process execution for ``jobs == 1``.
 
@@ -59,11 +68,16 @@ class RunPool:
         self.jobs = jobs
         self._ex: ProcessPoolExecutor | None = None
         if jobs > 1:
-            methods = mp.get_all_start_methods()
-            ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
-            if ctx.get_start_method() == "forkserver":
-                ctx.set_forkserver_preload(["servofunnel.experiments.build"])
-            self._ex = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx)
+            # fork on Linux: the workers are children of this process, so they die with it
+            # (PR_SET_PDEATHSIG) and no forkserver outlives a killed reproduction
+            linux = sys.platform.startswith("linux")
+            ctx = mp.get_context("fork" if linux else "spawn")
+            self._ex = ProcessPoolExecutor(
+                max_workers=jobs,
+                mp_context=ctx,
+                initializer=_init_worker,
+                initargs=(os.getpid(),),
+            )
 
     def submit(self, task: tuple[str, tuple[str, ...], str | None]) -> Future:
         """Run one experiment on a worker, or here for one job.
