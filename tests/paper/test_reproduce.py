@@ -203,3 +203,20 @@ def test_progress_bar():
     quiet = _Stream(tty=True)
     Progress(2, "q", stream=quiet, enabled=False).close()
     assert quiet.getvalue() == ""
+
+
+def test_a_reproduction_is_marked_complete_last_and_show_says_so(done, tmp_path):
+    import shutil
+
+    from servofunnel.experiments.runs import show_run
+    from servofunnel.sim.files import check_complete
+
+    out, _, _ = done
+    assert check_complete(out) is None
+    assert "state: complete" in show_run(out)
+    # an interrupted rewrite (report rewritten, marker gone) is told apart from a complete one
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    (copy / "report.html").write_text("half", encoding="utf-8")
+    assert check_complete(copy) is not None
+    assert "state: incomplete" in show_run(copy)

@@ -52,7 +52,7 @@ from servofunnel.paper.summary import (
     write_metrics_csv,
     write_sensitivity_csv,
 )
-from servofunnel.sim.files import atomic_write_text
+from servofunnel.sim.files import atomic_write_text, clear_complete, mark_complete
 
 __all__ = [
     "METRIC_KEYS",
@@ -133,6 +133,7 @@ def reproduce(
     figdir = out / "figures"
     (out / "runs").mkdir(parents=True, exist_ok=True)
     figdir.mkdir(parents=True, exist_ok=True)
+    clear_complete(out)  # marked complete again last, once every file below is rewritten
     settings = (
         sensitivity_settings(SENSITIVITY_GRID if sensitivity_grid is None else sensitivity_grid)
         if sensitivity
@@ -236,6 +237,7 @@ def reproduce(
     html = render_report(summary, pngs, bench, other_bench=other)
     files.append(_write(out / "report.html", html))
     summary.files = files
+    mark_complete(out, [str(Path(f).relative_to(out)) for f in files])
     summary.wall_total = time.perf_counter() - t_start
     stream.write(summary_text(summary))
     stream.flush()
