@@ -70,7 +70,7 @@ import numpy as np
 from servofunnel.core.blocks import SampleBlock, make_block
 from servofunnel.core.kernels import compile_functions
 from servofunnel.core.protocols import Controller, expand_names
-from servofunnel.errors import UserError
+from servofunnel.errors import UserError, positive_number
 
 __all__ = [
     "ON_BOUNDARY",
@@ -377,13 +377,7 @@ def check_measurement(owner: str, t: Any, y: Any, n: int) -> tuple[float, np.nda
 
 
 def _positive_period(dt: Any, where: str) -> float:
-    try:
-        v = float(dt)
-    except (TypeError, ValueError):
-        v = math.nan
-    if not (math.isfinite(v) and v > 0):
-        raise FunnelError(f"{where}: dt must be finite and > 0, got {dt!r}")
-    return v
+    return positive_number(dt, f"{where}: dt", FunnelError)
 
 
 class SampledController(Controller):

@@ -27,10 +27,12 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
-from math import comb, factorial, isfinite
+from math import comb, factorial
 
 import casadi as ca
 import numpy as np
+
+from servofunnel.errors import finite_number
 
 __all__ = [
     "ANY_ORDER",
@@ -104,13 +106,7 @@ def _as_vector(value, name: str) -> np.ndarray:
 
 
 def _check_real(value, name: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise ReferenceValueError(f"{name} must be a real number, got {value!r}") from exc
-    if not isfinite(v):
-        raise ReferenceValueError(f"{name} must be finite, got {v}")
-    return v
+    return finite_number(value, name, ReferenceValueError)
 
 
 class Reference(ABC):

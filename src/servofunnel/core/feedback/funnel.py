@@ -14,13 +14,13 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Sequence
-from math import isfinite
 
 import casadi as ca
 import numpy as np
 
 from servofunnel.core.controller import FunnelError
 from servofunnel.core.reference import _as_times
+from servofunnel.errors import finite_number
 
 __all__ = [
     "PAPER_FUNNELS",
@@ -34,13 +34,7 @@ __all__ = [
 
 
 def _real(value, name: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise FunnelError(f"{name} must be a real number, got {value!r}") from exc
-    if not isfinite(v):
-        raise FunnelError(f"{name} must be finite, got {v}")
-    return v
+    return finite_number(value, name, FunnelError)
 
 
 def _times(t) -> tuple[np.ndarray, bool]:

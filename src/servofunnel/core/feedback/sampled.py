@@ -64,6 +64,7 @@ from servofunnel.core.controller import FunnelError
 from servofunnel.core.feedback.funnel import Funnel
 from servofunnel.core.feedback.higher_order import ErrorVariableController
 from servofunnel.core.reference import Reference
+from servofunnel.errors import positive_number
 
 __all__ = [
     "SampledFunnelController",
@@ -85,13 +86,7 @@ class SamplingTimeError(FunnelError):
 
 
 def _positive(value, name: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise FunnelError(f"{name} must be a finite number > 0, got {value!r}") from None
-    if not (math.isfinite(v) and v > 0):
-        raise FunnelError(f"{name} must be finite and > 0, got {value!r}")
-    return v
+    return positive_number(value, name, FunnelError)
 
 
 def _lambda(value, name: str) -> float:

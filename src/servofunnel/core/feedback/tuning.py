@@ -62,6 +62,7 @@ from scipy.linalg import solve_discrete_lyapunov
 from servofunnel.core.controller import FunnelError, FunnelViolation
 from servofunnel.core.feedback.funnel import ExponentialFunnel
 from servofunnel.core.feedback.higher_order import DerivativeObserver, HigherOrderFunnelController
+from servofunnel.errors import positive_number
 
 __all__ = ["FunnelProposal", "TuningTry", "derivative_noise", "propose_funnel"]
 
@@ -194,13 +195,7 @@ def derivative_noise(order: int, dt: float, bandwidth: float, noise_std: float) 
 
 
 def _positive(value, name: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        v = math.nan
-    if not (math.isfinite(v) and v > 0):
-        raise FunnelError(f"propose_funnel: {name} must be finite and > 0, got {value!r}")
-    return v
+    return positive_number(value, f"propose_funnel: {name}", FunnelError)
 
 
 def _stepper(model, dt: float, substeps: int) -> ca.Function:

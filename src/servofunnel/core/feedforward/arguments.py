@@ -7,6 +7,7 @@ import math
 import numpy as np
 
 from servofunnel.core.model import ModelError, MultibodyModel
+from servofunnel.errors import positive_number
 
 __all__ = ["check_parameters", "check_square", "grid_steps", "positive"]
 
@@ -21,13 +22,7 @@ def positive(value, name: str) -> float:
     name : str
         Its name in the message.
     """
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be a finite number > 0, got {value!r}") from None
-    if not (math.isfinite(x) and x > 0):
-        raise ValueError(f"{name} must be a finite number > 0, got {x}")
-    return x
+    return positive_number(value, name, ValueError)
 
 
 def grid_steps(t_end, t0: float, dt: float) -> int:

@@ -67,7 +67,6 @@ Example
 
 from __future__ import annotations
 
-import math
 import warnings
 from collections.abc import Sequence
 from typing import Any
@@ -83,6 +82,7 @@ from servofunnel.core.controller import (
 )
 from servofunnel.core.feedforward.table import feedforward_on_grid
 from servofunnel.core.protocols import Feedforward, FeedforwardLookup, is_online
+from servofunnel.errors import finite_number
 
 __all__ = ["LEARNING_LOG_NAMES", "LearningError", "LearningFeedforward", "feedforward_signal"]
 
@@ -181,15 +181,7 @@ class LearningError(ValueError):
 
 
 def _finite(value, name: str) -> float:
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise LearningError(
-            f"LearningFeedforward.{name} must be a finite number, got {value!r}"
-        ) from None
-    if not math.isfinite(v):
-        raise LearningError(f"LearningFeedforward.{name} must be finite, got {value!r}")
-    return v
+    return finite_number(value, f"LearningFeedforward.{name}", LearningError)
 
 
 def _pair(value, name: str) -> tuple[float, float]:

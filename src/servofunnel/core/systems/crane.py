@@ -31,6 +31,7 @@ import casadi as ca
 import numpy as np
 
 from servofunnel.core.model import ModelError, MultibodyModel
+from servofunnel.errors import positive_number
 
 __all__ = ["cart_pendulum_crane", "planar_crane", "planar_crane_flat"]
 
@@ -38,10 +39,7 @@ _DEFAULTS = {"mc": 1.0, "ml": 0.2, "g": 9.81}
 
 
 def _positive(name: str, value: float) -> float:
-    x = float(value)
-    if not (np.isfinite(x) and x > 0):
-        raise ModelError(f"{name} must be finite and > 0, got {value}")
-    return x
+    return positive_number(value, name, ModelError)
 
 
 def _lagrange(q: ca.SX, v: ca.SX, M: ca.SX, V: ca.SX) -> ca.SX:
