@@ -93,40 +93,36 @@ void @P@_twin_reset(@P@_twin_ctx *c)
     c->k = 0;
 }
 
-int @P@_twin_measure(const @P@_twin_ctx *c, double *y)
+/* Call one twin kernel at sample k: arguments (t, X[, u], w_k, p), results (r0[, r1]). */
+static int tw_call(int (*kernel)(const double **, double **, long long int *, double *, int),
+                   const @P@_twin_ctx *c, int with_u, const double *u, double *r0, double *r1)
 {
     const double *arg[@SZ_ARG@];
     double *res[@SZ_RES@];
     long long iw[@SZ_IW@];
     double w[@SZ_W@];
     double t;
+    int a = 0;
     if (c->k < 0 || c->k >= @PU@_TW_NK) return -1;
     t = (double)c->k * @PU@_TW_DT;
-    arg[0] = &t;
-    arg[1] = c->X;
-    arg[2] = tw_w + c->k * TW_NW;
-    arg[3] = tw_p;
-    res[0] = y;
-    return @P@_twin_measure_k(arg, res, iw, w, 0) ? -1 : 0;
+    arg[a++] = &t;
+    arg[a++] = c->X;
+    if (with_u) arg[a++] = u;
+    arg[a++] = tw_w + c->k * TW_NW;
+    arg[a] = tw_p;
+    res[0] = r0;
+    if (r1) res[1] = r1;
+    return kernel(arg, res, iw, w, 0) ? -1 : 0;
+}
+
+int @P@_twin_measure(const @P@_twin_ctx *c, double *y)
+{
+    return tw_call(@P@_twin_measure_k, c, 0, 0, y, 0);
 }
 
 int @P@_twin_eval(const @P@_twin_ctx *c, const double *u, double *x_next, double *log)
 {
-    const double *arg[@SZ_ARG@];
-    double *res[@SZ_RES@];
-    long long iw[@SZ_IW@];
-    double w[@SZ_W@];
-    double t;
-    if (c->k < 0 || c->k >= @PU@_TW_NK) return -1;
-    t = (double)c->k * @PU@_TW_DT;
-    arg[0] = &t;
-    arg[1] = c->X;
-    arg[2] = u;
-    arg[3] = tw_w + c->k * TW_NW;
-    arg[4] = tw_p;
-    res[0] = x_next;
-    res[1] = log;
-    return @P@_twin_advance_k(arg, res, iw, w, 0) ? -1 : 0;
+    return tw_call(@P@_twin_advance_k, c, 1, u, x_next, log);
 }
 
 int @P@_twin_advance(@P@_twin_ctx *c, const double *u)
