@@ -1,5 +1,9 @@
 """A small declarative schema framework for TOML experiment configs.
 
+One job: the declarative schema framework (node types, validation with one-line errors,
+overrides, TOML writing, the Markdown reference of a schema); it imports nothing of the
+rest of the package.
+
 A schema is a tree of three node types:
 
 * :class:`Field` -- one value: a number (``float``), an integer (``int``), a boolean

@@ -1,5 +1,8 @@
 """The controller base: a controller is its law; the base runs it, safely.
 
+One job: the controller base (:class:`SampledController`) and the errors of a controller
+step; its length is the template method's Python and compiled paths and their checks.
+
 A controller of servofunnel is described by one symbolic sample update, its **law**
 
 .. code-block:: text

@@ -1,5 +1,9 @@
 """Reference trajectories ``y_ref(t)`` and their exact time derivatives.
 
+One job: references with exact derivatives of every order, each kind on both faces (numpy
+and symbolic); the kinds (polynomial transition, constant, sine, multisine, chirp, spline,
+sum, callable) share one base and are kept side by side on purpose.
+
 A :class:`Reference` has two faces:
 
 * a numpy face, ``ref(t, order=0)``: ``t`` a scalar gives an array ``(m,)``, ``t`` an array

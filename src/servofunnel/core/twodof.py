@@ -1,5 +1,8 @@
 """The two-degree-of-freedom controller: feedforward plus funnel feedback.
 
+One job: :class:`TwoDOFController`, with its fused online step (feedforward Newton step, law
+and combination in one C call) next to the two-call path it must equal.
+
 .. math::
 
     u_k = f_{act}\\, u_{ffw,k} + f_{fric} + u_{fb,k}

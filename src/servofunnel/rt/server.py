@@ -1,5 +1,8 @@
 """The simulated bench as a UDP server: the digital twin in real time.
 
+One job: the bench side of the protocol around the twin (handshake, both clocking modes,
+watchdog, status bits, log); transport and protocol are in their own modules.
+
 :func:`serve` implements the *bench* side of ``docs/rt-protocol.md`` around a
 :class:`~servofunnel.sim.BenchTwin` of the experiment's bench, at the experiment's rate:
 

@@ -1,5 +1,9 @@
 """The result of one run: sampled signals, status, events and metadata.
 
+One job: :class:`Result`, the one result type of every runner, and its files (Parquet +
+JSON, CSV, MATLAB, figures on request); the atomic writing itself is in
+:mod:`~servofunnel.sim.files`.
+
 A :class:`Result` holds the logged signals of a run on its sample grid ``t_k`` (see the
 sampling semantics in ``docs/architecture.md``), the run's ``status`` (``"ok"`` or the kind
 of the event that ended it), the :class:`Event` list, and free-form ``meta`` data

@@ -1,5 +1,9 @@
 """The sampled-data simulator: one bench, one controller, one compiled sample map.
 
+One job: composing a bench and a controller into one compiled sample map and running it
+(its length is the sampling semantics, the Python path that mirrors the compiled one, and
+the result assembly; the twin stepped from outside lives in :mod:`~servofunnel.sim.twin`).
+
 Sampling semantics
 ------------------
 This module owns the one definition (also in ``docs/architecture.md``; the real-time

@@ -1,5 +1,8 @@
 """Funnel control of any relative degree (Berger, Ilchmann and Ryan 2021), MIMO.
 
+One job: the error-variable funnel controllers of relative degree ``r`` (measured or
+observer-estimated derivatives) and their observer.
+
 For an output of relative degree ``r`` (``y^(r) = f(x) + G(x) u`` with ``G`` sign definite)
 the error variables are built recursively from the error ``e = y - y_ref`` and its first
 ``r - 1`` derivatives, with ``phi = 1 / psi`` and ``alpha(s) = 1 / (1 - s)``:
