@@ -13,6 +13,7 @@ the simulator (:mod:`servofunnel.sim.simulator`) composes the sensor, actuator a
 """
 
 from servofunnel.sim.bench.actuator import Actuator
+from servofunnel.sim.bench.bench import Bench
 from servofunnel.sim.bench.friction import CoulombFriction
 from servofunnel.sim.bench.integrators import (
     EULER,
@@ -25,7 +26,7 @@ from servofunnel.sim.bench.integrators import (
     butcher_table,
 )
 from servofunnel.sim.bench.plant import Plant
-from servofunnel.sim.bench.presets import TORSIONAL_DEFAULTS, Bench, torsional_bench
+from servofunnel.sim.bench.presets import TORSIONAL_DEFAULTS, torsional_bench
 from servofunnel.sim.bench.sensors import EncoderVelocitySensor, IdealSensor, LowPassFilter
 
 __all__ = [
