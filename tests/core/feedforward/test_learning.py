@@ -19,6 +19,9 @@ from servofunnel.sim.bench import torsional_bench
 from servofunnel.sim.simulator import Simulator
 
 TRUE = np.array([1 / 12.5, 2.0 / 12.5])  # bench actuator gain 12.5 N m/unit, Coulomb 2 N m
+#: Tolerance of the learned factors: measured 0.31 % at worst (three starts x noise seeds
+#: 0-2, 15 s at 1 kHz), with a margin of about 3.
+RTOL = 0.01
 
 
 @pytest.fixture(scope="module")
@@ -45,7 +48,7 @@ def test_estimates_converge_and_feedback_effort_shrinks(setup, theta0):
     assert res.status == "ok"  # never left the funnel
     assert np.all(np.abs(res.signals["e"]) < res.signals["psi"])
     est = np.array([res.signals["f_act_hat"][-1], res.signals["f_fric_hat"][-1]])
-    np.testing.assert_allclose(est, TRUE, rtol=0.1)
+    np.testing.assert_allclose(est, TRUE, rtol=RTOL)
     if res_fixed.status == "ok":
         assert _var_st(res) < _var_st(res_fixed)
     # the estimate is logged at every sample and starts at theta0
@@ -83,7 +86,7 @@ def test_experiment_file():
     res = simulate_experiment(load_experiment("learning_ffw1_1kHz"))
     assert res.status == "ok" and res.meta["group"] == "learning"
     np.testing.assert_allclose(
-        [res.signals["f_act_hat"][-1], res.signals["f_fric_hat"][-1]], TRUE, rtol=0.1
+        [res.signals["f_act_hat"][-1], res.signals["f_fric_hat"][-1]], TRUE, rtol=RTOL
     )
 
 
