@@ -27,12 +27,10 @@ import numpy as np
 
 from servofunnel.export.buildfiles import CMAKELISTS, MAIN_C, MAKEFILE
 from servofunnel.export.spec import ControllerSpec, ExportError, controller_spec
+from servofunnel.rt.safety import FAULT_POLICIES, check_limits
 from servofunnel.sim.files import atomic_write_text, write_json_atomic
 
 __all__ = ["FAULT_POLICIES", "export_controller", "write_package"]
-
-#: Fault policies, in the order of the C constants ``*_ON_FAULT_HOLD/ZERO/STOP``.
-FAULT_POLICIES = ("hold", "zero", "stop")
 
 _HERE = Path(__file__).parent
 
@@ -300,14 +298,7 @@ def write_package(
         __version__ = "unknown"
 
     prefix = _check_prefix(prefix)
-    if on_fault not in FAULT_POLICIES:
-        raise ExportError(
-            f"--on-fault: must be one of {', '.join(FAULT_POLICIES)}, got {on_fault!r}"
-        )
-    if not u_max > 0:
-        raise ExportError(f"--u-max: must be > 0 (input units), got {u_max}")
-    if not du_max > 0:
-        raise ExportError(f"--du-max: must be > 0 (input units per s), got {du_max}")
+    check_limits(u_max, du_max, on_fault, ExportError)
     out = Path(out)
     try:
         out.mkdir(parents=True, exist_ok=True)

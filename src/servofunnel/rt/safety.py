@@ -44,10 +44,40 @@ from servofunnel.rt import protocol as P
 from servofunnel.rt.transport import RTRunError
 from servofunnel.sim.results import Event
 
-__all__ = ["FAULT_POLICIES", "SafetyLayer", "SafetyOptions"]
+__all__ = ["FAULT_POLICIES", "SafetyLayer", "SafetyOptions", "check_limits"]
 
 FAULT_POLICIES = ("hold", "zero", "stop")
-"""Accepted values of ``on_fault``."""
+"""Accepted values of ``on_fault``, in the order of the exported C constants ``*_ON_FAULT_HOLD/ZERO/STOP``."""
+
+
+def check_limits(
+    u_max: float, du_max: float, on_fault: str, error: type[Exception] = RTRunError
+) -> None:
+    """Validate the command limits and the fault policy (the loop's and the C export's).
+
+    Parameters
+    ----------
+    u_max : float
+        Command limit, input units (> 0; ``inf`` for none).
+    du_max : float
+        Rate limit, input units per s (> 0; ``inf`` for none).
+    on_fault : str
+        One of :data:`FAULT_POLICIES`.
+    error : type of Exception, optional
+        The exception raised (default :class:`RTRunError`).
+
+    Raises
+    ------
+    Exception
+        Of class ``error``, naming the option (``--u-max``, ``--du-max``, ``--on-fault``)
+        and its accepted range.
+    """
+    if not u_max > 0:
+        raise error(f"--u-max: must be > 0 (input units), got {u_max}")
+    if not du_max > 0:
+        raise error(f"--du-max: must be > 0 (input units per s), got {du_max}")
+    if on_fault not in FAULT_POLICIES:
+        raise error(f"--on-fault: must be one of {', '.join(FAULT_POLICIES)}, got {on_fault!r}")
 
 
 @dataclass
@@ -89,14 +119,7 @@ class SafetyOptions:
         RTRunError
             Naming the option and its accepted range.
         """
-        if not self.u_max > 0:
-            raise RTRunError(f"--u-max: must be > 0 (input units), got {self.u_max}")
-        if not self.du_max > 0:
-            raise RTRunError(f"--du-max: must be > 0 (input units per s), got {self.du_max}")
-        if self.on_fault not in FAULT_POLICIES:
-            raise RTRunError(
-                f"--on-fault: must be one of {', '.join(FAULT_POLICIES)}, got {self.on_fault!r}"
-            )
+        check_limits(self.u_max, self.du_max, self.on_fault)
         if not (math.isfinite(self.hold_max) and self.hold_max > 0):
             raise RTRunError(f"--hold-max: must be a finite number > 0 s, got {self.hold_max}")
         if not (math.isfinite(self.seq_window) and self.seq_window > 0):
