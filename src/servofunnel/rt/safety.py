@@ -47,7 +47,8 @@ from servofunnel.sim.results import Event
 __all__ = ["FAULT_POLICIES", "SafetyLayer", "SafetyOptions", "check_limits"]
 
 FAULT_POLICIES = ("hold", "zero", "stop")
-"""Accepted values of ``on_fault``, in the order of the exported C constants ``*_ON_FAULT_HOLD/ZERO/STOP``."""
+"""Accepted values of ``on_fault``, in the order of the exported C constants
+``*_ON_FAULT_HOLD/ZERO/STOP``."""
 
 
 def check_limits(
