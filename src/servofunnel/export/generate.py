@@ -29,6 +29,7 @@ from servofunnel.export.buildfiles import CMAKELISTS, MAIN_C, MAKEFILE
 from servofunnel.export.spec import ControllerSpec, ExportError, controller_spec
 from servofunnel.rt.safety import FAULT_POLICIES, check_limits
 from servofunnel.sim.files import atomic_write_text, write_json_atomic
+from servofunnel.sim.results import collect_versions
 
 __all__ = ["FAULT_POLICIES", "export_controller", "write_package"]
 
@@ -290,13 +291,6 @@ def write_package(
         If ``prefix``, ``u_max``, ``du_max`` or ``on_fault`` is out of range, or ``out``
         cannot be created.
     """
-    try:
-        from importlib.metadata import version
-
-        __version__ = version("servofunnel")
-    except Exception:  # not installed as a distribution (a source checkout on the path)
-        __version__ = "unknown"
-
     prefix = _check_prefix(prefix)
     check_limits(u_max, du_max, on_fault, ExportError)
     out = Path(out)
@@ -312,7 +306,7 @@ def write_package(
         "P": prefix,
         "PU": up,
         "NAME": spec.name,
-        "VERSION": __version__,
+        "VERSION": collect_versions()["servofunnel"],
         "M": str(m),
         "NY": str(spec.ny),
         "NLOG": str(len(spec.log_names)),
