@@ -149,7 +149,19 @@ def controller_type(res: Result) -> str:
 
 
 def rate_of(res: Result) -> float:
-    """The control rate of a run in Hz (``meta["rate"]`` or the config's ``rate``)."""
+    """The control rate of a run in Hz (``meta["rate"]`` or the config's ``rate``).
+
+    Parameters
+    ----------
+    res : Result
+        A run.
+
+    Returns
+    -------
+    float
+        The rate in Hz; without one in the metadata, ``1 / median(diff(t))`` of its
+        samples (NaN for fewer than two samples).
+    """
     r = res.meta.get("rate", _config(res).get("rate"))
     if r is None:
         dt = float(np.median(np.diff(res.t))) if len(res) > 1 else math.nan
