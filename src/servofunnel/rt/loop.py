@@ -34,6 +34,7 @@ from typing import Any
 
 import numpy as np
 
+from servofunnel.core.protocols import expand_names
 from servofunnel.rt import protocol as P
 from servofunnel.rt.auth import Auth
 from servofunnel.rt.log import ChunkLog
@@ -149,21 +150,17 @@ class LoopOptions(SafetyOptions):
 
 def _columns(ctrl: Any) -> tuple[list[str], dict[str, Any]]:
     m = ctrl.m
-
-    def vec(base: str, k: int) -> list[str]:
-        return [base] if k == 1 else [f"{base}[{i}]" for i in range(k)]
-
-    names = ["t", "seq", "t_bench", *vec("y", m), *vec("u_bench", m)]
+    names = ["t", "seq", "t_bench", *expand_names("y", m), *expand_names("u_bench", m)]
     cols: dict[str, Any] = {"seq": 1, "t_bench": 2, "y": slice(3, 3 + m)}
     cols["u_bench"] = slice(3 + m, 3 + 2 * m)
     for base, v in ctrl.last.items():
         key = "u_ctrl" if base == "u" else base
         k = np.size(v)
         j = len(names)
-        names += vec(key, k)
+        names += expand_names(key, k)
         cols["ctrl:" + base] = slice(j, j + k)
     j = len(names)
-    names += vec("u", m)
+    names += expand_names("u", m)
     cols["u"] = slice(j, j + m)
     for extra in ("flags", "bench_status", *(f"rt.{x}_ns" for x in TIMES)):
         cols[extra] = len(names)

@@ -48,6 +48,7 @@ from typing import Any
 
 import numpy as np
 
+from servofunnel.core.protocols import expand_names
 from servofunnel.rt import protocol as P
 from servofunnel.rt.auth import Auth
 from servofunnel.rt.log import ChunkLog
@@ -61,10 +62,6 @@ __all__ = ["END_REPEATS", "serve"]
 
 END_REPEATS = 3
 """END is sent this many times."""
-
-
-def _vec(base: str, k: int) -> list[str]:
-    return [base] if k == 1 else [f"{base}[{i}]" for i in range(k)]
 
 
 class _Bench:
@@ -489,7 +486,7 @@ def serve(
         twin.reset(int(cfg["seed"] if seed is None else seed), duration=duration + 1.0 + after_trip)
         m, nq = int(twin.model.m), int(twin.model.n)
         groups = (("y", m), ("y_true", m), ("tau", m), ("q", nq), ("v", nq), ("u", m))
-        names = ["t", "seq"] + [c for base, k in groups for c in _vec(base, k)]
+        names = ["t", "seq"] + [c for base, k in groups for c in expand_names(base, k)]
         extras = ("held", "watchdog", "rt.start_ns", "rt.send_ns", "rt.cmd_recv_ns")
         cols: dict[str, Any] = {"seq": 1}
         j = 2
