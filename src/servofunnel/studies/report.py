@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from servofunnel.sim.files import atomic_write_text
+from servofunnel.sim.files import atomic_write_text, atomic_writer
 from servofunnel.sim.metrics import PAPER_METRICS as METRICS
 from servofunnel.studies.store import StudyStore
 
@@ -226,9 +226,8 @@ def _figure(panels: list, x: Any, y: Any, cmap: str, label: str, suptitle: str,
 def _save(fig: Any, path: Path) -> None:
     import matplotlib.pyplot as plt
 
-    tmp = path.with_name(f".{path.name}.tmp")
-    fig.savefig(tmp, dpi=110, format="png")
-    os.replace(tmp, path)
+    with atomic_writer(path, "wb") as fh:
+        fig.savefig(fh, dpi=110, format="png")
     plt.close(fig)
 
 
