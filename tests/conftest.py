@@ -3,14 +3,25 @@
 ``run_both`` runs one controller on both paths of the simulator, the compiled sample map
 and the controller's own Python ``step`` (``Simulator(..., backend="python")``), so a test
 can check that the symbolic block and the Python code of a controller agree.
+
+Property tests (hypothesis) draw at random on a developer's machine, where a new failing
+example is worth finding; under CI (``CI`` set, as ``.ci/run`` runs) they are derandomized,
+so a submission is judged on the same draws every time and a found counterexample is kept as
+an ``@example`` in its test.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from typing import Any
 
 import pytest
+from hypothesis import settings
+
+settings.register_profile("ci", derandomize=True, print_blob=True)
+if os.environ.get("CI"):
+    settings.load_profile("ci")
 
 
 @pytest.fixture

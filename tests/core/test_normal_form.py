@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.linalg
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from scipy.integrate import solve_ivp
 
@@ -84,6 +84,7 @@ def random_system(rng, n: int, m: int, r: int) -> LinearSystem:
     dims=st.sampled_from([(2, 1, 1), (4, 1, 1), (5, 2, 1), (6, 3, 1), (5, 1, 2), (7, 2, 2),
                           (6, 1, 3), (4, 2, 2), (3, 1, 3)]),
 )
+@example(seed=2291239, dims=(5, 2, 1))  # nearly singular Gamma (see the tolerance below)
 def test_random_systems(seed, dims):
     n, m, r = dims
     rng = np.random.default_rng(seed)
@@ -97,10 +98,16 @@ def test_random_systems(seed, dims):
     np.testing.assert_allclose(nf.T @ sys.A @ nf.T_inv, Az, atol=1e-8 * (1 + abs(Az).max()))
     np.testing.assert_allclose(nf.T @ sys.B, Bz, atol=1e-9)
     np.testing.assert_allclose(sys.C @ nf.T_inv, Cz, atol=1e-9)
-    # same transfer function at random complex frequencies
+    # same transfer function at random complex frequencies; the normal form is only as well
+    # conditioned as the decoupling matrix Gamma and the transformation T (a random draw
+    # can make Gamma nearly singular: seed 2291239 gives cond(Gamma) 7e4, cond(T) 2e5 and a
+    # relative difference of 1.4e-6), so the tolerance is 10 eps cond(Gamma) cond(T), at
+    # least 1e-7
+    cond = np.linalg.cond(np.atleast_2d(nf.Gamma)) * np.linalg.cond(nf.T)
+    rtol = max(1e-7, 10 * np.finfo(float).eps * cond)
     for s in rng.normal(size=3) + 1j * rng.normal(size=3):
         np.testing.assert_allclose(
-            transfer(Az, Bz, Cz, s), transfer(sys.A, sys.B, sys.C, s), rtol=1e-7, atol=1e-9
+            transfer(Az, Bz, Cz, s), transfer(sys.A, sys.B, sys.C, s), rtol=rtol, atol=1e-9
         )
     # zero dynamics = invariant zeros of (A, B, C)
     if n > r * m:
