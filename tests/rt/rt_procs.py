@@ -9,7 +9,13 @@ EXP = "combined_P6_1kHz"
 
 
 def start_bench(out, *args):
-    """Start ``bench serve`` on a free port; return (process, port)."""
+    """Start ``bench serve`` on a free port; return (process, port).
+
+    Unless ``--watchdog`` is among ``args``, the bench's watchdog is 1 s rather than the
+    product's 0.1 s: a shared test machine can stall a process for longer than 0.1 s, and a
+    test that is not about the watchdog must not end by it."""
+    if "--watchdog" not in args:
+        args = (*args, "--watchdog", "1.0")
     p = subprocess.Popen(
         [
             sys.executable,

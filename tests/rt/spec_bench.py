@@ -64,7 +64,7 @@ class SpecBench(threading.Thread):
         m=1,
         polled=False,
         samples=100_000,
-        watchdog=0.1,
+        watchdog=1.0,
         after_trip=0.1,
         broken=(),
         versions=(2, 2),
