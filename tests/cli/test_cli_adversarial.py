@@ -445,6 +445,12 @@ def test_ctrl_c_while_the_package_loads_is_one_line():
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=120)
         assert "Traceback" not in err, (moment, err)
+        if p.returncode == -signal.SIGINT:
+            # the signal came before the interpreter had installed its SIGINT handler (a
+            # loaded machine can delay start-up past the earliest moment): the default
+            # action, silent; nothing of servofunnel ran
+            assert err == "", (moment, err)
+            continue
         assert p.returncode in (0, 130), (moment, p.returncode, err)
         if p.returncode == 130:
             assert err == "servofunnel: interrupted\n"
