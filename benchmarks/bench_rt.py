@@ -14,9 +14,12 @@ For each rate, two measurements, one after the other, on 127.0.0.1:
   inside the loop), ``--on-fault hold --hold-max 3600`` so that a funnel exit caused by held
   samples does not end the timing run.
 
-Then the cost of message authentication per cycle (``--key-file``): the controller opens a
-measurement and seals a command, the bench seals a measurement and opens a command;
-median over 20,000 cycles in this process (target: <= 2 us added per side).
+Then the cost of message authentication (``--key-file``): one tag by each method tried
+(``hmac.new().copy()``, one-shot ``hmac.digest``, precomputed pads, OpenSSL's ``HMAC()``
+through ctypes), and per cycle on each side (the controller opens a measurement and seals a
+command, the bench seals a measurement and opens a command) against the same cycle
+unauthenticated, measured alternately in the same loop; median over 20,000 cycles in this
+process (target: <= 2 us added per side). ``--auth-only`` runs only this part.
 
 Printed per rate: held (missed) samples of baseline and real and their ratio (target: real
 within 2x of the baseline), the controller's missed deadlines, its compute time (median
@@ -200,8 +203,103 @@ def real(rate: float, seconds: float, cpu: bool, tmp: Path) -> dict:
     }
 
 
-def auth_cost(cycles: int = 20_000) -> tuple[float, float]:
-    """Median added time per cycle (us) of authentication: (controller, bench)."""
+def _libcrypto():
+    """The libcrypto that CPython's ``_hashlib`` links (from this process's maps), or None."""
+    import _hashlib  # noqa: F401  (loads libcrypto)
+    import ctypes
+
+    try:
+        maps = Path("/proc/self/maps").read_text().split("\n")
+    except OSError:
+        return None
+    for line in maps:
+        if "libcrypto" in line:
+            lib = ctypes.CDLL(line.split()[-1])
+            lib.EVP_sha256.restype = ctypes.c_void_p
+            lib.HMAC.restype = ctypes.c_void_p
+            lib.HMAC.argtypes = [
+                ctypes.c_void_p,
+                ctypes.c_char_p,
+                ctypes.c_int,
+                ctypes.c_char_p,
+                ctypes.c_size_t,
+                ctypes.c_char_p,
+                ctypes.c_void_p,
+            ]
+            return lib
+    return None
+
+
+def _median_us(f, n: int) -> float:
+    clock = time.perf_counter_ns
+    t = np.empty(n)
+    for i in range(n):
+        t0 = clock()
+        f()
+        t[i] = clock() - t0
+    return float(np.median(t)) / 1e3
+
+
+def tag_variants(n: int = 20_000) -> dict[str, float]:
+    """Median time (us) of one 16-byte tag over ``nonces + 48-byte message``, per method.
+
+    All methods give the same tag (checked); ``servofunnel.rt.auth`` uses the precomputed
+    pads.
+    """
+    import hashlib
+    import hmac
+
+    from servofunnel.rt.auth import Auth
+
+    key, pre, msg = os.urandom(32), os.urandom(32), bytes(48)
+    run = hmac.new(key, pre, hashlib.sha256)
+
+    def copy():
+        h = run.copy()
+        h.update(msg)
+        return h.digest()[:16]
+
+    def oneshot():
+        return hmac.digest(key, pre + msg, "sha256")[:16]
+
+    a = Auth(key)
+    a.c_nonce, a.b_nonce = pre[:16], pre[16:]
+    a._start_run()
+
+    def pads():
+        return a.seal(msg)[48:]
+
+    out = {
+        "hmac.new().copy() per message": copy,
+        "one-shot hmac.digest": oneshot,
+        "precomputed pads + .copy() (servofunnel.rt.auth)": pads,
+    }
+    lib = _libcrypto()
+    if lib is not None:
+        import ctypes
+
+        md, buf = lib.EVP_sha256(), ctypes.create_string_buffer(32)
+
+        def openssl():
+            m = pre + msg
+            lib.HMAC(md, key, len(key), m, len(m), buf, None)
+            return buf.raw[:16]
+
+        out["OpenSSL HMAC() via ctypes"] = openssl
+    ref = copy()
+    for name, f in out.items():
+        assert f() == ref, name
+    return {name: _median_us(f, n) for name, f in out.items()}
+
+
+def auth_cost(cycles: int = 20_000) -> dict[str, float]:
+    """Per-cycle cost (median us) of each side with and without authentication.
+
+    One cycle of the controller: receive a measurement (open its tag, parse it) and reply
+    (pack the command, seal it); of the bench: pack and seal a measurement, open and parse a
+    command. The unauthenticated cycle (parse and pack only) is the baseline, measured in
+    the same loop, alternating with the authenticated one.
+    """
     from servofunnel.rt import protocol as P
     from servofunnel.rt.auth import Auth
 
@@ -211,22 +309,54 @@ def auth_cost(cycles: int = 20_000) -> tuple[float, float]:
     b.open_hello(h, len(h))
     w = bytearray(b.seal_welcome(P.pack_welcome(1, 2000.0, 2)))
     c.open_reply(w, len(w), with_nonce=True)
-    meas = P.MeasurementPacker(1)
-    cmd = P.CommandPacker(1)
-    tc, tb = np.empty(cycles), np.empty(cycles)
+    meas, cmd = P.MeasurementPacker(1), P.CommandPacker(1)
+    y, ua, u_in = np.zeros(1), np.zeros(1), np.zeros(1)
+    rx = bytearray(2048)
     clock = time.perf_counter_ns
+    t = np.empty((4, cycles))
     for k in range(cycles):
-        t0 = clock()
-        mb = bytearray(b.seal(meas.pack(k, k * 5e-4, [0.1], [0.2])))  # bench: seal y_k
-        t1 = clock()
-        c.open(mb, len(mb))  # controller: open y_k, seal u_k
-        cb = bytearray(c.seal(cmd.pack(k, [0.3])))
-        t2 = clock()
-        b.open(cb, len(cb))  # bench: open u_k
-        t3 = clock()
-        tb[k], tc[k] = (t1 - t0) + (t3 - t2), t2 - t1
+        for auth in (False, True):
+            t0 = clock()  # bench: y_k out
+            mb = meas.pack(k, k * 5e-4, y, ua)
+            data = b.seal(mb) if auth else mb  # unauthenticated: the buffer is sent
+            t1 = clock()  # controller: y_k in, u_k out
+            nb = len(data)
+            rx[:nb] = data
+            if auth:
+                nb = c.open(rx, nb)
+            P.parse_measurement(rx, nb, 1, y, ua)
+            cb = cmd.pack(k, u_in)
+            data = c.seal(cb) if auth else cb
+            t2 = clock()  # bench: u_k in
+            nb = len(data)
+            rx[:nb] = data
+            if auth:
+                nb = b.open(rx, nb)
+            P.parse_command(rx, nb, 1, u_in)
+            t3 = clock()
+            t[2 * auth, k], t[2 * auth + 1, k] = t2 - t1, (t1 - t0) + (t3 - t2)
     assert c.bad_tag == b.bad_tag == 0
-    return float(np.median(tc)) / 1e3, float(np.median(tb)) / 1e3
+    med = np.median(t, axis=1) / 1e3
+    return {
+        "controller": float(med[0]),
+        "controller_auth": float(med[2]),
+        "bench": float(med[1]),
+        "bench_auth": float(med[3]),
+    }
+
+
+def print_auth() -> None:
+    """Print the tag methods' costs and the per-cycle cost on both sides."""
+    print("\none 16-byte HMAC-SHA256 tag (median us):")
+    for name, us in tag_variants().items():
+        print(f"  {us:5.2f}  {name}")
+    a = auth_cost()
+    for side in ("controller", "bench"):
+        added = a[side + "_auth"] - a[side]
+        print(
+            f"authentication per cycle, {side}: {a[side + '_auth']:.2f} us against "
+            f"{a[side]:.2f} us unauthenticated: adds {added:.2f} us (median; target <= 2 us)"
+        )
 
 
 def main() -> None:
@@ -235,6 +365,7 @@ def main() -> None:
     ap.add_argument("--rates", type=float, nargs="+", default=[1000.0, 2000.0])
     ap.add_argument("--cpu", action="store_true", help="pin bench to CPU 0, the other to CPU 1")
     ap.add_argument("--verbose", action="store_true", help="print both sides' full reports")
+    ap.add_argument("--auth-only", action="store_true", help="only the authentication cost")
     ap.add_argument("--role", choices=("bench", "echo"), help=argparse.SUPPRESS)
     ap.add_argument("--rate", type=float, help=argparse.SUPPRESS)
     ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
@@ -243,6 +374,9 @@ def main() -> None:
         return role_bench(a.rate, a.seconds)
     if a.role == "echo":
         return role_echo(a.port)
+    if a.auth_only:
+        print(f"load average: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
+        return print_auth()
     print(
         f"load average before: {' '.join(f'{x:.2f}' for x in os.getloadavg())} "
         f"({os.cpu_count()} CPUs)"
@@ -272,11 +406,7 @@ def main() -> None:
             f"{r['status'][0]}, {r['status'][1]} |"
         )
     print(f"\nscheduling: {rows[0][3]['setup']}")
-    ac, ab = auth_cost()
-    print(
-        f"authentication (HMAC-SHA256, 16-byte tags) adds per cycle: controller {ac:.2f} us, "
-        f"bench {ab:.2f} us (median; target <= 2 us)"
-    )
+    print_auth()
 
 
 if __name__ == "__main__":

@@ -68,6 +68,35 @@ def test_tags_verify_and_any_change_is_dropped(keyfile):
     assert len(other) == 40 + NONCE + TAG and key.hex() not in repr(b)
 
 
+@pytest.mark.parametrize("n", [16, 32, 64, 65, 200])
+def test_tags_are_hmac_sha256_of_the_specified_bytes(n):
+    """Independent reference: the standard library's ``hmac`` over the bytes that
+    ``docs/rt-protocol.md`` section 14 lists (keys longer than a block are hashed first)."""
+    import hashlib
+    import hmac
+
+    key = os.urandom(n)
+
+    def ref(*parts):
+        return hmac.new(key, b"".join(parts), hashlib.sha256).digest()[:TAG]
+
+    c, b = Auth(key), Auth(key)
+    hello = P.pack_hello(1, 1000.0)
+    sealed = c.seal_hello(hello)
+    assert sealed[40 + NONCE :] == ref(b"SFRT-hello", hello, c.c_nonce)
+    assert b.open_hello(bytearray(sealed), len(sealed)) == 40
+    w = P.pack_welcome(1, 1000.0, 2)
+    ws = b.seal_welcome(w)
+    assert ws[32 + NONCE :] == ref(c.c_nonce, w, b.b_nonce)
+    err = P.pack_error(P.ERR_BUSY, 1, 1000.0)
+    assert b.seal_error(err)[40:] == ref(c.c_nonce, err)
+    assert c.open_reply(bytearray(ws), len(ws), with_nonce=True) == 32
+    cmd = P.CommandPacker(1).pack(7, [0.5])
+    assert bytes(c.seal(cmd))[32:] == ref(c.c_nonce, b.b_nonce, cmd)
+    meas = P.MeasurementPacker(1).pack(7, 0.007, [1.0], [0.5])
+    assert bytes(b.seal(meas))[48:] == ref(c.c_nonce, b.b_nonce, meas)
+
+
 def test_key_file_must_be_private_and_long_enough(tmp_path):
     p = tmp_path / "k"
     p.write_bytes(os.urandom(32))

@@ -14,6 +14,13 @@ within a run the sequence rules drop duplicates and late messages (replay within
 datagram whose tag does not verify is dropped and counted, never parsed or applied. Keys
 are read from a file that only its owner may read (:func:`load_key`), never from the
 command line, and never logged.
+
+**Cost.** HMAC is computed from two SHA-256 states prepared once (the key's inner and outer
+pads, RFC 2104; the inner one of the run already fed with both nonces), so a tag costs two
+state copies, two updates and two digests in OpenSSL (about 0.7 us on the development VM,
+against 1.2 us for ``hmac.new(...).copy()`` and 1.6 us for the one-shot ``hmac.digest``;
+``benchmarks/bench_rt.py`` measures it). Tags are compared with
+:func:`hmac.compare_digest` (constant time).
 """
 
 from __future__ import annotations
@@ -34,6 +41,17 @@ NONCE = 16
 """Bytes of each side's nonce."""
 _HELLO_DOMAIN = b"SFRT-hello"
 _MIN_KEY = 16
+_BLOCK = 64  # SHA-256's block size
+
+
+def _pads(key: bytes):
+    """The SHA-256 states after the key's inner and outer pads (RFC 2104)."""
+    if len(key) > _BLOCK:
+        key = hashlib.sha256(key).digest()
+    key = key.ljust(_BLOCK, b"\0")
+    inner = hashlib.sha256(bytes(b ^ 0x36 for b in key))
+    outer = hashlib.sha256(bytes(b ^ 0x5C for b in key))
+    return inner, outer
 
 
 def load_key(path: str | os.PathLike[str], *, name: str = "--key-file") -> bytes:
@@ -96,7 +114,8 @@ class Auth:
         self.c_nonce = b""
         self.b_nonce = b""
         self._pending = b""
-        self._run: hmac.HMAC | None = None
+        self._inner, self._outer = _pads(self._key)
+        self._run = None  # the inner state fed with the run's nonces
 
     @property
     def ready(self) -> bool:
@@ -107,13 +126,18 @@ class Auth:
         return f"Auth(bad_tag={self.bad_tag})"
 
     def _tag(self, *parts) -> bytes:
-        h = hmac.new(self._key, digestmod=hashlib.sha256)
+        h = self._inner.copy()
         for p in parts:
             h.update(p)
-        return h.digest()[:TAG]
+        o = self._outer.copy()
+        o.update(h.digest())
+        return o.digest()[:TAG]
 
     def _start_run(self) -> None:
-        self._run = hmac.new(self._key, self.c_nonce + self.b_nonce, digestmod=hashlib.sha256)
+        run = self._inner.copy()
+        run.update(self.c_nonce + self.b_nonce)
+        self._run = run
+        self._run_copy, self._outer_copy = run.copy, self._outer.copy  # bound once: per message
 
     # controller side ---------------------------------------------------------------
     def seal_hello(self, hello: bytes) -> bytes:
@@ -239,16 +263,19 @@ class Auth:
 
         Parameters
         ----------
-        msg : bytes-like
-            The message.
+        msg : bytes or bytearray
+            The message (e.g. a packer's buffer).
 
         Returns
         -------
-        bytes
+        bytes or bytearray
+            ``msg`` followed by its tag (a new object, of the type of ``msg``).
         """
-        h = self._run.copy()
+        h = self._run_copy()
         h.update(msg)
-        return bytes(msg) + h.digest()[:TAG]
+        o = self._outer_copy()
+        o.update(h.digest())
+        return msg + o.digest()[:TAG]  # one allocation (bytes or bytearray, as msg)
 
     def open(self, buf, n: int) -> int:
         """Verify a message of the run in place.
@@ -269,10 +296,11 @@ class Auth:
         if self._run is None or m <= 0:
             self.bad_tag += 1
             return -1
-        view = memoryview(buf)
-        h = self._run.copy()
-        h.update(view[:m])
-        if not hmac.compare_digest(h.digest()[:TAG], view[m:n]):
+        h = self._run_copy()
+        h.update(buf[:m])  # a bytearray slice: cheaper than a fresh memoryview of 2 kB
+        o = self._outer_copy()
+        o.update(h.digest())
+        if not hmac.compare_digest(o.digest()[:TAG], buf[m:n]):
             self.bad_tag += 1
             return -1
         return m
