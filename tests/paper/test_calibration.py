@@ -95,7 +95,8 @@ def test_study_file_errors_are_one_line(tmp_path, text, match):
 
 def test_shipped_study_meets_the_issue():
     st = load_calibration("calibration")
-    assert st.screen >= 2000 and st.seeds == 5
+    # the issue: >= 2,000 screened benches, each with every run and 5 seeds
+    assert st.screen >= 2000 and st.seeds == 5 and st.screen_seeds == 5
     keys = set(st.space.names)
     for k in (
         "I1_rel",
@@ -159,7 +160,9 @@ def test_tiny_calibration_runs_end_to_end_and_resumes(tmp_path):
     n_refine = st.cma_generations * st.cma_popsize
     assert len([e for e in res.benches if e.stage == "screen"]) == st.screen
     assert len(res.benches) <= st.screen + n_refine
-    assert res.computed == st.screen + (st.confirm + n_refine) * st.seeds - st.confirm
+    assert res.computed == (
+        st.screen * st.screen_seeds + st.confirm * (st.seeds - st.screen_seeds) + n_refine * st.seeds
+    )
     assert res.best is not None and len(res.best.seeds) == st.seeds
     for e in res.benches:
         for rec in e.seeds.values():

@@ -4,11 +4,12 @@
 stages, every candidate bench running every run of the paper (:data:`.findings.PAPER_RUNS`,
 14 runs of 15 s) and every finding F1 ... F14 evaluated on them:
 
-1. **screen**: ``screen`` scrambled Sobol points of the hypothesis space, one noise seed
-   each (a cheap first stage: 5 seeds for 2,000 benches would exceed the time budget);
-2. **confirm**: the ``confirm`` best of them re-run with all ``seeds`` noise seeds; a
-   finding holds *robustly* on a bench if it holds for 4 of 5 seeds
-   (:func:`.findings.robust`);
+1. **screen**: ``screen`` scrambled Sobol points of the hypothesis space, each with
+   ``screen_seeds`` noise seeds (the shipped study: all 5, so whether a finding holds
+   *robustly*, for 4 of 5 seeds (:func:`.findings.robust`), is known for every screened
+   bench);
+2. **confirm**: the ``confirm`` best of them completed to all ``seeds`` noise seeds
+   (nothing to do when the screen already ran every seed);
 3. **refine**: CMA-ES (``cma``) in the unit cube of the continuous axes around the best
    confirmed bench, its discrete choices (drive, delay, filter) fixed, every candidate on
    all seeds. CMA-ES because the score is noisy and non-smooth in ~20 continuous values
@@ -21,32 +22,38 @@ exp(-((t - t*) / (0.2 t*))^2)`` (0 if the run never left): closeness of P_fb6's 
 at 1 kHz and 2 kHz to the paper's "about 5 s" and "about 10 s". A finding thus weighs
 more than the timing.
 
-**Resumable.** Every finished batch of bench evaluations is written atomically as one
-JSON file in ``out/evaluations/`` (:func:`servofunnel.sim.files.write_json_atomic`); a
-restarted study reads them and computes only what is missing. The refinement's CMA-ES is
-seeded, so it asks for the same candidates again and finds their evaluations stored.
+**On the studies engine.** The bench-seeds of a stage are cut into batches of
+``(bench id, values, seed)`` and computed by a :mod:`servofunnel.studies.backends`
+backend: this process, a pool of local worker processes that die with this one
+(``jobs``), or the workers of a running Dask scheduler (``scheduler``). Batches hold whole
+benches (a worker binds its compiled simulators to a bench once for all its seeds) and are
+ordered by compiled structure, so each worker keeps reusing the simulators it compiled.
 
-The studies engine (:mod:`servofunnel.studies`) is not used: its store keeps scalar
-metrics per run, while the findings need the time series of 14 runs per bench together;
-this module runs its own local process pool (``jobs`` workers), each keeping one compiled
-simulator per structure and run that it rebinds to every new bench.
+**Resumable.** Every finished batch is written atomically, as it arrives, as one JSON file
+in ``out/evaluations/`` (:func:`servofunnel.sim.files.write_json_atomic`); a restarted
+study reads them and computes only the bench-seeds that are missing. The refinement's
+CMA-ES is seeded, so it asks for the same candidates again and finds them stored.
 """
 
 from __future__ import annotations
 
+import json
 import math
-import multiprocessing as mp
 import os
 import sys
 import time
-import warnings
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
 from servofunnel.errors import UserError
+from servofunnel.paper.calibration_runs import (
+    _structure,
+    evaluate_batch,
+    evaluate_bench,
+    simulate_paper_runs,
+)
 from servofunnel.paper.calibration_space import (
     FINDING_IDS,
     TIMING_TARGETS,
@@ -56,157 +63,29 @@ from servofunnel.paper.calibration_space import (
     load_calibration,
     unit_points,
 )
-from servofunnel.paper.findings import FB6_RUNS, PAPER_RUNS, evaluate_findings, exit_time
+from servofunnel.paper.findings import FB6_RUNS
 from servofunnel.sim.files import write_json_atomic
-from servofunnel.sim.results import Result
 
 __all__ = [
+    "BATCH_BENCH_SEEDS",
     "FINDING_IDS",
     "TIMING_TARGETS",
     "CalibrationResult",
     "Evaluation",
+    "calibrate",
+    "evaluate_batch",
     "evaluate_bench",
     "run_calibration",
     "score",
     "simulate_paper_runs",
 ]
 
+BATCH_BENCH_SEEDS = 10
+"""Bench-seeds per batch at most (a few seconds of work: small enough that a killed study
+loses little, large enough that the store is not thousands of tiny files)."""
+
 TIMING_WIDTH = 0.2
 """Relative width of the timing term's Gaussian (1 s at 5 s, 2 s at 10 s)."""
-_KEEP = ("y", "y_ref", "e", "psi", "u")
-
-
-class _Run(Result):
-    """A result whose metrics are computed once (the findings read them many times)."""
-
-    _cached: dict[str, float] | None = None
-
-    def metrics(self) -> dict[str, float]:
-        """The paper's metrics (:meth:`Result.metrics`), computed on first use.
-
-        A run that ended before the stationary window has NaN stationary metrics (the
-        findings count NaN as worst); the warning about it is not repeated per bench.
-        """
-        if self._cached is None:
-            with warnings.catch_warnings():
-                warnings.filterwarnings("ignore", message="metrics: the stationary window")
-                self._cached = super().metrics()
-        return dict(self._cached)
-
-
-# -- one bench, one seed (in a worker process) ----------------------------------------------
-
-_CONFIGS: dict[str, dict] = {}
-_CONTROLLERS: dict[str, Any] = {}
-_SIMS: dict[tuple, Any] = {}
-
-
-def _structure(values: Mapping[str, Any]) -> tuple:
-    return (
-        float(values.get("rotor_fraction", 0.0)) > 0,
-        values.get("encoder", "flywheel"),
-        int(values.get("delay", 1)),
-        values.get("filter", "first_order"),
-        int(values.get("substeps", 4)),
-        float(values.get("cog_amplitude", 0.0)) != 0,
-        values.get("current_loop_hz") is not None,
-        values.get("Fc", 2.0) != 0 or values.get("Fs", 2.0) != 0,
-    )
-
-
-def _run_one(name: str, bench: Any, skey: tuple, seed: int) -> Result:
-    from servofunnel.experiments.build import build_controller, experiment_path, load_experiment
-    from servofunnel.sim.simulator import Simulator
-
-    if name not in _CONFIGS:
-        _CONFIGS[name] = load_experiment(experiment_path(name)).config
-        _CONTROLLERS[name] = build_controller(_CONFIGS[name])
-    cfg, ctrl = _CONFIGS[name], _CONTROLLERS[name]
-    key = (skey, name)
-    sim = _SIMS.get(key)
-    if sim is None or sim.rebind(bench, ctrl, check_plant=False) is not None:
-        sim = Simulator(bench, ctrl, cfg["rate"], stop_on_exit=cfg["stop_on_exit"])
-        _SIMS[key] = sim
-    res = sim.run(cfg["duration"], seed)
-    meta = dict(res.meta)
-    meta.update(
-        name=name,
-        config=cfg,
-        transient=list(cfg["transient"]),
-        stationary=list(cfg["stationary"]),
-    )
-    sig = {n: res[n] for n in _KEEP if n in res.names}
-    return _Run(res.t, sig, status=res.status, events=list(res.events), meta=meta)
-
-
-def simulate_paper_runs(values: Mapping[str, Any], seed: int = 0) -> dict[str, Result]:
-    """Every run of the paper on the bench ``torsional_bench(**values)``.
-
-    The controllers are the shipped experiments' (nominal model, the paper's tunings);
-    only the twin differs. Simulators are kept per structure and rebound to new benches.
-
-    Parameters
-    ----------
-    values : mapping
-        ``torsional_bench`` keyword arguments.
-    seed : int
-        Noise seed of every run.
-
-    Returns
-    -------
-    dict of str to Result
-        By run name (:data:`.findings.PAPER_RUNS`), with the signals the findings read.
-    """
-    from servofunnel.sim.bench.presets import torsional_bench
-
-    bench = torsional_bench(**values)
-    skey = _structure(values)
-    return {n: _run_one(n, bench, skey, seed) for n in PAPER_RUNS}
-
-
-def evaluate_bench(values: Mapping[str, Any], seed: int) -> dict[str, Any]:
-    """Every paper run on one bench with one noise seed, and every finding on them.
-
-    Parameters
-    ----------
-    values : mapping
-        ``torsional_bench`` keyword arguments.
-    seed : int
-        Noise seed of every run.
-
-    Returns
-    -------
-    dict
-        ``holds`` (finding id -> bool), ``t_exit`` (run -> exit time or None, for the two
-        P_fb6 and the two combined runs), ``metrics`` (run -> the paper's four metrics),
-        ``error`` (None, or the one-line reason the bench could not be simulated),
-        ``seconds``.
-    """
-    t0 = time.perf_counter()
-    try:
-        runs = simulate_paper_runs(values, seed)
-        found = evaluate_findings(runs)
-    except UserError as exc:  # a bench the twin rejects (out of range) is a result
-        return {
-            "holds": {},
-            "t_exit": {},
-            "metrics": {},
-            "error": f"{type(exc).__name__}: {exc}",
-            "seconds": time.perf_counter() - t0,
-        }
-    watch = (*FB6_RUNS, "combined_P6_1kHz", "combined_P6_2kHz")
-    return {
-        "holds": {f.id: bool(f.holds) for f in found},
-        "t_exit": {n: exit_time(runs[n]) for n in watch},
-        "metrics": {n: {k: float(v) for k, v in runs[n].metrics().items()} for n in PAPER_RUNS},
-        "error": None,
-        "seconds": time.perf_counter() - t0,
-    }
-
-
-def _work(task: tuple[str, dict, int]) -> tuple[str, int, dict]:
-    bid, values, seed = task
-    return bid, seed, evaluate_bench(values, seed)
 
 
 # -- scores ---------------------------------------------------------------------------------
@@ -308,16 +187,15 @@ class _Store:
         self.benches: dict[str, Evaluation] = {}
         self._n = 0
         for path in sorted(self.dir.glob("batch-*.json")):
-            import json
-
             try:
                 items = json.loads(path.read_text(encoding="utf-8"))
+                n = int(path.stem.split("-", 1)[1])
             except (OSError, ValueError) as exc:
                 raise CalibrationError(f"{path}: unreadable evaluation batch ({exc})") from None
             for it in items:
                 ev = self.add(it["id"], it["stage"], it["point"], it["values"])
                 ev.seeds[int(it["seed"])] = it["record"]
-            self._n += 1
+            self._n = max(self._n, n + 1)  # never over a stored batch, even with gaps
 
     def add(self, bid: str, stage: str, point: dict, values: dict) -> Evaluation:
         if bid not in self.benches:
@@ -330,72 +208,73 @@ class _Store:
             self._n += 1
 
 
-# -- the pool -------------------------------------------------------------------------------
+# -- batches on a studies backend -----------------------------------------------------------
 
 
-class _Pool:
-    def __init__(self, jobs: int):
-        self.jobs = jobs
-        self._ex = None
-        if jobs > 1:
-            methods = mp.get_all_start_methods()
-            ctx = mp.get_context("forkserver" if "forkserver" in methods else "spawn")
-            self._ex = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx)
-
-    def map(self, tasks: list[tuple[str, dict, int]]):
-        if self._ex is None:
-            for t in tasks:
-                yield _work(t)
-        else:
-            # chunks keep every worker's compiled simulators in use
-            yield from self._ex.map(
-                _work, tasks, chunksize=max(1, min(8, len(tasks) // (4 * self.jobs) or 1))
-            )
-
-    def close(self) -> None:
-        if self._ex is not None:
-            self._ex.shutdown(wait=True, cancel_futures=True)
+def _batches(
+    missing: Sequence[tuple[Evaluation, int]], slots: int
+) -> list[list[tuple[str, dict, int]]]:
+    """Whole benches per batch, ordered by compiled structure, at least ``4 slots`` batches
+    when there are enough benches, at most :data:`BATCH_BENCH_SEEDS` bench-seeds each."""
+    seeds: dict[str, list[int]] = {}
+    evs: dict[str, Evaluation] = {}
+    for ev, s in missing:
+        seeds.setdefault(ev.id, []).append(s)
+        evs[ev.id] = ev
+    order = sorted(evs.values(), key=lambda ev: (repr(_structure(ev.values)), ev.id))
+    per_bench = max(len(v) for v in seeds.values())
+    per = max(1, min(BATCH_BENCH_SEEDS // per_bench, math.ceil(len(order) / (4 * slots))))
+    return [
+        [(ev.id, ev.values, s) for ev in order[i : i + per] for s in sorted(seeds[ev.id])]
+        for i in range(0, len(order), per)
+    ]
 
 
 def _evaluate(
     store: _Store,
-    pool: _Pool,
+    backend: Any,
     todo: list[tuple[Evaluation, int]],
     label: str,
     log: Callable[[str], None],
-    batch: int = 16,
 ) -> int:
-    """Evaluate the missing (bench, seed) pairs of ``todo``; return how many were computed."""
+    """Evaluate the missing (bench, seed) pairs of ``todo``; return how many were computed.
+
+    Each batch is stored as soon as the backend hands it back (completion order).
+    """
     missing = [(ev, s) for ev, s in todo if s not in ev.seeds]
     if not missing:
         return 0
     t0 = time.perf_counter()
-    by_id = {ev.id: ev for ev, _ in missing}
-    tasks = [(ev.id, ev.values, s) for ev, s in missing]
-    pending: list[dict[str, Any]] = []
-    done = 0
-    for bid, seed, rec in pool.map(tasks):
-        ev = by_id[bid]
-        ev.seeds[seed] = rec
-        pending.append(
-            {
-                "id": bid,
-                "stage": ev.stage,
-                "point": ev.point,
-                "values": ev.values,
-                "seed": seed,
-                "record": rec,
-            }
-        )
-        done += 1
-        if len(pending) >= batch:
-            store.write(pending)
-            pending = []
-        if done % max(1, len(tasks) // 10) == 0 or done == len(tasks):
+    batches = _batches(missing, backend.slots)
+    total = len(missing)
+    state = {"done": 0, "batches": 0}
+    step = max(1, len(batches) // 10)
+
+    def on_result(_i: int, results: list[tuple[str, int, dict[str, Any]]]) -> None:
+        items = []
+        for bid, seed, rec in results:
+            ev = store.benches[bid]
+            ev.seeds[seed] = rec
+            items.append(
+                {
+                    "id": bid,
+                    "stage": ev.stage,
+                    "point": ev.point,
+                    "values": ev.values,
+                    "seed": seed,
+                    "record": rec,
+                }
+            )
+        store.write(items)
+        state["done"] += len(items)
+        state["batches"] += 1
+        if state["batches"] % step == 0 or state["batches"] == len(batches):
             dt = time.perf_counter() - t0
-            log(f"{label}: {done}/{len(tasks)} bench-seeds, {dt:.0f} s ({dt / done:.2f} s each)")
-    store.write(pending)
-    return done
+            done = state["done"]
+            log(f"{label}: {done}/{total} bench-seeds, {dt:.0f} s ({dt / done:.2f} s each)")
+
+    backend.run(batches, on_result, evaluate_batch)
+    return state["done"]
 
 
 # -- the study ------------------------------------------------------------------------------
@@ -428,8 +307,17 @@ class CalibrationResult:
     seconds: dict[str, float]
 
 
-def _rank(ev: Evaluation) -> tuple[int, float]:
-    return (sum(ev.robust().values()), ev.score)
+def _rank(ev: Evaluation, seeds: Sequence[int] | None = None) -> tuple[int, float]:
+    """(findings holding robustly, score), over ``seeds`` only if given."""
+    from servofunnel.paper.findings import robust
+
+    recs = [ev.seeds[s] for s in sorted(ev.seeds) if seeds is None or s in seeds]
+    ok = [r for r in recs if not r.get("error")]
+    n_rob = sum(
+        bool(recs) and robust(sum(bool(r["holds"].get(f)) for r in ok), len(recs))
+        for f in FINDING_IDS
+    )
+    return (n_rob, score(recs))
 
 
 def run_calibration(
@@ -437,6 +325,7 @@ def run_calibration(
     out: str | os.PathLike[str],
     *,
     jobs: int = 2,
+    scheduler: str | None = None,
     stream: TextIO | None = None,
 ) -> CalibrationResult:
     """Run (or resume) a calibration study and write its evaluations under ``out``.
@@ -448,15 +337,29 @@ def run_calibration(
     out : str or path
         Output directory; evaluations already in it are reused.
     jobs : int
-        Worker processes (>= 1; 1 runs in this process).
+        Local worker processes (>= 1; 1 runs in this process); ignored with ``scheduler``.
+    scheduler : str, optional
+        Address of a running Dask scheduler (``tcp://HOST:PORT``): the batches run on its
+        workers (:class:`servofunnel.studies.backends.DaskBackend`).
     stream : text stream, optional
         Progress lines (default ``sys.stderr``).
 
     Returns
     -------
     CalibrationResult
+
+    Raises
+    ------
+    CalibrationError
+        A bad study file or argument (one line).
+    UserError
+        A malformed or unreachable scheduler address.
+    servofunnel.studies.backends.ClusterError
+        The scheduler or a worker was lost (finished batches are kept: run again).
     """
     import cma
+
+    from servofunnel.studies.backends import open_backend
 
     if isinstance(jobs, bool) or not isinstance(jobs, int) or jobs < 1:
         raise CalibrationError(f"jobs: must be an integer >= 1, got {jobs!r}")
@@ -473,10 +376,10 @@ def run_calibration(
         {"name": st.name, "path": st.path, "axes": [a.__dict__ for a in space.axes]},
         outp / "study.json",
     )
-    pool = _Pool(jobs)
     seconds: dict[str, float] = {}
     computed = 0
-    try:
+    screen_seeds = list(range(st.screen_seeds))
+    with open_backend(jobs, scheduler) as backend:
         # 1. screen
         t0 = time.perf_counter()
         pts = unit_points(st.screen, len(space.axes), st.seed)
@@ -487,14 +390,15 @@ def run_calibration(
             values = space.bench_values(point)
             screened.append(store.add(bench_id(values), "screen", point, values))
             mine.add(screened[-1].id)
-        computed += _evaluate(store, pool, [(ev, 0) for ev in screened], "screen", log)
+        todo = [(ev, s) for ev in screened for s in screen_seeds]
+        computed += _evaluate(store, backend, todo, "screen", log)
         seconds["screen"] = time.perf_counter() - t0
         # 2. confirm
         t0 = time.perf_counter()
-        # ranked by the screening seed alone, so a resumed study confirms the same benches
-        top = sorted(screened, key=lambda e: score([e.seeds[0]]), reverse=True)[: st.confirm]
+        # ranked by the screening seeds alone, so a resumed study confirms the same benches
+        top = sorted(screened, key=lambda e: _rank(e, screen_seeds), reverse=True)[: st.confirm]
         computed += _evaluate(
-            store, pool, [(ev, s) for ev in top for s in range(st.seeds)], "confirm", log
+            store, backend, [(ev, s) for ev in top for s in range(st.seeds)], "confirm", log
         )
         seconds["confirm"] = time.perf_counter() - t0
         # 3. refine with CMA-ES around the best confirmed bench
@@ -525,15 +429,13 @@ def run_calibration(
                     mine.add(cands[-1].id)
                 computed += _evaluate(
                     store,
-                    pool,
+                    backend,
                     [(ev, s) for ev in cands for s in range(st.seeds)],
                     f"refine {gen + 1}/{st.cma_generations}",
                     log,
                 )
                 es.tell(xs, [-ev.score for ev in cands])
         seconds["refine"] = time.perf_counter() - t0
-    finally:
-        pool.close()
     # only this study's candidates (the directory may hold those of a larger variant)
     benches = sorted((store.benches[i] for i in mine), key=lambda e: e.score, reverse=True)
     confirmed = sorted((e for e in benches if len(e.seeds) >= st.seeds), key=_rank, reverse=True)
@@ -547,41 +449,85 @@ def run_calibration(
     )
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m servofunnel.paper.calibration STUDY OUT [--jobs N]``: run and report.
+def calibrate(
+    study: str,
+    out: str | os.PathLike[str],
+    *,
+    jobs: int = 2,
+    scheduler: str | None = None,
+    stream: TextIO | None = None,
+) -> int:
+    """Run (or resume) a calibration study, write its report, print one summary line.
+
+    What ``servofunnel calibrate`` and ``python -m servofunnel.paper.calibration`` do.
+
+    Parameters
+    ----------
+    study : str
+        A study file or a shipped study's name.
+    out : str or path
+        Output directory (resumed if it holds evaluations).
+    jobs : int
+        Local worker processes (ignored with ``scheduler``).
+    scheduler : str, optional
+        A Dask scheduler address.
+    stream : text stream, optional
+        Progress lines (default ``sys.stderr``).
 
     Returns
     -------
     int
-        0 on success, 2 on a user error (one line on stderr).
+        0 (errors are raised: :class:`~servofunnel.errors.UserError` for bad input,
+        :class:`~servofunnel.studies.backends.ClusterError` for a lost cluster).
+    """
+    from servofunnel.paper.calibration_report import write_report
+
+    t0 = time.perf_counter()
+    res = run_calibration(study, out, jobs=jobs, scheduler=scheduler, stream=stream)
+    path = write_report(res, out)
+    sec = {k: f"{res.seconds.get(k, 0.0):.0f} s" for k in ("screen", "confirm", "refine")}
+    print(
+        f"{len(res.benches)} benches, {res.computed} bench-seeds computed in "
+        f"{time.perf_counter() - t0:.0f} s (screen {sec['screen']}, confirm "
+        f"{sec['confirm']}, refine {sec['refine']}); report: {path}"
+    )
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m servofunnel.paper.calibration STUDY OUT [--jobs N | --scheduler ADDR]``.
+
+    The same as ``servofunnel calibrate`` (:func:`calibrate`).
+
+    Parameters
+    ----------
+    argv : sequence of str, optional
+        Arguments without the program name (default ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        0 on success, 1 if the cluster was lost, 2 on a user error (one line on stderr).
     """
     import argparse
 
-    from servofunnel.errors import UserError
+    from servofunnel.studies.backends import ClusterError
 
     ap = argparse.ArgumentParser(prog="python -m servofunnel.paper.calibration")
     ap.add_argument("study", help="study file or shipped name (calibration, calibration_tiny)")
     ap.add_argument("out", help="output directory (resumed if it holds evaluations)")
-    ap.add_argument("--jobs", type=int, default=2, help="worker processes (default 2)")
+    g = ap.add_mutually_exclusive_group()
+    g.add_argument("--jobs", type=int, default=2, help="local worker processes (default 2)")
+    g.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="a running Dask scheduler")
     args = ap.parse_args(argv)
     try:
-        t0 = time.perf_counter()
-        res = run_calibration(args.study, args.out, jobs=args.jobs)
-        from servofunnel.paper.calibration_report import write_report
-
-        path = write_report(res, args.out)
+        return calibrate(args.study, args.out, jobs=args.jobs, scheduler=args.scheduler)
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    n = len(res.benches)
-    sec = {k: f"{res.seconds.get(k, 0.0):.0f} s" for k in ("screen", "confirm", "refine")}
-    sec = {k: f"{res.seconds.get(k, 0.0):.0f} s" for k in ("screen", "confirm", "refine")}
-    print(
-        f"{n} benches, {res.computed} bench-seeds computed in {time.perf_counter() - t0:.0f} s "
-        f"(screen {sec['screen']}, confirm {sec['confirm']}, refine {sec['refine']}); "
-        f"report: {path}"
-    )
-    return 0
+    except ClusterError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

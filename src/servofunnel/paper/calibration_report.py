@@ -11,8 +11,10 @@ plain numbers (no plotting); :func:`write_report` writes them as ``calibration.j
 * ``conflicts.png``: the lift ``P(A and B) / (P(A) P(B))`` of every pair of findings over
   the screened benches; a lift far below 1 means the two rarely hold together.
 
-The screen uses one noise seed per bench, so its rates describe where a finding *can* hold;
-robustness (4 of 5 seeds) is decided on the confirmed and refined benches only.
+A finding *holds* on a screened bench if it holds robustly over the seeds the screen ran
+(:func:`.findings.robust`: 4 of 5 with the shipped study's 5 seeds; with 1 seed, on that
+seed), so the rates, marginals, maps and conflicts describe robust holding; the parts of
+the compound findings are rates over every screened bench-seed.
 """
 
 from __future__ import annotations
@@ -166,17 +168,26 @@ def analyse(res: Any) -> dict[str, Any]:
     """
     st = res.study
     axes = st.space.axes
+    from servofunnel.paper.findings import robust
+
     screened = [
-        e for e in res.benches if e.stage == "screen" and 0 in e.seeds and not e.seeds[0]["error"]
+        e
+        for e in res.benches
+        if e.stage == "screen" and e.seeds and not any(r.get("error") for r in e.seeds.values())
     ]
     errors = [e for e in res.benches if any(r.get("error") for r in e.seeds.values())]
-    recs = [e.seeds[0] for e in screened]
-    n = len(recs)
+    seeds_of = [[e.seeds[s] for s in sorted(e.seeds)] for e in screened]
+    recs = [r for rs in seeds_of for r in rs]  # every screened bench-seed
+    n = len(screened)
+
+    def held(ok: Any) -> list[bool]:  # robustly over each screened bench's seeds
+        return [robust(sum(bool(ok(r)) for r in rs), len(rs)) for rs in seeds_of]
+
     H = np.array(
-        [[bool(r["holds"].get(f)) for f in FINDING_IDS] for r in recs], dtype=bool
-    ).reshape(n, len(FINDING_IDS))
-    mech = np.array([_mechanism(r) for r in recs], dtype=bool)
-    timed = np.array([_timed(r) for r in recs], dtype=bool)
+        [held(lambda r, f=f: r["holds"].get(f)) for f in FINDING_IDS], dtype=bool
+    ).reshape(len(FINDING_IDS), n).T
+    mech = np.array(held(_mechanism), dtype=bool)
+    timed = np.array(held(_timed), dtype=bool)
     X = _coords(res, [e.point for e in screened]) if n else np.zeros((0, len(axes)))
     B = _bins(X) if n else X.astype(int)
     cols = {f: H[:, i] for i, f in enumerate(FINDING_IDS)}
@@ -268,7 +279,12 @@ def analyse(res: Any) -> dict[str, Any]:
         )
     out: dict[str, Any] = {
         "study": {"name": st.name, "path": st.path, "seed": st.seed, "seeds": st.seeds},
-        "screen": {"benches": n, "errors": len(errors), "rates": rates},
+        "screen": {
+            "benches": n,
+            "seeds": sorted({len(rs) for rs in seeds_of}),
+            "errors": len(errors),
+            "rates": rates,
+        },
         "evaluated": {
             "benches": len(res.benches),
             "bench_seeds": sum(len(e.seeds) for e in res.benches),
@@ -390,19 +406,23 @@ def _figures(a: Mapping[str, Any], fig_dir: Path) -> list[str]:
     return names
 
 
+def _seeds(screen: Mapping[str, Any]) -> str:
+    return "/".join(str(k) for k in screen.get("seeds", [1])) or "0"
+
+
 def _markdown(a: Mapping[str, Any], figures: Sequence[str]) -> str:
     st = _statements()
     s = a["screen"]
     lines = [
         f"# Calibration study `{a['study']['path']}`",
         "",
-        f"Screened {s['benches']} benches (1 noise seed each; {s['errors']} rejected by the "
-        f"twin); {a['evaluated']['benches']} benches and {a['evaluated']['bench_seeds']} "
-        "bench-seeds evaluated in all. Wall time of this call: "
+        f"Screened {s['benches']} benches ({_seeds(s)} noise seeds each; {s['errors']} "
+        f"rejected by the twin); {a['evaluated']['benches']} benches and "
+        f"{a['evaluated']['bench_seeds']} bench-seeds evaluated in all. Wall time of this call: "
         + ", ".join(f"{k} {v:.0f} s" for k, v in a["evaluated"]["seconds"].items())
         + " (0 s: everything was stored).",
         "",
-        "## Where each finding holds (screen, 1 seed)",
+        f"## Where each finding holds robustly (screen, {_seeds(s)} seeds)",
         "",
         "| finding | holds on | statement |",
         "|---|---|---|",
@@ -423,7 +443,7 @@ def _markdown(a: Mapping[str, Any], figures: Sequence[str]) -> str:
             f"| {c['a']} | {c['b']} | {c['p_a']:.3f} | {c['p_b']:.3f} | {c['both']} | "
             f"{c['lift']:.2f} |"
         )
-    lines += ["", "## Parts of the compound findings (screen, 1 seed)", ""]
+    lines += ["", "## Parts of the compound findings (every screened bench-seed)", ""]
     lines += ["| condition | holds on |", "|---|---|"]
     lines += [f"| {k} | {100 * v:.1f} % |" for k, v in a.get("parts", {}).items()]
     lines += ["", f"## Issue 18: which mechanism gives {MECHANISM}", ""]

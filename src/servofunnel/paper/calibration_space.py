@@ -7,8 +7,9 @@ it varies and how the search spends its budget:
 
     name = "calibration"
     seed = 1                 # Sobol scrambling and CMA-ES seed
-    screen = 2048            # Sobol candidates, 1 noise seed each (stage 1)
-    confirm = 48             # best candidates re-run with all seeds (stage 2)
+    screen = 2048            # Sobol candidates (stage 1)
+    screen_seeds = 5         # noise seeds of each screened bench (0 .. screen_seeds-1)
+    confirm = 48             # best candidates completed to all seeds (stage 2)
     seeds = 5                # noise seeds of a confirmed bench (0 .. seeds-1)
     cma_generations = 12     # CMA-ES refinement around the best confirmed bench (stage 3)
     cma_popsize = 8
@@ -296,9 +297,11 @@ class CalibrationStudy:
     seed : int
         Seed of the Sobol scrambling and of CMA-ES.
     screen : int
-        Sobol candidates of stage 1 (one noise seed each).
+        Sobol candidates of stage 1.
+    screen_seeds : int
+        Noise seeds of each screened bench (``1 <= screen_seeds <= seeds``).
     confirm : int
-        Best stage-1 candidates re-run with all :attr:`seeds` (stage 2).
+        Best stage-1 candidates completed to all :attr:`seeds` (stage 2).
     seeds : int
         Noise seeds per confirmed bench.
     cma_generations, cma_popsize : int
@@ -312,6 +315,7 @@ class CalibrationStudy:
     path: str
     seed: int
     screen: int
+    screen_seeds: int
     confirm: int
     seeds: int
     cma_generations: int
@@ -390,7 +394,8 @@ def load_calibration(source: str | os.PathLike[str]) -> CalibrationStudy:
         raise CalibrationError(f"calibration study: no file {str(path)!r}") from None
     except tomllib.TOMLDecodeError as exc:
         raise CalibrationError(f"calibration study {path.name}: invalid TOML ({exc})") from None
-    known = {"name", "description", "seed", "screen", "confirm", "seeds", "cma_generations"}
+    known = {"name", "description", "seed", "screen", "screen_seeds", "confirm", "seeds"}
+    known |= {"cma_generations"}
     known |= {"cma_popsize", "cma_sigma", "axis", "fixed"}
     unknown = sorted(set(data) - known)
     if unknown:
@@ -411,6 +416,10 @@ def load_calibration(source: str | os.PathLike[str]) -> CalibrationStudy:
     confirm = _int(data, "confirm", 48, 0)
     if confirm > screen:
         raise CalibrationError(f"confirm: must be <= screen = {screen}, got {confirm}")
+    seeds = _int(data, "seeds", 5, 1)
+    screen_seeds = _int(data, "screen_seeds", seeds, 1)
+    if screen_seeds > seeds:
+        raise CalibrationError(f"screen_seeds: must be <= seeds = {seeds}, got {screen_seeds}")
     return CalibrationStudy(
         name=str(data.get("name", path.stem)),
         path=path.name
@@ -418,8 +427,9 @@ def load_calibration(source: str | os.PathLike[str]) -> CalibrationStudy:
         else str(path),
         seed=_int(data, "seed", 1, 0),
         screen=screen,
+        screen_seeds=screen_seeds,
         confirm=confirm,
-        seeds=_int(data, "seeds", 5, 1),
+        seeds=seeds,
         cma_generations=_int(data, "cma_generations", 12, 0),
         cma_popsize=_int(data, "cma_popsize", 8, 2),
         cma_sigma=float(sigma),
