@@ -659,12 +659,12 @@ def test_non_minimum_phase_output_refused_with_its_eigenvalues():
     )
     unstable = info.value.eigenvalues[info.value.eigenvalues.real > 1e-6]
     assert unstable.size == 1 and f"{unstable[0].real:.1f}" in str(info.value)  # 16.8
-    # overridable: the forward solve then runs, and its internal dynamics grow like
-    # exp(16.8 t) until Newton can no longer meet the tolerance
+    # overridable: the forward solve then runs (Newton converges to rounding), and its
+    # internal dynamics grow like exp(16.8 t): 1e6 rad by 1.6 s
     allowed = ServoConstraintFeedforward(
         relocated(2.0), ref, 1e-3, unstable_zero_dynamics="allow"
     )
     assert allowed.zero_dynamics is None
-    with pytest.raises(NewtonFailure):
-        allowed.solve(2.0)  # fails at 1.47 s; the minimum-phase output solves to the end
-    assert ok.solve(2.0).converged.all()
+    q = np.abs(allowed.solve(2.0).q[:, 0])
+    assert np.log(q[1600] / q[1000]) / 0.6 == pytest.approx(unstable[0].real, rel=0.02)
+    assert ok.solve(2.0).converged.all() and np.abs(ok.solve(2.0).q).max() < 10.0

@@ -18,15 +18,23 @@
  *
  * At least one Newton update is always made (the predictor is never accepted as it is:
  * a small residual of the output row can hide an input error amplified by dt^-r).
- * Convergence test: ||F||_S = max_i |F_i| / S_i <= tol, where S_i > 0 is the magnitude of
- * the terms of row i (see residual.py), so the test is relative and attainable in floating
- * point. The linear system J dz = -F is solved by LU with partial pivoting after the rows
+ * Convergence test, row by row: |F_i| <= tol S_i, where S_i > 0 is the scale of row i (see
+ * residual.py), or |F_i| <= SF_FLOOR eps (|J| |z|)_i, the rounding floor of the row: the
+ * unknowns are known to eps relative at best, which moves F_i by up to eps (|J| |z|)_i (for
+ * a row linear in z, eps times the sum of the magnitudes of its terms). The floor is
+ * tested only on a row above tol S_i, after at least one update, with the Jacobian the next
+ * update needs anyway. Its reason: the scale S_i of a constraint row is 1 + |y_ref^(j)|,
+ * while the row's terms can be far larger (the three-mass chain's third output derivative
+ * has coefficients k1 k2 / (J2 J3) ~ 7.5e4 times angles that grow without bound: at 16 rad
+ * its rounding floor is 2.3e-10 of S, above tol = 1e-10, and Newton stalled there). The
+ * reported norm stays ||F||_S = max_i |F_i| / S_i. The linear system J dz = -F is solved by LU with partial pivoting after the rows
  * are multiplied by the fixed, power-of-two row scaling `rs` (Ruiz equilibration at the
  * initial point), which decides the pivot order.
  *
  * Status codes: 0 converged, 1 not converged within max_iter Newton updates,
  * 2 non-finite residual or Jacobian, 3 singular Jacobian (zero pivot).
  */
+#include <float.h>
 #include <math.h>
 #include <string.h>
 
@@ -34,6 +42,9 @@
 #define SF_MAXITER 1
 #define SF_NONFINITE 2
 #define SF_SINGULAR 3
+
+/* rounding-floor factor: |F_i| <= SF_FLOOR eps (|J| |z|)_i counts as converged */
+#define SF_FLOOR 64.0
 
 typedef struct {
     double t0;         /* start time of the run */
@@ -98,6 +109,21 @@ static int sf_lu_solve(double *A, double *b, int n)
     return SF_OK;
 }
 
+/* 1 if every row is within its tolerance tol S_i or at its rounding floor
+ * SF_FLOOR eps (|J| |z|)_i (J column-major, unscaled), else 0. */
+static int sf_at_floor(const double *F, const double *S, const double *J, const double *z,
+                       double tol)
+{
+    int i, j;
+    for (i = 0; i < SF_NZ; ++i) {
+        double f = fabs(F[i]), r = 0.0;
+        if (f <= tol * S[i]) continue;
+        for (j = 0; j < SF_NZ; ++j) r += fabs(J[i + j * SF_NZ]) * fabs(z[j]);
+        if (!(f <= SF_FLOOR * DBL_EPSILON * r)) return 0;
+    }
+    return 1;
+}
+
 /* Newton iteration on F(z) = 0 for one step; z holds the predictor on entry and the
  * last iterate on exit. */
 int sf_ffw_newton(double *z, const double *hist, const double *coef, double t,
@@ -135,10 +161,6 @@ int sf_ffw_newton(double *z, const double *hist, const double *coef, double t,
             status = SF_OK;
             break;
         }
-        if (it >= max_iter) {
-            status = SF_MAXITER;
-            break;
-        }
         res[0] = J;
         sf_ffw_jac(arg, res, iw, w, 0);
         for (i = 0; i < SF_NZ * SF_NZ; ++i) {
@@ -146,6 +168,14 @@ int sf_ffw_newton(double *z, const double *hist, const double *coef, double t,
                 status = SF_NONFINITE;
                 goto done;
             }
+        }
+        if (it >= 1 && sf_at_floor(F, S, J, z, tol)) { /* converged to rounding */
+            status = SF_OK;
+            break;
+        }
+        if (it >= max_iter) {
+            status = SF_MAXITER;
+            break;
         }
         for (int col = 0; col < SF_NZ; ++col)
             for (i = 0; i < SF_NZ; ++i) J[i + col * SF_NZ] *= rs[i];

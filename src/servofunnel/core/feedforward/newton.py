@@ -14,12 +14,26 @@ Newton iteration
 ----------------
 Predictor ``(q_k + dt v_k, v_k, u_k)`` (and zero for any further unknowns). Convergence
 test on the *relatively scaled* residual ``||F||_S = max_i |F_i| / S_i <= tol``, ``S_i = 1
-+ (sum of the magnitudes of the terms of row i)``: dimensionally sensible per block and
-attainable in floating point (the rounding floor of ``||F||_S`` is a few ``eps`` however
-large the angles grow, whereas an absolute test on the position rows would stall once
-``eps |q| > tol``). At least one Newton update is always made: the predictor is never
-accepted as it is, because a tiny output-row residual can hide an input error amplified
-by ``dt^-r``.
++ (sum of the magnitudes of the terms of row i)`` for the equations of motion and ``1 +
+|y_ref^(j)|`` for the constraint rows: dimensionally sensible per block (an absolute test
+on the position rows would stall once ``eps |q| > tol``). At least one Newton update is
+always made: the predictor is never accepted as it is, because a tiny output-row residual
+can hide an input error amplified by ``dt^-r``.
+
+Rounding floor. A row above its tolerance still counts as converged when it is at the
+rounding level of its own evaluation, ``|F_i| <= FLOOR eps (|J| |z|)_i`` (:data:`FLOOR` =
+64): the unknowns are representable only to ``eps`` relative, which moves ``F_i`` by up to
+``eps (|J| |z|)_i`` (for a row linear in ``z``, ``eps`` times the sum of its terms'
+magnitudes), so no iterate can do better. The constraint rows need it: their scale is
+``1 + |y_ref^(j)|`` while their terms can be far larger. On the three-mass chain (load
+velocity, relative degree 3) the third derivative has coefficients ``k1 k2 / (J2 J3) ~
+7.5e4`` on angles that grow without bound (a free chain); at ``|q| ~ 16`` rad (``t ~ 3.6``
+s of ``three_mass_rd3_1kHz``) the row's floor is ``2.3e-10 S``, above the default ``tol =
+1e-10``, and Newton stalled there for 10 iterations. The floor only relaxes a row whose
+terms exceed its scale by ``tol / (FLOOR eps) ~ 7e3`` (at ``tol = 1e-10``), and a real
+non-convergence (the residual above rounding) is still a :class:`NewtonFailure`. It is
+checked with the Jacobian the next update needs anyway (no cost while converging
+normally). The reported norm is ``||F||_S`` throughout.
 
 Linear-system scaling: the rows of ``J dz = -F`` are multiplied by a fixed power-of-two row
 scaling ``D_r`` obtained by Ruiz equilibration of the Jacobian at the initial point
@@ -41,9 +55,11 @@ from servofunnel.core.kernels import Kernel, KernelLibrary
 
 __all__ = [
     "COEF",
+    "FLOOR",
     "STATUS",
     "Ctx",
     "NewtonFailure",
+    "at_floor",
     "bind_driver",
     "c_source",
     "py_newton",
@@ -51,6 +67,9 @@ __all__ = [
 ]
 
 D_PTR = ctypes.POINTER(ctypes.c_double)
+
+#: Rounding-floor factor of the convergence test (``SF_FLOOR`` in ``newton.c``).
+FLOOR = 64.0
 
 #: Status codes of ``newton.c`` and :func:`py_newton`.
 STATUS = {
@@ -203,6 +222,31 @@ def ruiz(J: np.ndarray, sweeps: int = 30) -> tuple[np.ndarray, np.ndarray]:
     return 2.0 ** np.round(np.log2(r)), 2.0 ** np.round(np.log2(c))
 
 
+def at_floor(F: np.ndarray, S: np.ndarray, J: np.ndarray, z: np.ndarray, tol: float) -> bool:
+    """Whether every row is within ``tol S_i`` or at its rounding floor (module docstring).
+
+    Parameters
+    ----------
+    F, S : numpy.ndarray, shape (k,)
+        Residual and row scale.
+    J : numpy.ndarray, shape (k, k)
+        The Jacobian ``dF/dz`` (unscaled).
+    z : numpy.ndarray, shape (k,)
+        The iterate.
+    tol : float
+        Tolerance on ``|F_i| / S_i``.
+
+    Returns
+    -------
+    bool
+        ``True`` if ``|F_i| <= tol S_i`` or ``|F_i| <= FLOOR eps (|J| |z|)_i`` for every
+        ``i`` (as ``sf_at_floor`` in ``newton.c``).
+    """
+    f = np.abs(F)
+    floor = FLOOR * np.finfo(float).eps * (np.abs(J) @ np.abs(z))
+    return bool(np.all((f <= tol * S) | (f <= floor)))
+
+
 def py_newton(
     res: Kernel,
     jac: Kernel,
@@ -253,14 +297,16 @@ def py_newton(
             return 2, it, norm
         if norm <= tol and it >= 1:
             return 0, it, norm
-        if it >= max_iter:
-            return 1, it, norm
         for dst, src in zip(jac.inputs, res.inputs, strict=True):
             dst[...] = src
         jac.run()
         J = jac.outputs[0].T
         if not np.all(np.isfinite(J)):
             return 2, it, norm
+        if it >= 1 and at_floor(F, S, J, z, tol):
+            return 0, it, norm
+        if it >= max_iter:
+            return 1, it, norm
         A = row_scale[:, None] * J
         try:
             dz = np.linalg.solve(A, -row_scale * F)
