@@ -105,6 +105,27 @@ def _parser() -> argparse.ArgumentParser:
     from servofunnel.cli.export import add_export_command
 
     add_export_command(sub)
+
+    # calibrate: the calibration study of servofunnel.paper.calibration (issue 12)
+    cal = sub.add_parser("calibrate", help="calibrate the twin to the paper's findings")
+    cal.add_argument("study", help="study file or shipped name (calibration, calibration_tiny)")
+    cal.add_argument("out", type=Path, help="output directory (resumed if it holds evaluations)")
+    where = cal.add_mutually_exclusive_group()
+    where.add_argument("--jobs", type=int, help="local worker processes (default 2)")
+    where.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="a running Dask scheduler")
+
+    def _cmd_calibrate(a) -> int:
+        from servofunnel.paper.calibration import calibrate
+        from servofunnel.studies.backends import ClusterError
+
+        try:
+            jobs = 2 if a.jobs is None else a.jobs
+            return calibrate(a.study, a.out, jobs=jobs, scheduler=a.scheduler)
+        except ClusterError as exc:  # finished batches are kept; one line, exit 1
+            print(f"servofunnel: error: {exc}", file=sys.stderr)
+            return 1
+
+    cal.set_defaults(handler=_cmd_calibrate)
     return p
 
 

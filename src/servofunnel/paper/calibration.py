@@ -369,17 +369,17 @@ def run_calibration(
     def log(msg: str) -> None:
         print(msg, file=stream, flush=True)
 
-    outp = Path(out)
-    store = _Store(outp)
-    space = st.space
-    write_json_atomic(
-        {"name": st.name, "path": st.path, "axes": [a.__dict__ for a in space.axes]},
-        outp / "study.json",
-    )
     seconds: dict[str, float] = {}
     computed = 0
     screen_seeds = list(range(st.screen_seeds))
-    with open_backend(jobs, scheduler) as backend:
+    with open_backend(jobs, scheduler) as backend:  # connected before anything is written
+        outp = Path(out)
+        store = _Store(outp)
+        space = st.space
+        write_json_atomic(
+            {"name": st.name, "path": st.path, "axes": [a.__dict__ for a in space.axes]},
+            outp / "study.json",
+        )
         # 1. screen
         t0 = time.perf_counter()
         pts = unit_points(st.screen, len(space.axes), st.seed)
@@ -513,15 +513,21 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     from servofunnel.studies.backends import ClusterError
 
-    ap = argparse.ArgumentParser(prog="python -m servofunnel.paper.calibration")
+    class _Parser(argparse.ArgumentParser):
+        def error(self, message: str) -> None:  # one line, exit 2, no usage dump
+            print(f"error: {message}", file=sys.stderr)
+            raise SystemExit(2)
+
+    ap = _Parser(prog="python -m servofunnel.paper.calibration")
     ap.add_argument("study", help="study file or shipped name (calibration, calibration_tiny)")
     ap.add_argument("out", help="output directory (resumed if it holds evaluations)")
     g = ap.add_mutually_exclusive_group()
-    g.add_argument("--jobs", type=int, default=2, help="local worker processes (default 2)")
+    g.add_argument("--jobs", type=int, help="local worker processes (default 2)")
     g.add_argument("--scheduler", metavar="tcp://HOST:PORT", help="a running Dask scheduler")
     args = ap.parse_args(argv)
     try:
-        return calibrate(args.study, args.out, jobs=args.jobs, scheduler=args.scheduler)
+        jobs = 2 if args.jobs is None else args.jobs
+        return calibrate(args.study, args.out, jobs=jobs, scheduler=args.scheduler)
     except UserError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
