@@ -160,9 +160,8 @@ def test_tiny_calibration_runs_end_to_end_and_resumes(tmp_path):
     n_refine = st.cma_generations * st.cma_popsize
     assert len([e for e in res.benches if e.stage == "screen"]) == st.screen
     assert len(res.benches) <= st.screen + n_refine
-    assert res.computed == (
-        st.screen * st.screen_seeds + st.confirm * (st.seeds - st.screen_seeds) + n_refine * st.seeds
-    )
+    confirm = st.confirm * (st.seeds - st.screen_seeds)
+    assert res.computed == st.screen * st.screen_seeds + confirm + n_refine * st.seeds
     assert res.best is not None and len(res.best.seeds) == st.seeds
     for e in res.benches:
         for rec in e.seeds.values():
