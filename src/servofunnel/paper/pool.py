@@ -16,7 +16,7 @@ from servofunnel.paper.progress import Progress
 from servofunnel.sim.results import Result
 from servofunnel.studies.backends import die_with_parent
 
-__all__ = ["RunPool", "gather", "resolve_jobs", "with_progress"]
+__all__ = ["RunPool", "gather", "preload", "resolve_jobs", "sensitivity_task", "with_progress"]
 
 _KEEP_SIGNALS: tuple[str, ...] = ("y", "y_ref", "e", "psi", "u")
 """Signals returned from the workers: what the figures and findings read."""
@@ -46,6 +46,53 @@ def _work(task: tuple[str, tuple[str, ...], str | None]) -> tuple[Result, float]
     exp = load_experiment(experiment_path(name), list(overrides))
     res = run_experiment(exp, out_dir) if out_dir else simulate_experiment(exp)
     return _strip(res), time.perf_counter() - t0
+
+
+def sensitivity_task(values: dict[str, Any], seed: int) -> tuple[list[Any], float]:
+    """Every paper run on the twin with ``values`` changed, and the findings on them.
+
+    Runs on a worker: only the findings travel back, not the runs. The worker keeps one
+    compiled simulator per structure and paper run and rebinds it to each new bench
+    (:func:`servofunnel.paper.calibration.simulate_paper_runs`), which gives the same
+    signals as running the shipped experiments with ``bench.<value>=...`` overrides.
+
+    Parameters
+    ----------
+    values : dict
+        ``torsional_bench`` keywords that differ from the documented twin.
+    seed : int
+        Noise seed of every run (the paper's experiments all use one seed).
+
+    Returns
+    -------
+    tuple of (list of Finding, float)
+        The findings (:func:`servofunnel.paper.findings.evaluate_findings`) and the wall
+        time of the task in s.
+    """
+    from servofunnel.paper.calibration import simulate_paper_runs
+    from servofunnel.paper.findings import evaluate_findings
+
+    t0 = time.perf_counter()
+    found = evaluate_findings(simulate_paper_runs(values, seed))
+    return found, time.perf_counter() - t0
+
+
+def preload() -> None:
+    """Import what the workers use, so workers forked afterwards start with it loaded.
+
+    The experiments and simulator modules, the paper's run code, Parquet I/O and
+    matplotlib (Agg) with its font cache cost about 1 s of CPU per process to import; with
+    the ``fork`` start method every worker inherits them from this process instead.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot
+    import pyarrow.parquet  # noqa: F401
+
+    import servofunnel.experiments.build
+    import servofunnel.paper.calibration
+    import servofunnel.sim.simulator  # noqa: F401
 
 
 def _init_worker(parent_pid: int) -> None:
@@ -194,16 +241,18 @@ def gather(
     return out
 
 
-def with_progress(futures: Iterable[Future], progress: Progress) -> None:
-    """Advance ``progress`` by one as each future finishes.
+def with_progress(futures: Iterable[Future], progress: Progress, step: int = 1) -> None:
+    """Advance ``progress`` by ``step`` as each future finishes.
 
     Parameters
     ----------
     futures : iterable of concurrent.futures.Future
-        The futures to watch.
+        The futures to watch (a future already finished counts at once).
     progress : Progress
         The progress display; :meth:`~servofunnel.paper.progress.Progress.update` is
         called once per finished future.
+    step : int
+        Steps per future (e.g. the simulations a task runs).
     """
     for fut in futures:
-        fut.add_done_callback(lambda _f: progress.update())
+        fut.add_done_callback(lambda _f: progress.update(step))

@@ -18,7 +18,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from servofunnel.paper.findings import TABLE_COLUMNS, TABLE_RATES, Cell, Finding
+from servofunnel.paper.findings import PAPER_RUNS, TABLE_COLUMNS, TABLE_RATES, Cell, Finding
 from servofunnel.sim.metrics import PAPER_METRICS
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -298,8 +298,8 @@ def render_report(
         h.append("<h2>Sensitivity of the findings to the bench values the paper does not give</h2>")
         h.append(
             f"<p>One value changed at a time, all other values at their defaults; every setting "
-            f"re-runs all {len(summary.runs)} experiments ({s.n_runs} simulations, {s.wall:.1f} s "
-            "wall time including the figures drawn meanwhile).</p>"
+            f"re-runs the paper's {len(PAPER_RUNS)} runs ({s.n_runs} simulations, {s.wall:.1f} s "
+            "summed over the workers' tasks, the findings' evaluation included).</p>"
         )
         h.append(
             '<table id="sensitivity-ranges"><tr><th>bench value</th><th>values</th>'
@@ -420,19 +420,12 @@ def summary_text(summary: ReproduceSummary) -> str:
         f"({summary.sim_main:.2f} s summed over runs, incl. run files and per-run figures; "
         f"{summary.jobs} process(es))"
     )
-    if summary.sensitivity:
-        lines.append(
-            f"sensitivity: {summary.sensitivity.n_runs} simulations in "
-            f"{summary.sensitivity.wall:.2f} s "
-            "wall (figures drawn meanwhile)"
-        )
     s = summary.sensitivity
     if s and s.n_runs:
-        per = s.wall / s.n_runs
         lines.append(
-            f"simulation alone (from the sensitivity study): {1e3 * per:.0f} ms wall per run on "
-            f"{summary.jobs} process(es), i.e. about {per * len(summary.runs):.2f} s "
-            "for the main runs"
+            f"sensitivity: {s.n_runs} simulations, {s.wall:.2f} s summed over the workers' "
+            f"tasks ({1e3 * s.wall / s.n_runs:.0f} ms per 15 s run, findings included), "
+            "alongside the main runs and the figures"
         )
     lines.append(f"total: {summary.wall_total:.2f} s; report: {summary.out / 'report.html'}")
     return "\n".join(lines) + "\n"

@@ -21,7 +21,8 @@ import os
 import sys
 import time
 from collections.abc import Mapping, Sequence
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
+from functools import partial
 from pathlib import Path
 from typing import Any, TextIO
 
@@ -34,13 +35,19 @@ from servofunnel.paper.benches import (
 )
 from servofunnel.paper.figures import draw_figures
 from servofunnel.paper.findings import PAPER_RUNS, Finding, compare_table, evaluate_findings
-from servofunnel.paper.pool import RunPool, gather, resolve_jobs, with_progress
+from servofunnel.paper.pool import (
+    RunPool,
+    gather,
+    preload,
+    resolve_jobs,
+    sensitivity_task,
+    with_progress,
+)
 from servofunnel.paper.progress import Progress
 from servofunnel.paper.sensitivity import (
     SENSITIVITY_GRID,
     SENSITIVITY_RATIONALE,
     bench_table,
-    override_literal,
     sensitivity_settings,
 )
 from servofunnel.paper.summary import (
@@ -69,6 +76,55 @@ __all__ = [
 def _write(path: Path, text: str) -> Path:
     atomic_write_text(path, text)
     return path
+
+
+def _paper_seed() -> int:
+    """The noise seed of the paper's runs (one for all of them, as shipped)."""
+    from servofunnel.experiments.build import experiment_path, load_experiment
+
+    seeds = {n: load_experiment(experiment_path(n)).config["seed"] for n in PAPER_RUNS}
+    if len(set(seeds.values())) != 1:
+        got = ", ".join(f"{n}={s}" for n, s in seeds.items())
+        raise UserError(f"sensitivity: the paper's runs must share one noise seed, got {got}")
+    return int(next(iter(seeds.values())))
+
+
+def _now(call: Any) -> Future:
+    """``call()`` run here, as a finished future."""
+    fut: Future = Future()
+    fut.set_result(call())
+    return fut
+
+
+def _sensitivity(
+    settings: Sequence[tuple[str, Any, bool]],
+    todo: Sequence[tuple[str, Any]],
+    futures: Sequence[Future],
+    findings: Sequence[Finding],
+    progress: Progress | None,
+) -> SensitivityStudy:
+    """Collect the sensitivity tasks' findings into the study, in the settings' order."""
+    from servofunnel.paper.findings import FINDINGS
+
+    study = SensitivityStudy(finding_ids=[f"F{i + 1}" for i in range(len(FINDINGS))])
+    by_setting: dict[tuple[str, Any], list[Finding]] = {}
+    for (p, v), fut in zip(todo, futures):
+        try:
+            by_setting[(p, v)], wall = fut.result()
+        except Exception as exc:
+            raise RuntimeError(
+                f"the paper's runs with bench.{p}={v} failed: {type(exc).__name__}: {exc}"
+            ) from exc
+        study.wall += wall
+    if progress is not None:
+        progress.close()
+    study.n_runs = len(todo) * len(PAPER_RUNS)
+    for p, v, d in settings:
+        fl = list(findings) if d else by_setting[(p, v)]
+        study.rows.append((p, v, d))
+        study.verdicts.append([f.holds for f in fl])
+        study.evidence.append([f.evidence for f in fl])
+    return study
 
 
 def reproduce(
@@ -118,7 +174,6 @@ def reproduce(
         If a simulation raised (naming the run and its overrides).
     """
     from servofunnel.experiments.build import list_experiments
-    from servofunnel.paper.findings import FINDINGS
     from servofunnel.paper.report import comparison_markdown, render_report, summary_text
 
     t_start = time.perf_counter()
@@ -140,71 +195,51 @@ def reproduce(
         else []
     )
     complete = set(PAPER_RUNS) <= set(names)
-    sens_names = [n for n in names if n in PAPER_RUNS]  # what the findings are evaluated on
+    todo = [(p, v) for p, v, d in settings if not d] if complete else []
+    seed = _paper_seed() if todo else 0
+    record = load_shipped_bench() if second_bench and complete else None
 
-    pool = RunPool(min(jobs, max(1, len(names) * max(1, len(settings)))))
+    preload()  # the workers are forked with the modules they use already imported
+    pool = RunPool(min(jobs, max(1, len(names) + len(todo))))
+    helper = ThreadPoolExecutor(1) if pool.jobs > 1 and record is not None else None
     try:
-        # main runs
+        # every task is queued at once, the main runs first: the workers never wait for
+        # this process, which draws the figures while they run the rest
         t0 = time.perf_counter()
         bar = Progress(len(names), "runs       ", enabled=progress)
         futs = [pool.submit((n, (), str(out / "runs" / n))) for n in names]
         with_progress(futs, bar)
+        sfuts = [pool.submit_call(sensitivity_task, {p: v}, seed) for p, v in todo]
         done = gather(futs, names, bar)
         wall_main = time.perf_counter() - t0
+        sbar = None
+        if todo:  # drawn once the first bar is done
+            sbar = Progress(len(todo) * len(PAPER_RUNS), "sensitivity", enabled=progress)
+            with_progress(sfuts, sbar, step=len(PAPER_RUNS))
         results = {n: r for n, (r, _) in zip(names, done)}
         rows = [run_row(n, r, w) for n, (r, w) in zip(names, done)]
 
-        # sensitivity runs go to the workers while this process draws the figures
-        todo = [(p, v) for p, v, d in settings if not d]
-        t_sens = time.perf_counter()
-        sbar = None
-        sfuts: list[list[Future]] = []
-        if todo and complete:
-            sbar = Progress(len(todo) * len(sens_names), "sensitivity", enabled=progress)
-            for p, v in todo:
-                ov = (f"bench.{p}={override_literal(v)}",)
-                fs = [pool.submit((n, ov, None)) for n in sens_names]
-                with_progress(fs, sbar)
-                sfuts.append(fs)
+        side_fut: Any = None
+        if record is not None:  # seeds 1.. and the second bench, queued behind the rest
+            call = partial(run_side_by_side, record, documented=[results], pool=pool)
+            side_fut = helper.submit(call) if helper is not None else _now(call)
         pngs = draw_figures(results, figdir)
         findings = evaluate_findings(results) if complete else []
-        side = None
-        record = load_shipped_bench() if second_bench and complete else None
-        if record is not None:  # on the workers, queued behind the sensitivity runs
-            side = run_side_by_side(record, documented=[results], pool=pool)
-            pngs.update(draw_side_figures(side, figdir))
         cells = compare_table(results) if complete else []
-
-        study = None
-        if settings and complete:
-            study = SensitivityStudy(finding_ids=[f"F{i + 1}" for i in range(len(FINDINGS))])
-            by_setting: dict[tuple[str, Any], list[Finding]] = {}
-            for (p, v), fs in zip(todo, sfuts):
-                labels = [f"{n} with bench.{p}={v}" for n in sens_names]
-                got = []
-                for fut, label in zip(fs, labels):
-                    try:
-                        got.append(fut.result()[0])
-                    except Exception as exc:
-                        raise RuntimeError(
-                            f"run {label} failed: {type(exc).__name__}: {exc}"
-                        ) from exc
-                by_setting[(p, v)] = evaluate_findings(dict(zip(sens_names, got)))
-                fs.clear()  # free the results of this setting
-            if sbar is not None:
-                sbar.close()
-            study.wall = time.perf_counter() - t_sens
-            study.n_runs = len(todo) * len(sens_names)
-            for p, v, d in settings:
-                fl = findings if d else by_setting[(p, v)]
-                study.rows.append((p, v, d))
-                study.verdicts.append([f.holds for f in fl])
-                study.evidence.append([f.evidence for f in fl])
+        study = (
+            _sensitivity(settings, todo, sfuts, findings, sbar) if settings and complete else None
+        )
+        side = side_fut.result() if side_fut is not None else None
+        if side is not None:
+            pngs.update(draw_side_figures(side, figdir))
+        if study is not None:
             from servofunnel.paper import figures as plots
 
             fig = plots.sensitivity_figure(study.rows, study.finding_ids, study.verdicts)
             pngs["sensitivity"] = plots.save_figure(fig, figdir / "sensitivity")[0]
     finally:
+        if helper is not None:
+            helper.shutdown(wait=False, cancel_futures=True)
         pool.shutdown()
 
     files = [write_metrics_csv(rows, out / "metrics.csv")]

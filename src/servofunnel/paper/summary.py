@@ -78,7 +78,8 @@ class SensitivityStudy:
     n_runs : int
         Simulations run for the study (the default settings reuse the main runs).
     wall : float
-        Wall time of the study's simulations, s.
+        Summed wall time of the study's tasks in the workers (simulations and the
+        findings' evaluation), s.
     """
 
     rows: list[tuple[str, Any, bool]] = field(default_factory=list)
