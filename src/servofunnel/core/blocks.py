@@ -22,6 +22,14 @@ The simulator (:mod:`servofunnel.sim.simulator`) composes the blocks of a bench 
 into one sample map, generates C for it once, and runs all samples in compiled code.
 Keeping numbers in ``p`` and ``w`` (not baked into the expressions) means one compiled
 kernel serves every run with the same structure: a parameter sweep recompiles nothing.
+The sampling period is such a number too: a block that depends on ``dt`` (a filter's
+coefficient, a substep ``h = dt / n``) reads it from ``p``, so a sweep over rates
+recompiles nothing either. What changes the *size* or the *code* of an update stays
+structural: a delay of ``d`` samples (the state size), the substep count, which filter.
+
+Building a block's expressions costs milliseconds; a component that knows its structure
+builds its function once per structure through :func:`cached_function` and, for every
+further instance of that structure, only computes ``p`` and ``x0``.
 
 A block is a description: it holds no run state. ``x0`` is the initial state a runner
 copies before the first sample.
@@ -35,9 +43,57 @@ from dataclasses import dataclass, field
 import casadi as ca
 import numpy as np
 
-__all__ = ["SampleBlock", "make_block"]
+__all__ = ["SampleBlock", "cached_function", "function_cache_info", "make_block"]
 
 Exogenous = Callable[[np.ndarray, np.random.Generator], np.ndarray]
+
+# The block functions by structure key (cached_function); insertion-ordered, oldest
+# dropped first. Keys are tuples that start with the component's name.
+_FUNCTIONS: dict[tuple, ca.Function] = {}
+_FUNCTIONS_SIZE = 256
+_STATS = {"hits": 0, "builds": 0}
+
+
+def cached_function(key: tuple, build: Callable[[], ca.Function]) -> ca.Function:
+    """Return the block function of structure ``key``, calling ``build()`` only once per key.
+
+    Parameters
+    ----------
+    key : tuple
+        Hashable description of everything the function's *code* depends on (sizes,
+        kinds, the model's serialised functions), none of the numbers that are passed in
+        ``p``. Two components with equal keys must build identical functions.
+    build : callable
+        ``build() -> casadi.Function``, called on a miss.
+
+    Returns
+    -------
+    casadi.Function
+        The same object for every call with an equal key (while it stays in the cache of
+        the last 256 structures), so that ``fn is other.fn`` proves equal code.
+    """
+    fn = _FUNCTIONS.get(key)
+    if fn is not None:
+        _STATS["hits"] += 1
+        return fn
+    fn = build()
+    _STATS["builds"] += 1
+    if len(_FUNCTIONS) >= _FUNCTIONS_SIZE:
+        _FUNCTIONS.pop(next(iter(_FUNCTIONS)))
+    _FUNCTIONS[key] = fn
+    return fn
+
+
+def function_cache_info() -> dict[str, int]:
+    """Counters of :func:`cached_function` in this process (tests and benchmarks).
+
+    Returns
+    -------
+    dict
+        ``{"hits": ..., "builds": ..., "size": ...}``: calls answered from the cache,
+        functions built, and structures held now.
+    """
+    return {**_STATS, "size": len(_FUNCTIONS)}
 
 
 @dataclass(frozen=True)

@@ -62,6 +62,7 @@ __all__ = [
     "cache_key",
     "cflags",
     "compile_functions",
+    "compile_stats",
     "dense_function",
     "prune_cache",
 ]
@@ -75,6 +76,10 @@ DEFAULT_CACHE_MAX_AGE_DAYS = 30.0
 _D = ctypes.POINTER(ctypes.c_double)
 _lock = threading.Lock()
 _loaded: dict[str, ctypes.CDLL] = {}
+# what compile_functions did in this process (compile_stats)
+_STATS = {"requests": 0, "compiled": 0}
+_RECENT: list[tuple[str, tuple[str, ...], bool]] = []
+_RECENT_SIZE = 256
 
 
 class CompileError(RuntimeError):
@@ -337,6 +342,29 @@ def _compiler_version(cc: str) -> str:
     return (proc.stdout or proc.stderr).strip().splitlines()[0] if proc.returncode == 0 else ""
 
 
+def compile_stats() -> dict:
+    """What :func:`compile_functions` did in this process (tests and benchmarks).
+
+    Returns
+    -------
+    dict
+        ``"requests"``: calls that generated C; ``"compiled"``: of those, the ones that ran
+        the C compiler (a library neither loaded in this process nor in the disk cache);
+        ``"recent"``: the last 256 requests as ``(cache key, function names, compiled)``.
+        Code that does not depend on a number (e.g. the sampling period passed in ``p``)
+        gives one key for every value of it.
+    """
+    return {**_STATS, "recent": list(_RECENT)}
+
+
+def _record(key: str, functions: Sequence[ca.Function], fresh: bool) -> None:
+    _STATS["requests"] += 1
+    _STATS["compiled"] += int(fresh)
+    _RECENT.append((key, tuple(f.name() for f in functions), fresh))
+    if len(_RECENT) > _RECENT_SIZE:
+        del _RECENT[0]
+
+
 def cflags() -> list[str]:
     """Return the optimisation flags used for kernels (``SERVOFUNNEL_CFLAGS`` or the default).
 
@@ -521,6 +549,7 @@ def compile_functions(
         d = cache_dir()
         so = d / f"k_{key}.so"
         if key in _loaded:
+            _record(key, functions, False)
             return KernelLibrary(functions, _loaded[key], so)
         if so.exists():
             with contextlib.suppress(OSError):
@@ -542,6 +571,7 @@ def compile_functions(
             fresh = True
         lib = ctypes.CDLL(str(so))
         _loaded[key] = lib
+        _record(key, functions, fresh)
     if fresh:
         prune_cache()
     return KernelLibrary(functions, lib, so)

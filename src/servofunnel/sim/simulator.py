@@ -228,6 +228,7 @@ class Simulator:
         self.max_memory = float(max_memory)
         self._signatures: dict[str, str] | None = None
         self.model = bench.model
+        self._substeps = substeps
         sensor, actuator, plant = bench.blocks(self.dt, substeps)
         self.blocks = {"sensor": sensor, "actuator": actuator, "plant": plant}
         use_block = controller is not None and backend != "python"
@@ -370,15 +371,26 @@ class Simulator:
             self._measure = self._lib.kernel("sf_measure")
             self._advance = self._lib.kernel("sf_advance")
 
-    def rebind(self, bench: Any, controller: Controller, *, check_plant: bool = True) -> str | None:
+    def rebind(
+        self,
+        bench: Any,
+        controller: Controller,
+        *,
+        check_plant: bool = True,
+        rate: float | None = None,
+    ) -> str | None:
         """Bind this compiled map to another bench and controller of the same structure.
 
-        Building a simulator costs more than a run (the plant's symbolic block is long
-        and its code is generated and hashed). A study that varies only numbers (true
-        parameters, gains, the funnel, noise) can reuse the compiled map: the new pair's
-        blocks must generate exactly the same code (compared as serialised CasADi
-        functions); their parameter vectors, initial states and exogenous data are then
-        taken from the new pair.
+        Building a simulator costs more than a run (the composed map's code is generated,
+        hashed and compiled). A study that varies only numbers (true parameters, gains,
+        the funnel, noise, the sampling rate) can reuse the compiled map: the new pair's
+        blocks must have exactly the same functions (the same objects when the
+        components build them through :func:`~servofunnel.core.blocks.cached_function`,
+        else compared as serialised CasADi functions); their parameter vectors, initial
+        states and exogenous data are then taken from the new pair. The sampling period
+        is one of those numbers (an entry of ``P``), so a new ``rate`` rebinds too as long
+        as the structure stays (a delay of ``d`` samples, the substep count, the filter
+        kind do not depend on the rate).
 
         Parameters
         ----------
@@ -387,9 +399,13 @@ class Simulator:
         controller : Controller
             The new controller (must have a symbolic block, as the bound one).
         check_plant : bool
-            Also build and compare the new plant block (the expensive one). Pass
-            ``False`` only when the plant's structure is known to be unchanged, e.g. after
-            one successful check for the same plant configuration.
+            Also build and compare the new plant block. With ``False`` the bound plant
+            function is kept and only its parameters and initial state are taken from
+            the new bench: pass it only when the plant's structure is known to be
+            unchanged, e.g. after one successful check for the same plant configuration.
+        rate : float, optional
+            New sampling rate in Hz (> 0); default: keep :attr:`rate`. The bench's checks
+            for the new period (filter below Nyquist, substeps fine enough) apply.
 
         Returns
         -------
@@ -397,30 +413,58 @@ class Simulator:
             ``None`` if rebound; else the name of the first block that differs
             (``"controller"``, ``"sensor"``, ``"actuator"``, ``"plant"``) and nothing
             is changed.
+
+        Raises
+        ------
+        ValueError
+            If ``rate`` is not a finite number > 0.
+        BenchError
+            If the bench refuses the new period (see :meth:`Bench.blocks
+            <servofunnel.sim.bench.bench.Bench.blocks>`).
         """
+        if rate is None:
+            dt = self.dt
+        else:
+            if not np.isfinite(rate) or rate <= 0:
+                raise ValueError(f"rate must be > 0 Hz, got {rate}")
+            dt = 1.0 / float(rate)
         if not self.compiled_controller:
             return "controller"
-        cblock = controller.sample_block(self.dt)
+        cblock = controller.sample_block(dt)
         if cblock is None:
             return "controller"
-        substeps = bench.plant.substeps
-        new = {
-            "sensor": bench.sensor.sample_block(self.dt, bench.model, bench.plant.p),
-            "actuator": bench.actuator.sample_block(self.dt, substeps, bench.model.m),
-            "controller": cblock,
-        }
+        substeps = self._substeps if self._substeps is not None else bench.plant.substeps
         if check_plant:
-            new["plant"] = bench.plant.sample_block(self.dt, substeps)
-        if self._signatures is None:
-            self._signatures = {k: blk.fn.serialize() for k, blk in self.blocks.items()}
-        for k, blk in new.items():  # the cheap blocks first, the plant last
-            if blk.fn.serialize() != self._signatures[k]:
+            sensor, actuator, plant = bench.blocks(dt, substeps)
+        else:
+            sensor = bench.sensor.sample_block(dt, bench.model, bench.plant.p)
+            actuator = bench.actuator.sample_block(dt, substeps, bench.model.m)
+            old = self.blocks["plant"]
+            p = bench.plant.block_parameters(dt)
+            if p.size != old.p.size:
+                return "plant"
+            plant = replace(old, p=p, x0=bench.plant.x0())
+        new = {"sensor": sensor, "actuator": actuator, "controller": cblock, "plant": plant}
+        for k in ("controller", "sensor", "actuator", "plant"):  # the cheap blocks first
+            if not self._same_function(k, new[k]):
                 return k
-        old = self.blocks["plant"]
-        new["plant"] = replace(old, p=bench.plant.block_p, x0=bench.plant.x0())
         self.bench, self.model, self.controller = bench, bench.model, controller
         self.blocks = {k: new[k] for k in self.blocks}
+        if rate is not None:
+            self.rate, self.dt = float(rate), dt
         return None
+
+    def _same_function(self, name: str, block: SampleBlock) -> bool:
+        """Whether ``block`` has the bound block's function (identity, else its code)."""
+        bound = self.blocks[name].fn
+        if block.fn is bound:
+            return True
+        if self._signatures is None:
+            self._signatures = {}
+        sig = self._signatures.get(name)
+        if sig is None:
+            sig = self._signatures[name] = bound.serialize()
+        return block.fn.serialize() == sig
 
     # ------------------------------------------------------------ public seam
     @property
@@ -674,7 +718,7 @@ class Simulator:
         """``max |y_ref|`` on the grid, kept for repeated runs on the same grid."""
         if ref is None:
             return 0.0
-        key = (id(ref), len(t_grid))  # the grid is arange(N) * dt: N fixes it
+        key = (id(ref), len(t_grid), t_grid[0], self.dt)  # the grid: N, its start and dt
         cached = getattr(self, "_y_ref_max_cache", None)
         if cached is not None and cached[0] == key and cached[1] is ref:
             return cached[2]

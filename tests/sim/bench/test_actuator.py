@@ -133,7 +133,7 @@ def test_current_loop_substep_torque_is_the_exact_mean_of_the_second_order_torqu
     u = rng.uniform(-1, 1, size=(6, 1))
     act = Actuator(gain=g, saturation=None, current_loop=(fn, zeta))
     block = act.sample_block(dt, ns, 1)
-    assert block.n_x == 2 and block.p.size == 4
+    assert block.n_x == 2 and block.p.size == 5 and block.p[-1] == dt  # [g, sat, w, zeta, dt]
     out, log = run(block, u)
     h = dt / ns
     z = np.zeros(2)

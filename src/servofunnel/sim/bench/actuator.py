@@ -21,9 +21,10 @@ Block layout (:meth:`Actuator.sample_block`): ``inp = u_k`` (``m`` entries); sta
 ``x = [u_{k-1}, ..., u_{k-d}  (d*m, newest first); tau (m, lag state, only with a lag)]``;
 (with a second-order current loop: ``tau (m), tau' (m)``); ``out`` = torque for each
 substep, ``n_sub * m`` entries substep-major; ``log`` = the mean torque applied over the
-period (``tau`` or ``tau[i]``); ``p = [gain (m), saturation (m), T]`` (``T`` only with a
-lag; ``w, zeta`` instead with a current loop), so gain, limits and time constants vary
-without recompiling.
+period (``tau`` or ``tau[i]``); ``p = [gain (m), saturation (m), T, dt]`` (``T`` only with
+a lag; ``w, zeta`` instead with a current loop), so gain, limits, time constants and the
+sampling period vary without recompiling. Structural (a new function): the delay ``d``
+(the state size), lag or current loop or neither, the substep count and ``m``.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from collections.abc import Sequence
 import casadi as ca
 import numpy as np
 
-from servofunnel.core.blocks import SampleBlock, make_block
+from servofunnel.core.blocks import SampleBlock, cached_function, make_block
 from servofunnel.core.protocols import expand_names
 from servofunnel.sim.bench.integrators import BenchError
 from servofunnel.sim.bench.plant import _positive_dt, _substeps
@@ -199,13 +200,41 @@ class Actuator:
         dt = _positive_dt(dt)
         n_sub = _substeps(n_sub, "n_sub")
         m = _substeps(m, "m")
+        pv = self.block_parameters(dt, m)
+        key = ("actuator", self.delay, self._n_lag, n_sub, m)
+        fn = cached_function(key, lambda: self._function(n_sub, m, pv.size))
+        return SampleBlock(
+            name="actuator",
+            fn=fn,
+            x0=self.x0(m),
+            p=pv,
+            log_names=tuple(expand_names("tau", m)),
+        )
+
+    def block_parameters(self, dt: float, m: int) -> np.ndarray:
+        """The block's parameter vector for sampling period ``dt``: :meth:`params`, then ``dt``.
+
+        Parameters
+        ----------
+        dt : float
+            Sampling period in s (> 0).
+        m : int
+            Number of inputs (>= 1).
+
+        Returns
+        -------
+        numpy.ndarray
+            ``[gain (m), saturation (m), T or (w, zeta) if any, dt]``.
+        """
+        return np.concatenate([self.params(m), [_positive_dt(dt)]])
+
+    def _function(self, n_sub: int, m: int, n_p: int) -> ca.Function:
+        """The update of one period for this structure; ``dt`` is the last entry of ``p``."""
         d = self.delay
         has_lag = self._n_lag > 0
         second = self.current_loop is not None
-        h = dt / n_sub
-        pv = self.params(m)
 
-        def _second_order(buf_next, tau_c, z, pc):
+        def _second_order(buf_next, tau_c, z, pc, h):
             w, zeta = pc[0], pc[1]
             sigma, wd = zeta * w, w * ca.sqrt(1.0 - zeta * zeta)
             ex = ca.exp(-sigma * h)
@@ -229,6 +258,7 @@ class Actuator:
 
         def body(t, x, inp, w, p):
             gain, sat = p[:m], p[m : 2 * m]
+            h = p[n_p - 1] / n_sub
             buf = x[: d * m]
             u = buf[(d - 1) * m : d * m] if d else inp
             u = ca.fmin(ca.fmax(u, -sat), sat)
@@ -239,7 +269,8 @@ class Actuator:
                 out = ca.repmat(tau_c, n_sub, 1)
                 return ca.vertcat(buf_next), out, tau_c
             if second:
-                return _second_order(buf_next, tau_c, x[d * m : d * m + 2 * m], p[2 * m :])
+                z = x[d * m : d * m + 2 * m]
+                return _second_order(buf_next, tau_c, z, p[2 * m : 2 * m + 2], h)
             T = p[2 * m]
             a = ca.exp(-h / T)
             mean_factor = T / h * (1.0 - a)
@@ -258,12 +289,10 @@ class Actuator:
             n_x=self.x0(m).size,
             n_in=m,
             n_w=0,
-            n_p=pv.size,
+            n_p=n_p,
             body=body,
-            x0=self.x0(m),
-            p=pv,
             log_names=tuple(expand_names("tau", m)),
-        )
+        ).fn
 
     def __repr__(self) -> str:
         return (

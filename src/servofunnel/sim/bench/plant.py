@@ -13,7 +13,9 @@ sampling period ``[t_k, t_k + dt)``:
 * output: empty; log: the mean friction force of each friction element over the period
   (the friction impulse divided by ``dt``, names ``friction`` or ``friction[i]``);
 * parameters ``p = [true model parameters; Fc, Fs, vs, viscous of each friction
-  element]``, so one compiled kernel serves every parameter value.
+  element; dt]``, so one compiled kernel serves every parameter value and every rate
+  (the substep ``h = dt / substeps`` is computed in the compiled code; the substep
+  count is structure).
 
 Integration
 -----------
@@ -95,17 +97,11 @@ from collections.abc import Sequence
 import casadi as ca
 import numpy as np
 
-from servofunnel.core.blocks import SampleBlock, make_block
+from servofunnel.core.blocks import SampleBlock, cached_function, make_block
 from servofunnel.core.model import MultibodyModel
 from servofunnel.core.protocols import expand_names
 from servofunnel.sim.bench.friction import CoulombFriction
 from servofunnel.sim.bench.integrators import BenchError, ButcherTable, butcher_table
-
-# The symbolic sample maps with friction by structure (Plant._structure_key): building
-# one takes most of a warm Simulator construction, and every bench of one structure
-# (any parameter values) shares it. Insertion-ordered, oldest dropped first.
-_BLOCK_CACHE: dict[tuple, ca.Function] = {}
-_BLOCK_CACHE_SIZE = 64
 
 __all__ = ["Plant"]
 
@@ -372,10 +368,11 @@ class Plant:
         stuck = ca.vertcat(*[ca.if_else(d2[j], 1.0, 0.0) for j in range(nf)])
         return q1, v1, stuck, J, stop, theta, any_stop
 
-    def _substep_function(self, h: float) -> ca.Function:
+    def _substep_function(self) -> ca.Function:
         """One substep with stick-slip friction as a function with a real branch.
 
-        ``substep(q, v, tau, pm, pf) -> (q, v, stuck, friction impulse)``. If a
+        ``substep(q, v, tau, pm, pf, h) -> (q, v, stuck, friction impulse)`` (the substep
+        length ``h`` is an input, so one function serves every rate). If a
         coordinate stops inside the substep, the substep is split at the (first)
         crossing instant: slip up to the crossing, stuck there, then the remainder with
         a fresh mode decision (stay stuck, or break away in the other direction).
@@ -392,6 +389,7 @@ class Plant:
         tau, pm = ca.SX.sym("tau", m), ca.SX.sym("pm", model.p_default.size)
         pfs = ca.SX.sym("pf", 4 * nf)
         pf = [pfs[4 * j : 4 * j + 4] for j in range(nf)]
+        h = ca.SX.sym("h")
         qA, vA, stA, JA, stopA, thA, anyA = self._phase(q, v, tau, pm, pf, h)
         th = thA[0]
         for j in range(1, nf):
@@ -399,29 +397,30 @@ class Plant:
         first = ca.vertcat(*[ca.logic_and(stopA[j], thA[j] <= th) for j in range(nf)])
         # common subexpressions (e.g. the first stage and the crossing's start slope) once
         outA = ca.cse([ca.vertcat(qA, vA, stA, JA), th, first, anyA])
-        fA = ca.Function("plant_slip", [q, v, tau, pm, pfs], outA)
+        fA = ca.Function("plant_slip", [q, v, tau, pm, pfs, h], outA)
         ths, firsts = ca.SX.sym("th"), ca.SX.sym("first", nf)
         fstop = [firsts[j] for j in range(nf)]
         qB, vB, _, JB, _, _, _ = self._phase(q, v, tau, pm, pf, ths * h, force_stop=fstop)
         qC, vC, stC, JC, _, _, _ = self._phase(qB, vB, tau, pm, pf, (1.0 - ths) * h)
         fBC = ca.Function(
             "plant_split",
-            [q, v, tau, pm, pfs, ths, firsts],
+            [q, v, tau, pm, pfs, h, ths, firsts],
             [ca.cse(ca.vertcat(qC, vC, stC, JB + JC))],
         )
         Q, V = ca.MX.sym("q", n), ca.MX.sym("v", n)
         T, PM, PF = ca.MX.sym("tau", m), ca.MX.sym("pm", pm.numel()), ca.MX.sym("pf", 4 * nf)
-        outA, thM, firstM, anyM = fA(Q, V, T, PM, PF)
+        H = ca.MX.sym("h")
+        outA, thM, firstM, anyM = fA(Q, V, T, PM, PF, H)
         # the branch is a conditional *function* of the slip phase's outputs, so the slip
         # phase is evaluated once (a short-circuit ``if_else`` of expressions would
         # re-evaluate it inside the chosen branch)
         A = ca.MX.sym("slip", outA.numel())
-        args = [Q, V, T, PM, PF, A, ca.MX.sym("th"), ca.MX.sym("first", nf)]
+        args = [Q, V, T, PM, PF, H, A, ca.MX.sym("th"), ca.MX.sym("first", nf)]
         keep = ca.Function("plant_keep", args, [A])
-        split = ca.Function("plant_do_split", args, [fBC(*args[:5], *args[6:])])
+        split = ca.Function("plant_do_split", args, [fBC(*args[:6], *args[7:])])
         branch = ca.Function.conditional("plant_branch", [keep], split)
-        out = branch(anyM, Q, V, T, PM, PF, outA, thM, firstM)
-        return ca.Function("plant_substep", [Q, V, T, PM, PF], [out])
+        out = branch(anyM, Q, V, T, PM, PF, H, outA, thM, firstM)
+        return ca.Function("plant_substep", [Q, V, T, PM, PF, H], [out])
 
     def _substep_smooth(self, q, v, tau, pm, h):
         n = self.model.n
@@ -449,56 +448,45 @@ class Plant:
         -------
         SampleBlock
             ``fn(t, x, inp, w, p) -> (x_next, [], friction mean)``, with
-            ``x0 = self.x0()`` and ``p = self.block_p``.
+            ``x0 = self.x0()`` and ``p = self.block_parameters(dt)`` (``block_p``, then
+            ``dt``). The function depends only on the structure (model functions,
+            friction coordinates, method, substeps), not on ``dt`` or any parameter value:
+            it is built once per structure and shared.
         """
         dt = _positive_dt(dt)
         ns = self.substeps if substeps is None else _substeps(substeps)
-        model = self.model
-        n, m = model.n, model.m
-        npm = model.p_default.size
-        nf = len(self.friction)
-        h = dt / ns
+        log_names = tuple(expand_names("friction", len(self.friction))) if self.friction else ()
+        fn = cached_function(self._structure_key(ns), lambda: self._sample_function(ns))
+        return SampleBlock(
+            name="plant", fn=fn, x0=self.x0(), p=self.block_parameters(dt), log_names=log_names
+        )
 
-        log_names = tuple(expand_names("friction", nf)) if nf else ()
-        if not nf:
+    def block_parameters(self, dt: float) -> np.ndarray:
+        """The sample block's parameter vector for sampling period ``dt``.
 
-            def body(t, x, inp, w, p):
-                pm = p[:npm]
-                q, v = x[:n], x[n : 2 * n]
-                for k in range(ns):
-                    q, v = self._substep_smooth(q, v, inp[k * m : (k + 1) * m], pm, h)
-                return ca.vertcat(q, v), ca.SX(0, 1), ca.SX(0, 1)
+        Parameters
+        ----------
+        dt : float
+            Sampling period in s (> 0).
 
-            return make_block(
-                "plant",
-                n_x=self.n_x,
-                n_in=ns * m,
-                n_w=0,
-                n_p=self.block_p.size,
-                body=body,
-                x0=self.x0(),
-                p=self.block_p,
-                log_names=log_names,
-            )
+        Returns
+        -------
+        numpy.ndarray
+            ``[block_p; dt]``: the true model parameters, the friction parameters, and the
+            period (the substep is ``dt / substeps``, computed in the compiled code).
+        """
+        return np.concatenate([self.block_p, [_positive_dt(dt)]])
 
-        key = self._structure_key(dt, ns)
-        fn = _BLOCK_CACHE.get(key)
-        if fn is None:
-            fn = self._friction_sample_function(dt, ns)
-            if len(_BLOCK_CACHE) >= _BLOCK_CACHE_SIZE:
-                _BLOCK_CACHE.pop(next(iter(_BLOCK_CACHE)))
-            _BLOCK_CACHE[key] = fn
-        return SampleBlock(name="plant", fn=fn, x0=self.x0(), p=self.block_p, log_names=log_names)
-
-    def _structure_key(self, dt: float, ns: int) -> tuple:
-        """Everything the symbolic sample map depends on (parameter *values* do not).
+    def _structure_key(self, ns: int) -> tuple:
+        """Everything the symbolic sample map depends on (parameter *values* and ``dt`` do not).
 
         The model's functions (serialised), which coordinates have friction and whether
-        each has a Stribeck term, the Butcher table, the substeps and the period.
+        each has a Stribeck term, the Butcher table and the substeps.
         """
         fns = self.model.functions
         tab = self.table
         return (
+            "plant",
             tuple(fns[k].serialize() for k in ("M", "f", "B")),
             self.model.p_default.size,
             tuple(self.friction_index),
@@ -508,27 +496,48 @@ class Plant:
             np.asarray(tab.b, dtype=float).tobytes(),
             np.asarray(tab.c, dtype=float).tobytes(),
             int(ns),
-            float(dt).hex(),
         )
 
-    def _friction_sample_function(self, dt: float, ns: int) -> ca.Function:
+    def _sample_function(self, ns: int) -> ca.Function:
+        """The sample map of this structure; ``dt`` is the last entry of ``p``."""
+        if self.friction:
+            return self._friction_sample_function(ns)
+        model = self.model
+        n, m = model.n, model.m
+        npm = model.p_default.size
+        n_p = self.block_p.size + 1
+
+        def body(t, x, inp, w, p):
+            pm = p[:npm]
+            h = p[n_p - 1] / ns
+            q, v = x[:n], x[n : 2 * n]
+            for k in range(ns):
+                q, v = self._substep_smooth(q, v, inp[k * m : (k + 1) * m], pm, h)
+            return ca.vertcat(q, v), ca.SX(0, 1), ca.SX(0, 1)
+
+        return make_block(
+            "plant", n_x=self.n_x, n_in=ns * m, n_w=0, n_p=n_p, body=body
+        ).fn
+
+    def _friction_sample_function(self, ns: int) -> ca.Function:
         """The sample map with stick-slip friction, built symbolically (cached by structure)."""
         model = self.model
         n, m = model.n, model.m
         npm = model.p_default.size
         nf = len(self.friction)
-        h = dt / ns
-        sub = self._substep_function(h)
+        n_p = self.block_p.size + 1
+        sub = self._substep_function()
         t = ca.MX.sym("t")
         x = ca.MX.sym("x", self.n_x)
         inp = ca.MX.sym("inp", ns * m)
         w = ca.MX.sym("w", 0)
-        p = ca.MX.sym("p", self.block_p.size)
-        pm, pf = p[:npm], p[npm:]
+        p = ca.MX.sym("p", n_p)
+        pm, pf, dt = p[:npm], p[npm : n_p - 1], p[n_p - 1]
+        h = dt / ns
         q, v, stuck = x[:n], x[n : 2 * n], x[2 * n :]
         J = ca.MX.zeros(nf)
         for k in range(ns):
-            out = sub(q, v, inp[k * m : (k + 1) * m], pm, pf)
+            out = sub(q, v, inp[k * m : (k + 1) * m], pm, pf, h)
             q, v = out[:n], out[n : 2 * n]
             stuck, J = out[2 * n : 2 * n + nf], J + out[2 * n + nf :]
         return ca.Function(

@@ -36,7 +36,7 @@ import math
 import casadi as ca
 import numpy as np
 
-from servofunnel.core.blocks import SampleBlock, make_block
+from servofunnel.core.blocks import SampleBlock, cached_function, make_block
 from servofunnel.core.model import MultibodyModel
 from servofunnel.core.protocols import expand_names
 from servofunnel.sim.bench.integrators import BenchError
@@ -138,11 +138,24 @@ class LowPassFilter:
     def butter2_coefficients(fc, dt):
         """Return ``(b0, b1, b2, a1, a2)`` of the pre-warped bilinear Butterworth filter.
 
-        Works on numbers and CasADi expressions (``fc`` may be a parameter symbol).
+        Works on numbers and CasADi expressions (``fc`` and ``dt`` may be parameter
+        symbols).
+
+        Parameters
+        ----------
+        fc : float or casadi.SX
+            Cutoff frequency in Hz.
+        dt : float or casadi.SX
+            Sampling period in s.
+
+        Returns
+        -------
+        tuple
+            ``(b0, b1, b2, a1, a2)``, numbers or expressions.
         """
         K = (
             1.0 / ca.tan(math.pi * fc * dt)
-            if isinstance(fc, ca.SX)
+            if isinstance(fc, ca.SX) or isinstance(dt, ca.SX)
             else 1.0 / math.tan(math.pi * fc * dt)
         )
         r2 = math.sqrt(2.0)
@@ -161,8 +174,8 @@ class LowPassFilter:
             Scalar raw input ``r_k`` at this sample (the raw velocity, rad/s).
         fc : casadi.SX or float
             Cutoff frequency in Hz (> 0, below ``1 / (2 dt)``); may be a parameter symbol.
-        dt : float
-            Sampling period in s (> 0).
+        dt : float or casadi.SX
+            Sampling period in s (> 0); may be a parameter symbol.
 
         Returns
         -------
@@ -231,18 +244,23 @@ class IdealSensor:
             )
         pm = _model_p(model, p)
         n, ny, npm = model.n, model.n_out, pm.size
+        h = model.functions["h"]
 
-        def body(t, x, inp, w, p):
-            y = model.functions["h"](inp[:n], inp[n : 2 * n], p[:npm]) + p[npm] * w
-            return ca.SX(0, 1), y, ca.SX(0, 1)
+        def build() -> ca.Function:
+            def body(t, x, inp, w, p):
+                y = h(inp[:n], inp[n : 2 * n], p[:npm]) + p[npm] * w
+                return ca.SX(0, 1), y, ca.SX(0, 1)
 
-        return make_block(
-            "sensor",
-            n_x=0,
-            n_in=2 * n,
-            n_w=ny,
-            n_p=npm + 1,
-            body=body,
+            return make_block(
+                "sensor", n_x=0, n_in=2 * n, n_w=ny, n_p=npm + 1, body=body,
+                exogenous=_normal(ny),
+            ).fn  # fmt: skip
+
+        fn = cached_function(("ideal_sensor", h.serialize(), n, ny, npm), build)
+        return SampleBlock(
+            name="sensor",
+            fn=fn,
+            x0=np.zeros(0),
             p=np.concatenate([pm, [self.noise_std]]),
             exogenous=_normal(ny),
         )
@@ -367,8 +385,10 @@ class EncoderVelocitySensor:
         -------
         SampleBlock
             State ``[started, previous count, filter states]``; ``w`` = one standard
-            normal number per sample; ``p = [counts_per_rev, cutoff_hz, noise_std]``;
-            log = raw velocity (``v_raw``).
+            normal number per sample; ``p = [counts_per_rev, cutoff_hz, noise_std, dt]``
+            (the sampling period is a number: one function serves every rate; the
+            coordinate and the filter kind are its structure); log = raw velocity
+            (``v_raw``).
         """
         dt = _positive_dt(dt)
         if not isinstance(model, MultibodyModel):
@@ -380,25 +400,30 @@ class EncoderVelocitySensor:
         c = self.resolve(model)
         filt = self.filter
 
-        def body(t, x, inp, w, p):
-            cpr, fc, sd = p[0], p[1], p[2]
-            started, prev = x[0], x[1]
-            z = x[2:]
-            count = ca.floor(inp[c] * cpr / (2.0 * math.pi))
-            raw = ca.if_else(started > 0.5, (count - prev) * (2.0 * math.pi) / (cpr * dt), 0.0)
-            z_next, y = filt.apply(z, raw, fc, dt)
-            y = y + sd * w[0]
-            return ca.vertcat(1.0, count, z_next), y, raw
+        def build() -> ca.Function:
+            def body(t, x, inp, w, p):
+                cpr, fc, sd, dts = p[0], p[1], p[2], p[3]
+                started, prev = x[0], x[1]
+                z = x[2:]
+                count = ca.floor(inp[c] * cpr / (2.0 * math.pi))
+                raw = ca.if_else(
+                    started > 0.5, (count - prev) * (2.0 * math.pi) / (cpr * dts), 0.0
+                )
+                z_next, y = filt.apply(z, raw, fc, dts)
+                y = y + sd * w[0]
+                return ca.vertcat(1.0, count, z_next), y, raw
 
-        return make_block(
-            "sensor",
-            n_x=self.x0().size,
-            n_in=2 * model.n,
-            n_w=1,
-            n_p=3,
-            body=body,
+            return make_block(
+                "sensor", n_x=self.x0().size, n_in=2 * model.n, n_w=1, n_p=4, body=body,
+                log_names=tuple(expand_names("v_raw", 1)), exogenous=_normal(1),
+            ).fn  # fmt: skip
+
+        fn = cached_function(("encoder_sensor", c, model.n, filt.kind), build)
+        return SampleBlock(
+            name="sensor",
+            fn=fn,
             x0=self.x0(),
-            p=np.array([self.counts_per_rev, filt.cutoff_hz, self.noise_std]),
+            p=np.array([self.counts_per_rev, filt.cutoff_hz, self.noise_std, dt]),
             log_names=tuple(expand_names("v_raw", 1)),
             exogenous=_normal(1),
         )
