@@ -18,15 +18,18 @@ Building a :class:`~servofunnel.sim.simulator.Simulator` costs more than running
 plant block is a long symbolic expression; its compiled kernel is cached on disk, but
 the expression is rebuilt and hashed every time). A worker therefore keeps one built
 simulator per structure (:func:`~servofunnel.studies.plan.structure_key`) and *rebinds*
-it to each new run: new bench and controller objects, new sensor, actuator and
-controller blocks (cheap), and the cached plant block with the new run's parameter
-vector ``plant.block_p`` and initial state ``plant.x0()`` (the documented contents of
-:meth:`Plant.sample_block <servofunnel.sim.bench.plant.Plant.sample_block>`). Rebinding is
-safe only if the compiled code is identical; it is checked, not assumed: the cheap
-blocks' functions are compared with the cached ones (serialised CasADi functions) on
-every run, and the first time a structure is reused with a different bench the plant
-block is built once and compared too. Any difference builds a fresh simulator. Results
-are bit-identical to :func:`~servofunnel.experiments.build.simulate_experiment`.
+it to each new run, at the run's rate: new bench and controller objects, their sensor,
+actuator and controller blocks, and the plant block with the new run's parameter vector
+``plant.block_parameters(dt)`` and initial state ``plant.x0()`` (the documented contents
+of :meth:`Plant.sample_block <servofunnel.sim.bench.plant.Plant.sample_block>`). The
+sampling rate is a number of the compiled map, not structure, so a sweep over rates
+compiles once. Rebinding is safe only if the compiled code is identical; it is checked,
+not assumed: the blocks' functions are compared with the bound ones on every run (the
+same object for the bench's blocks, which are built once per structure; else compared
+as serialised CasADi functions), and the first time a structure is reused with a
+different bench the plant block is looked up and compared too. Any difference builds a
+fresh simulator. Results are bit-identical to
+:func:`~servofunnel.experiments.build.simulate_experiment`.
 """
 
 from __future__ import annotations
@@ -95,7 +98,7 @@ def _rebind(entry: _Entry, cfg: dict, bench: Any, ctrl: Any) -> Any | None:
     a structure; see :meth:`Simulator.rebind <servofunnel.sim.simulator.Simulator.rebind>`.
     """
     check_plant = cfg["bench"] != entry.bench_cfg and not entry.plant_verified
-    differs = entry.sim.rebind(bench, ctrl, check_plant=check_plant)
+    differs = entry.sim.rebind(bench, ctrl, check_plant=check_plant, rate=cfg["rate"])
     if differs is not None:
         if differs == "plant":
             entry.reuse_ok = False

@@ -146,11 +146,11 @@ def config_value(cfg: Mapping[str, Any], path: str) -> Any:
     return node
 
 
-_PARAMETER_PATHS = ("seed", "duration", "name", "description", "group", "transient", "stationary",
-                    "reference", "controller.feedforward.f_act", "controller.feedforward.f_fric",
-                    "controller.feedforward.model", "controller.feedforward.tol",
-                    "controller.feedback.funnel.s", "controller.feedback.funnel.q",
-                    "controller.feedback.funnel.c")
+_PARAMETER_PATHS = ("seed", "duration", "rate", "name", "description", "group", "transient",
+                    "stationary", "reference", "controller.feedforward.f_act",
+                    "controller.feedforward.f_fric", "controller.feedforward.model",
+                    "controller.feedforward.tol", "controller.feedback.funnel.s",
+                    "controller.feedback.funnel.q", "controller.feedback.funnel.c")
 
 
 def structure_key(cfg: Mapping[str, Any]) -> str:
@@ -165,8 +165,11 @@ def structure_key(cfg: Mapping[str, Any]) -> str:
     -------
     str
         Hash of the config without the values that enter a run only as numbers (noise
-        seed, duration, reference, funnel and feedforward numbers) and with bench numbers
-        reduced to "zero or not". Equal keys mean "probably the same compiled structure";
+        seed, duration, sampling rate, reference, funnel and feedforward numbers) and with
+        bench numbers reduced to "zero or not". The rate is a number of the compiled
+        sample map (its period is an entry of ``P``); what depends on it structurally is
+        given in samples or counts (``bench.delay``, ``bench.substeps``) and stays in the
+        key. Equal keys mean "probably the same compiled structure";
         the executor verifies it (see :mod:`servofunnel.studies.execute`).
     """
     c = json.loads(json.dumps(cfg))
