@@ -21,10 +21,6 @@ from servofunnel.sim.results import Result
 
 __all__ = ["evaluate_batch", "evaluate_bench", "simulate_paper_runs"]
 
-_KEEP = ("y", "y_ref", "e", "psi", "u")
-"""Signals kept of each run: what the findings read."""
-
-
 class _Run(Result):
     """A result whose metrics are computed once (the findings read them many times)."""
 
@@ -81,15 +77,16 @@ def _run_one(name: str, bench: Any, bid: str, skey: tuple, seed: int) -> Result:
         sim = Simulator(bench, ctrl, cfg["rate"], stop_on_exit=cfg["stop_on_exit"])
     _SIMS[key] = (sim, bid)  # bound to this bench: its other seeds need no rebind
     res = sim.run(cfg["duration"], seed)
-    meta = dict(res.meta)
-    meta.update(
+    res.meta.update(  # the experiment's windows and name, as the findings read them
         name=name,
         config=cfg,
         transient=list(cfg["transient"]),
         stationary=list(cfg["stationary"]),
     )
-    sig = {n: res[n] for n in _KEEP if n in res.names}
-    return _Run(res.t, sig, status=res.status, events=list(res.events), meta=meta)
+    # the simulator's own result, its metrics cached (not copied into a new Result: that
+    # copied every signal again, 2 % of a bench-seed)
+    res.__class__ = _Run
+    return res
 
 
 def simulate_paper_runs(values: Mapping[str, Any], seed: int = 0) -> dict[str, Result]:
