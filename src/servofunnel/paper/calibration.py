@@ -52,6 +52,7 @@ from servofunnel.paper.calibration_runs import (
     _structure,
     evaluate_batch,
     evaluate_bench,
+    load_paper_runs,
     simulate_paper_runs,
 )
 from servofunnel.paper.calibration_space import (
@@ -372,6 +373,10 @@ def run_calibration(
     seconds: dict[str, float] = {}
     computed = 0
     screen_seeds = list(range(st.screen_seeds))
+    if scheduler is None and jobs > 1:
+        import servofunnel.sim.simulator  # noqa: F401  (inherited by the forked workers)
+
+        load_paper_runs()
     with open_backend(jobs, scheduler) as backend:  # connected before anything is written
         outp = Path(out)
         store = _Store(outp)

@@ -19,7 +19,7 @@ from servofunnel.paper.calibration_space import bench_id
 from servofunnel.paper.findings import FB6_RUNS, PAPER_RUNS, evaluate_findings, exit_time
 from servofunnel.sim.results import Result
 
-__all__ = ["evaluate_batch", "evaluate_bench", "simulate_paper_runs"]
+__all__ = ["evaluate_batch", "evaluate_bench", "load_paper_runs", "simulate_paper_runs"]
 
 class _Run(Result):
     """A result whose metrics are computed once (the findings read them many times)."""
@@ -61,13 +61,25 @@ def _structure(values: Mapping[str, Any]) -> tuple:
     )
 
 
-def _run_one(name: str, bench: Any, bid: str, skey: tuple, seed: int) -> Result:
+def load_paper_runs() -> None:
+    """Load the paper's experiments and build their controllers in this process.
+
+    Called before local worker processes are forked, they inherit them (and the modules
+    the simulations import) instead of each loading them again for every stage.
+    """
     from servofunnel.experiments.build import build_controller, experiment_path, load_experiment
+
+    for name in PAPER_RUNS:
+        if name not in _CONFIGS:
+            _CONFIGS[name] = load_experiment(experiment_path(name)).config
+            _CONTROLLERS[name] = build_controller(_CONFIGS[name])
+
+
+def _run_one(name: str, bench: Any, bid: str, skey: tuple, seed: int) -> Result:
     from servofunnel.sim.simulator import Simulator
 
     if name not in _CONFIGS:
-        _CONFIGS[name] = load_experiment(experiment_path(name)).config
-        _CONTROLLERS[name] = build_controller(_CONFIGS[name])
+        load_paper_runs()
     cfg, ctrl = _CONFIGS[name], _CONTROLLERS[name]
     key = (skey, name)
     sim, bound = _SIMS.get(key, (None, None))
