@@ -4,11 +4,19 @@ time (``broken=...``), the test bed of the conformance kit.
 
 The plant is an integrator, ``y_{k+1} = y_k + dt * u_k``. The bench runs in a thread on
 127.0.0.1 and records what it applied (``applied[k]``) and how its run ended (``status``).
+
+Security (section 14), from the text: ``allow`` (the hosts whose hello is accepted) and
+``key`` (HMAC-SHA256 with the standard library's ``hmac``, the tag layout of the section's
+table, an untagged hello answered with error ``auth``, a verified hello of another run
+refused with ``busy``).
 """
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import math
+import os
 import select
 import socket
 import struct
@@ -20,7 +28,14 @@ MAGIC, V = b"SFRT", 2
 MEAS, CMD, HELLO, REQ, WELCOME, ERROR = 1, 2, 3, 4, 5, 6
 WATCHDOG, HELD, END, FAULT = 1, 2, 4, 8
 STOP = 4
-E_VERSION, E_M, E_RATE, E_BUSY = 1, 2, 3, 4
+E_VERSION, E_M, E_RATE, E_BUSY, E_AUTH = 1, 2, 3, 4, 5
+TAG = NONCE = 16
+
+
+def mac(key, *parts):
+    """The first 16 bytes of HMAC-SHA256 with ``key`` over the concatenated ``parts``."""
+    return hmac.new(key, b"".join(parts), hashlib.sha256).digest()[:TAG]
+
 
 BROKEN = (
     "reply_malformed",
@@ -45,6 +60,15 @@ BROKEN = (
     "watchdog_unlatched",
     "no_end_after_trip",
     "no_held_bit",
+    # security (section 14)
+    "busy_takeover",  # answers 'busy' but then sends to (and obeys) the new address
+    "ignore_allow",  # the allow-list is not enforced
+    "accept_untagged_hello",  # authenticated, yet an untagged hello is handled as usual
+    "accept_bad_hello_tag",  # the hello's tag is not verified
+    "tag_without_nonces",  # the bench's tags of the run leave out the nonces
+    "accept_bad_tag",  # a command's tag is not verified (the last 16 bytes are cut off)
+    "trust_tagged",  # a verified command is applied to the current sample whatever its seq
+    "rekey",  # a verified hello with another nonce from the controller starts a new run
 )
 
 
@@ -75,6 +99,8 @@ class SpecBench(threading.Thread):
         reply_port=False,
         seq_ahead=0,
         wait=10.0,
+        allow=None,
+        key=None,
     ):
         super().__init__(daemon=True)
         for b in broken:
@@ -110,6 +136,10 @@ class SpecBench(threading.Thread):
         self.mute = False  # set by the test: the bench goes silent (no END)
         self.status = None
         self.counts = {"hello": 0, "busy": 0, "stop": 0, "late": 0, "requests": 0}
+        self.counts.update(denied=0, bad_tag=0)
+        self.allow, self.key = allow, key
+        self.c_nonce = self.b_nonce = b""
+        self.hello_nonce = b""  # the c_nonce of the hello being answered
 
     # -- messages ------------------------------------------------------------
     def send_to(self, data, addr):
@@ -120,11 +150,62 @@ class SpecBench(threading.Thread):
         except OSError:
             pass
 
-    def error(self, code, addr):
+    def error(self, code, addr, tagged=True):
         msg = HDR.pack(MAGIC, V, ERROR, self.m, 0, code, 0)
-        self.send_to(msg + struct.pack("<dHHI", self.rate, *self.versions, 0), addr)
+        msg += struct.pack("<dHHI", self.rate, *self.versions, 0)
+        if self.key is not None and tagged:
+            msg += mac(self.key, self.hello_nonce, msg)
+        self.send_to(msg, addr)
+
+    def seal(self, msg):
+        """A message of the run with its tag (no key: as is)."""
+        if self.key is None:
+            return msg
+        if "tag_without_nonces" in self.broken:
+            return msg + mac(self.key, msg)
+        return msg + mac(self.key, self.c_nonce, self.b_nonce, msg)
+
+    def opened(self, data):
+        """A message of the run without its tag, or None if the tag does not verify."""
+        if self.key is None:
+            return data
+        if "accept_bad_tag" in self.broken:
+            return data[:-TAG]
+        msg, tag = data[:-TAG], data[-TAG:]
+        if len(data) <= TAG or not hmac.compare_digest(
+            tag, mac(self.key, self.c_nonce, self.b_nonce, msg)
+        ):
+            self.counts["bad_tag"] += 1
+            return None
+        return msg
+
+    def authentic_hello(self, data, addr):
+        """Section 14 for a hello: the hello without nonce and tag, or None (dropped)."""
+        if len(data) == 40 and "accept_untagged_hello" not in self.broken:
+            if data[:4] == MAGIC and data[5] == HELLO:
+                self.error(E_AUTH, addr, tagged=False)  # an unauthenticated controller
+            return None
+        if len(data) == 40:
+            return data
+        if len(data) != 40 + NONCE + TAG:
+            return None
+        msg, nonce, tag = data[:40], data[40:56], data[56:]
+        good = hmac.compare_digest(tag, mac(self.key, b"SFRT-hello", msg, nonce))
+        if not good and "accept_bad_hello_tag" not in self.broken:
+            self.counts["bad_tag"] += 1
+            return None
+        self.hello_nonce = nonce
+        return msg
 
     def hello(self, data, addr) -> bool:
+        if self.allow is not None and addr[0] not in self.allow:
+            self.counts["denied"] += 1
+            if "ignore_allow" not in self.broken:
+                return False
+        if self.key is not None:
+            data = self.authentic_hello(data, addr)
+            if data is None:
+                return False
         if len(data) not in (32, 40) or data[:4] != MAGIC:
             return False
         _, ver, kind, m, _, _, _ = HDR.unpack_from(data)
@@ -135,9 +216,18 @@ class SpecBench(threading.Thread):
             rate, vmin, vmax, _ = struct.unpack_from("<dHHI", data, 24)
         else:
             (rate,), vmin, vmax = struct.unpack_from("<d", data, 24), ver, ver
-        if self.client is not None and addr != self.client and "no_busy" not in self.broken:
+        other_run = self.key is not None and self.hello_nonce != self.c_nonce
+        if self.client is not None and addr == self.client and other_run:
+            if "rekey" not in self.broken:  # a replayed hello of an earlier run
+                self.counts["busy"] += 1
+                self.error(E_BUSY, addr)
+                return False
+            self.b_nonce = b""  # (broken) a new run with the replayed nonce
+        elif self.client is not None and addr != self.client and "no_busy" not in self.broken:
             self.counts["busy"] += 1
             self.error(E_BUSY, addr)
+            if "busy_takeover" in self.broken:
+                self.client = addr
             return False
         if self.client == addr and "no_hello_repeat" in self.broken:
             return False
@@ -152,9 +242,12 @@ class SpecBench(threading.Thread):
             self.error(E_RATE, addr)
             return False
         ver = 3 if "welcome_wrong_version" in self.broken else V
-        self.send_to(
-            HDR.pack(MAGIC, ver, WELCOME, self.m, 0, 0, 0) + struct.pack("<d", self.rate), addr
-        )
+        w = HDR.pack(MAGIC, ver, WELCOME, self.m, 0, 0, 0) + struct.pack("<d", self.rate)
+        if self.key is not None:
+            if not self.b_nonce:  # the run starts (a repeated hello: the same welcome)
+                self.c_nonce, self.b_nonce = self.hello_nonce, os.urandom(NONCE)
+            w += self.b_nonce + mac(self.key, self.c_nonce, w, self.b_nonce)
+        self.send_to(w, addr)
         self.client = addr
         return True
 
@@ -174,11 +267,10 @@ class SpecBench(threading.Thread):
         y = [self.y_at.get(k, v) for v in self.y]
         echo = [0.0] * self.m if "echo_zero" in self.broken else self.echo
         msg = HDR.pack(MAGIC, V, MEAS, self.m, seq, bits, 0)
-        self.send_to(msg + struct.pack(f"<{1 + 2 * self.m}d", k * self.dt, *y, *echo), self.client)
+        msg = self.seal(msg + struct.pack(f"<{1 + 2 * self.m}d", k * self.dt, *y, *echo))
+        self.send_to(msg, self.client)
         if "seq_repeat" in self.broken and k == 10:
-            self.send_to(
-                msg + struct.pack(f"<{1 + 2 * self.m}d", k * self.dt, *y, *echo), self.client
-            )
+            self.send_to(msg, self.client)
         self.sent = k
 
     def advance(self):
@@ -200,11 +292,14 @@ class SpecBench(threading.Thread):
         n = 24 + 8 * self.m
         if len(data) < 24 or data[:4] != MAGIC:
             return
+        if data[5] == HELLO:
+            return self.hello(data, addr)
+        data = self.opened(data)
+        if data is None or len(data) < 24:
+            return
         _, ver, kind, m, seq, flags, _ = HDR.unpack_from(data)
         if kind == REQ:
             return self.request(seq, m)
-        if kind == HELLO:
-            return self.hello(data, addr)
         if kind != CMD or ver != V:
             return
         if (len(data) != n or m != self.m) and "accept_truncated" not in self.broken:
@@ -212,6 +307,12 @@ class SpecBench(threading.Thread):
         if len(data) < n:
             data = data + bytes(n - len(data))
         u = list(struct.unpack_from(f"<{self.m}d", data, 24))
+        trusted = self.key is not None and "trust_tagged" in self.broken and not flags & STOP
+        if trusted and seq <= self.sent and self.got is None and not self.tripped:
+            self.got = u  # (broken) "the tag proves it is the controller's"
+            self.last_cmd = seq
+            self.last_valid = time.monotonic()
+            return
         if seq > self.sent:
             if "accept_future" in self.broken and not flags & STOP:
                 self.got = u
@@ -271,6 +372,8 @@ class SpecBench(threading.Thread):
                 data, addr = s.recvfrom(4096)
                 if addr[0] == self.client[0]:
                     self.command(data, addr)
+                elif len(data) > 5 and data[:4] == MAGIC and data[5] == HELLO:
+                    self.hello(data, addr)  # another host: busy (or denied)
             if self.stopped or self.halt or rem <= 0:
                 return
 
@@ -328,6 +431,7 @@ class SpecBench(threading.Thread):
         bits = END | (WATCHDOG if self.tripped else 0)
         msg = HDR.pack(MAGIC, V, MEAS, self.m, self.k, bits, 0)
         msg += struct.pack(f"<{1 + 2 * self.m}d", self.k * self.dt, *self.y, *self.echo)
+        msg = self.seal(msg)
         for _ in range(3):
             self.send_to(msg, self.client)
         if "measure_after_end" in self.broken:

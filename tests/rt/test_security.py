@@ -214,3 +214,14 @@ def test_a_non_loopback_listen_needs_an_allow_list(tmp_path):
     )
     assert p.returncode == 2 and "--allow" in p.stderr and p.stderr.count("\n") == 1
     assert not (tmp_path / "d").exists()
+
+
+def test_a_controller_without_the_key_is_told_that_the_bench_authenticates(tmp_path, keyfile):
+    bench, port = start_bench(tmp_path / "b", "--duration", "3", "--key-file", str(keyfile))
+    ctrl = start_rt(tmp_path / "c", port, "--duration", "1")
+    out_c, _ = ctrl.communicate(timeout=120)
+    bench.kill()
+    bench.communicate(timeout=60)
+    assert ctrl.returncode == 1, out_c
+    assert "status: bench_refused" in out_c and "(auth)" in out_c and "--key-file" in out_c
+    assert load_log(tmp_path / "c").status == "bench_refused"

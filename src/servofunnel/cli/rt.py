@@ -10,7 +10,7 @@ Exit status of ``rt`` and ``bench serve``: that of the run's status in
 :mod:`servofunnel.sim.status` (0 for a normal end, 1 for a run ended by an event: bench
 timeout, fault, watchdog trip, early end; 130 after Ctrl-C or SIGTERM, the run still
 closed and saved); 2 for a user error (one line on stderr, nothing written). ``bench
-check`` exits 0 when every rule passed, 1 otherwise.
+check`` exits 0 when no rule failed and a session ran, 1 otherwise.
 """
 
 from __future__ import annotations
@@ -189,6 +189,20 @@ def add_rt_commands(subparsers: Any) -> None:
     )
     c.add_argument("--samples", type=int, default=200, help="samples to drive (default 200)")
     c.add_argument("--timeout", type=float, default=2.0, help="s to wait for any expected reply")
+    c.add_argument(
+        "--key-file",
+        type=Path,
+        default=None,
+        help="the bench's pre-shared key (a file only its owner may read): authenticate the "
+        "session and check the authentication rules",
+    )
+    c.add_argument(
+        "--denied-from",
+        default=None,
+        metavar="HOST",
+        help="an address of this machine that the bench's --allow does not name (on "
+        "loopback e.g. 127.0.0.2): check that its hellos are refused",
+    )
 
 
 def _setup(a: argparse.Namespace):
@@ -361,18 +375,30 @@ def cmd_check(a: argparse.Namespace) -> int:
     Returns
     -------
     int
-        0 if every rule passed, 1 otherwise.
+        0 if no rule failed and a session ran (the ``welcome`` rule passed), 1 otherwise.
     """
     from servofunnel.rt.check import run_check
     from servofunnel.rt.transport import parse_udp_address
 
     addr = parse_udp_address(a.address, name="address")
-    results = run_check(addr, end=a.end, samples=a.samples, timeout=a.timeout)
+    results = run_check(
+        addr,
+        end=a.end,
+        samples=a.samples,
+        timeout=a.timeout,
+        key=_key(a),
+        denied_from=a.denied_from,
+    )
     for r in results:
         print(r.line(), flush=True)
     failed = sum(r.outcome == "FAIL" for r in results)
-    print(f"{len(results) - failed} of {len(results)} rules not failed, {failed} failed")
-    return 1 if failed else 0
+    skipped = sum(r.outcome == "SKIP" for r in results)
+    ran = any(r.rule == "welcome" and r.outcome == "PASS" for r in results)
+    print(
+        f"{len(results) - failed - skipped} of {len(results)} rules passed, {failed} failed, "
+        f"{skipped} skipped" + ("" if ran else "; no session ran (see the SKIP reasons)")
+    )
+    return 1 if failed or not ran else 0
 
 
 def _terminable(handler):

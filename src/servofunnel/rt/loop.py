@@ -292,6 +292,14 @@ class _Run:
     def refused(self, nb: int) -> bool:
         code, m, rate, vmin, vmax = P.parse_error(self.ep.buf, nb) or (0, 0, 0.0, 0, 0)
         name = P.ERROR_NAMES.get(code, f"code {code}")
+        if code == P.ERR_AUTH:
+            return self.finish(
+                "bench_refused",
+                "bench_refused",
+                "the bench refused the run (auth): it authenticates its link; give --key-file "
+                "with the bench's key",
+                {"code": code},
+            )
         return self.finish(
             "bench_refused",
             "bench_refused",

@@ -46,6 +46,7 @@ __all__ = [
     "CMD_STOP",
     "CMD_ZERO",
     "ERROR_NAMES",
+    "ERR_AUTH",
     "ERR_BUSY",
     "ERR_M",
     "ERR_RATE",
@@ -131,7 +132,15 @@ ERR_RATE = 3
 """The hello's rate differs from the bench's (the error carries the bench's rate)."""
 ERR_BUSY = 4
 """Another controller drives the bench."""
-ERROR_NAMES = {ERR_VERSION: "version", ERR_M: "m", ERR_RATE: "rate", ERR_BUSY: "busy"}
+ERR_AUTH = 5
+"""The bench authenticates its link and the hello carries no tag (sent without a tag)."""
+ERROR_NAMES = {
+    ERR_VERSION: "version",
+    ERR_M: "m",
+    ERR_RATE: "rate",
+    ERR_BUSY: "busy",
+    ERR_AUTH: "auth",
+}
 """Error code -> short name."""
 
 HEADER = struct.Struct("<4sBBHQII")

@@ -164,6 +164,11 @@ class _Bench:
                     )
                 )
             return False
+        untagged = nb == P.hello_size() and P.parse_hello(self.ep.buf, nb) is not None
+        if self.auth is not None and untagged:  # an unauthenticated controller: say why
+            self.counts["refused_hello"] += 1
+            self.ep.sock.sendto(P.pack_error(P.ERR_AUTH, self.m, self.rate), addr)
+            return False
         if self.auth is not None:
             nb = self.auth.open_hello(self.ep.buf, nb)
             if nb < 0:
