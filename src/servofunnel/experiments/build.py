@@ -62,7 +62,7 @@ from servofunnel.experiments.runs import (
 )
 from servofunnel.experiments.schema import EXPERIMENT
 from servofunnel.sim.bench.plant import Plant
-from servofunnel.sim.bench.presets import TORSIONAL_DEFAULTS, torsional_bench
+from servofunnel.sim.bench.presets import DRIVE_TRAIN_DEFAULTS, TORSIONAL_DEFAULTS, torsional_bench
 from servofunnel.sim.metrics import run_windows
 from servofunnel.sim.results import Result
 from servofunnel.sim.simulator import Simulator
@@ -352,7 +352,16 @@ def _torsional_bench(cfg: dict):
         b["lag"] = None
     # pass only what differs from the preset, so the bench description keeps the source
     # ("paper", "inferred: ...", "assumed: ...") of every value the file did not change
-    changed = {k: v for k, v in b.items() if TORSIONAL_DEFAULTS[k][0] != v}
+    defaults = {**TORSIONAL_DEFAULTS, **DRIVE_TRAIN_DEFAULTS}
+    # an explicit Fs is kept even if it equals the default 2 N m (else it followed Fc)
+    changed = {k: v for k, v in b.items() if defaults[k][0] != v or k == "Fs"}
+    if b["encoder"] == "rotor" and b["rotor_fraction"] == 0:
+        raise ConfigError("bench.encoder", "'rotor' needs bench.rotor_fraction > 0")
+    if "lag" in changed and b["current_loop_hz"] is not None:
+        raise ConfigError("bench.lag", "give either lag or current_loop_hz, not both")
+    if output_kind(cfg) == "angle" and (b["rotor_fraction"] > 0 or b["cog_amplitude"] > 0):
+        key = "rotor_fraction" if b["rotor_fraction"] > 0 else "cog_amplitude"
+        raise ConfigError(f"bench.{key}", "must be 0 with the angle output (two masses only)")
     try:
         bench = torsional_bench(**changed)
     except (UserError, ValueError) as exc:

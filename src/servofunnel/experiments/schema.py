@@ -38,7 +38,7 @@ import math
 
 from servofunnel.config.schema import Field, ListOf, Section, Variant
 from servofunnel.experiments.excitation import OPEN_LOOP, SIGNAL_SECTIONS
-from servofunnel.sim.bench.presets import TORSIONAL_DEFAULTS
+from servofunnel.sim.bench.presets import DRIVE_TRAIN_DEFAULTS, TORSIONAL_DEFAULTS
 
 __all__ = ["EXPERIMENT"]
 
@@ -47,8 +47,14 @@ def _bench_section() -> Section:
     d = {k: v[0] for k, v in TORSIONAL_DEFAULTS.items()}
     u = {k: v[1] for k, v in TORSIONAL_DEFAULTS.items()}
 
+    t = {k: v[0] for k, v in DRIVE_TRAIN_DEFAULTS.items()}
+
     def num(key, **kw):
         return Field(float, d[key], doc=f"{u[key]}; default from torsional_bench", **kw)
+
+    def dt(key, **kw):
+        unit = DRIVE_TRAIN_DEFAULTS[key][1]
+        return Field(float, t[key], doc=f"{unit}; drive train, default off or neutral", **kw)
 
     return Section(
         {
@@ -95,6 +101,19 @@ def _bench_section() -> Section:
                 doc="plant integrator (fixed step)",
             ),
             "substeps": Field(int, d["substeps"], ge=1, le=1000, doc="plant substeps per sample"),
+            # beyond the paper's model (sim.bench.presets.DRIVE_TRAIN_DEFAULTS), all off
+            "rotor_fraction": dt("rotor_fraction", ge=0, lt=1),
+            "hub_hz": dt("hub_hz", gt=0),
+            "hub_zeta": dt("hub_zeta", ge=0),
+            "encoder": Field(
+                str, t["encoder"], choices=("flywheel", "rotor"), doc="where the encoder sits"
+            ),
+            "cog_amplitude": dt("cog_amplitude", ge=0),
+            "cog_periods": dt("cog_periods", gt=0),
+            "current_loop_hz": Field(
+                float, None, gt=0, doc="Hz, second-order current loop instead of lag (optional)"
+            ),
+            "current_loop_zeta": dt("current_loop_zeta", gt=0, lt=1),
         },
         doc="the simulated bench (servofunnel.sim.bench.torsional_bench: every default's source)",
     )
