@@ -131,12 +131,18 @@ def test_sigterm_closes_the_run_as_interrupted(tmp_path, victim):
     assert any(e.kind == "interrupted" and "SIGTERM" in e.message for e in res.events)
     # `show` reads the closed directory back as interrupted, with the samples it holds (the
     # exit status 130 is the documented one: docs/rt-protocol.md section 8, sim.status)
-    from servofunnel.experiments.build import show_run
     from servofunnel.sim.status import exit_code
 
-    text = show_run(d)
-    assert "status: interrupted" in text and f"samples: {len(res)}\n" in text, text
-    assert len(res) >= 200 and exit_code("interrupted") == 130
+    show = subprocess.run(
+        [sys.executable, "-m", "servofunnel.cli", "show", str(d)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    text = show.stdout
+    assert show.returncode == 0 and "status: interrupted\n" in text, show.stdout + show.stderr
+    assert f"samples: {len(res)}\n" in text and len(res) >= 200
+    assert exit_code("interrupted") == 130
     # the other side ends on its own, with a non-ok status that names the cause
     o = load_log(tmp_path / ("b" if victim == "rt" else "c"))
     assert o.status == ("controller_stop" if victim == "rt" else "ended_early"), o.events

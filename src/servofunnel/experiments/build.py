@@ -24,6 +24,7 @@ from typing import Any
 from servofunnel.config.schema import ConfigError, apply_overrides, dump_toml, load_toml, validate
 from servofunnel.core.feedforward import (
     FeedforwardTable,
+    HeldInputFeedforward,
     IllPosedOutput,
     InconsistentInitialValues,
     LearningError,
@@ -210,6 +211,18 @@ def _cross_check(cfg: dict, max_memory: float = DEFAULT_MAX_MEMORY) -> None:
     ffw = cfg["controller"]["feedforward"]
     if ffw is not None and ffw["mode"] == "online" and ffw["table_rate"] is not None:
         raise ConfigError("controller.feedforward.table_rate", "applies to mode = 'table' only")
+    if ffw is not None and ffw["method"] == "held":
+        if ffw["mode"] == "stable_inversion":
+            raise ConfigError(
+                "controller.feedforward.method",
+                "'held' applies to mode = 'online' or 'table', not 'stable_inversion'",
+            )
+        if ffw["table_rate"] is not None and ffw["table_rate"] != rate:
+            raise ConfigError(
+                "controller.feedforward.table_rate",
+                f"with method = 'held' the table holds the loop's samples: must equal rate = "
+                f"{rate:g}, got {ffw['table_rate']:g}",
+            )
     if ffw is not None:
         check_stable_inversion(cfg, ffw, output_kind(cfg))
     if cfg["controller"].get("open_loop") is not None:  # excitation: nothing else may act
@@ -414,8 +427,12 @@ def build_bench(cfg: dict):
     return BENCH_PRESETS[cfg["bench"]["preset"]](cfg)
 
 
-def _solver(f: dict, nominal: Any, ref: Reference, rate: float) -> ServoConstraintFeedforward:
+def _solver(f: dict, nominal: Any, ref: Reference, rate: float) -> Any:
     try:
+        if f["method"] == "held":
+            return HeldInputFeedforward(
+                nominal, ref, 1.0 / rate, max_iter=f["max_iter"], tol=f["tol"]
+            )
         return ServoConstraintFeedforward(
             nominal, ref, 1.0 / rate, method=f["method"], max_iter=f["max_iter"], tol=f["tol"]
         )
@@ -423,6 +440,10 @@ def _solver(f: dict, nominal: Any, ref: Reference, rate: float) -> ServoConstrai
         raise ConfigError("reference", f"the feedforward cannot start on it: {exc}") from None
     except IllPosedOutput as exc:  # e.g. the single-input crane: the cause in one line
         raise ConfigError("controller.feedforward", str(exc)) from None
+    except ValueError as exc:  # held: a reference without the derivatives it needs, ...
+        if f["method"] != "held":
+            raise
+        raise ConfigError("controller.feedforward.method", f"'held': {exc}") from None
 
 
 def _online_ffw(f: dict, nominal: Any, ref: Reference, cfg: dict) -> Any:

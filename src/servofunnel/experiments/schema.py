@@ -183,7 +183,15 @@ _FEEDFORWARD = Section(
             doc="the nominal output y = phi1' + lambda (phi2' - phi1') of the torsional "
             "feedforward (> 1: non-minimum phase, needs stable_inversion; default: phi1')",
         ),
-        "method": Field(str, "euler", choices=("euler", "bdf2"), doc="DAE discretisation"),
+        "method": Field(
+            str,
+            "euler",
+            choices=("euler", "bdf2", "held"),
+            doc="euler, bdf2: the servo-constraint DAE's discretisation; held: the held-input "
+            "feedforward (servofunnel.core.feedforward.HeldInputFeedforward: exact at relative "
+            "degree 1, the continuous inverse at each sample's midpoint above; modes online "
+            "and table)",
+        ),
         "table_rate": Field(float, None, gt=0, doc="Hz, rate of the lookup table (default: rate)"),
         "interpolation": Field(str, "hold", choices=("hold", "linear"), doc="table read-out"),
         "f_act": Field(float, 1.0, doc="actuator scale (the paper's P_ffw sets)"),
