@@ -431,6 +431,7 @@ class SampledController(Controller):
         self.t0 = 0.0
         self.dt: float | None = None
         self._kernel = None
+        self._block_fn = None
         self._ready = False
         self._first = True
         self._names: tuple[str, ...] | None = None
@@ -579,29 +580,48 @@ class SampledController(Controller):
     def sample_block(self, dt: float) -> SampleBlock:
         """Return the law as a block: ``inp = y``, ``w`` from :meth:`exogenous`.
 
+        The law's function does not depend on ``dt`` (what does is in
+        :meth:`parameters`), so it is built once per controller, like the step kernel:
+        a later call (another rate, a rebind) only recomputes ``p`` and ``x0``.
+
         Parameters
         ----------
         dt : float
             Sampling period in s (> 0).
+
+        Returns
+        -------
+        SampleBlock
+            ``fn(t, x, y, w, p) -> (x_next, u, log)`` with ``p = parameters(dt)`` and
+            ``x0 = initial_state(dt)``.
         """
         dt = self._check_period(dt, f"{self.owner}.sample_block")
         if dt is None:
             raise _period_error(f"{self.owner}.sample_block", dt)
         p = np.asarray(self.parameters(dt), dtype=float).reshape(-1)
         n_w = sum(s.size for s in self.signals())
+        fn = getattr(self, "_block_fn", None)  # (a subclass may not call __init__ first)
+        if fn is None or fn.numel_in(4) != p.size or fn.numel_in(3) != n_w:
 
-        def body(t, x, inp, w, pp):
-            x_next, u, log = self.law(t, x, inp, self._split(w), pp)
-            return x_next, u, self._log_vector(log)
+            def body(t, x, inp, w, pp):
+                x_next, u, log = self.law(t, x, inp, self._split(w), pp)
+                return x_next, u, self._log_vector(log)
 
-        return make_block(
-            self.block_name,
-            n_x=self.n_x,
-            n_in=self.n_in,
-            n_w=n_w,
-            n_p=p.size,
-            body=body,
-            x0=self.initial_state(dt),
+            fn = make_block(
+                self.block_name,
+                n_x=self.n_x,
+                n_in=self.n_in,
+                n_w=n_w,
+                n_p=p.size,
+                body=body,
+                log_names=self.log_names,
+                exogenous=self.exogenous if n_w else None,
+            ).fn
+            self._block_fn = fn
+        return SampleBlock(
+            name=self.block_name,
+            fn=fn,
+            x0=np.asarray(self.initial_state(dt), dtype=float).reshape(-1),
             p=p,
             log_names=self.log_names,
             exogenous=self.exogenous if n_w else None,

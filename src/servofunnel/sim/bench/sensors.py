@@ -44,6 +44,10 @@ from servofunnel.sim.bench.plant import _positive_dt
 
 __all__ = ["EncoderVelocitySensor", "IdealSensor", "LowPassFilter"]
 
+# EncoderVelocitySensor.resolve by (output function h, its default parameters, coordinate
+# names, coordinate): the check evaluates h at three states, once per model
+_RESOLVED: dict[tuple, int] = {}
+
 
 def _nonneg(owner: str, name: str, value: float) -> float:
     try:
@@ -337,6 +341,22 @@ class EncoderVelocitySensor:
         BenchError
             If the coordinate is unknown or ``h(q, v) != v[coordinate]`` for the model.
         """
+        key = (
+            model.functions["h"].serialize(),
+            model.p_default.tobytes(),
+            tuple(model.coordinate_names),
+            self.coordinate,
+        )
+        known = _RESOLVED.get(key)
+        if known is not None:
+            return known
+        c = self._resolve(model)
+        if len(_RESOLVED) >= 256:
+            _RESOLVED.pop(next(iter(_RESOLVED)))
+        _RESOLVED[key] = c
+        return c
+
+    def _resolve(self, model: MultibodyModel) -> int:
         n = model.n
         c = self.coordinate
         if isinstance(c, str):
