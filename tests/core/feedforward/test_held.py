@@ -1,9 +1,9 @@
-"""Held-input-exact feedforward: checked by simulating the continuous model with the held input.
+"""Held-input feedforward: checked by simulating the continuous model with the held input.
 
-The reference solution is independent of the feedforward's own integrator: the torsional
-oscillator is linear, so the state is propagated over each hold interval exactly, by the
-matrix exponential of ``[[A, B], [0, 0]] dt`` (zero-order hold), from the model's
-linearisation.
+The reference solutions are independent of the feedforward's own integrators: the models
+are linear, so the state is propagated over each hold interval either exactly, by the
+matrix exponential of ``[[A, B], [0, 0]] dt`` (zero-order hold), or by scipy's DOP853
+(``rtol = 1e-11``) restarted at every sample, from the model's linearisation.
 """
 
 from __future__ import annotations
@@ -12,12 +12,15 @@ import itertools
 
 import numpy as np
 import pytest
+from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 
-from servofunnel.core.feedforward import ServoConstraintFeedforward
+from servofunnel.core.feedforward import NewtonFailure, ServoConstraintFeedforward
 from servofunnel.core.feedforward.held import HeldInputFeedforward
-from servofunnel.core.reference import PolynomialTransition
-from tests.core.feedforward.test_servo import torsional
+from servofunnel.core.feedforward.wellposed import invariant_zeros
+from servofunnel.core.reference import CallableReference, PolynomialTransition
+from servofunnel.core.systems import three_mass_chain
+from tests.core.feedforward.test_servo import exact_angle_output, torsional
 
 REF = PolynomialTransition(0.0, 4 * np.pi, 0.0, 2.0)
 T_END = 2.2
@@ -40,12 +43,46 @@ def held_tracking_error(tr, model, ref=REF, t_end=T_END) -> float:
     return float(errs.max())
 
 
+def held_tracking_error_ivp(tr, model, ref, t_end) -> float:
+    """As :func:`held_tracking_error`, by DOP853 (rtol 1e-11) restarted at every sample."""
+    lin = model.linearize()
+    A, B, C = lin.A, lin.B, lin.C[0]
+    rng = np.random.default_rng(1)
+    for _ in range(3):  # the model is linear: the linearisation is the model
+        x, u = rng.normal(size=2 * model.n), rng.normal(size=model.m)
+        np.testing.assert_allclose(
+            np.asarray(model.functions["ode"](x, u, model.p_default)).ravel(),
+            A @ x + B @ u,
+            rtol=1e-12,
+            atol=1e-12,
+        )
+    x = np.concatenate([tr.q[0], tr.v[0]])
+    steps = round(t_end / tr.dt)
+    errs = np.empty(steps)
+    for k in range(steps):
+        Bu = B @ tr.u[k]
+        sol = solve_ivp(
+            lambda _t, z, Bu=Bu: A @ z + Bu,
+            (tr.t[k], tr.t[k] + tr.dt),
+            x,
+            method="DOP853",
+            rtol=1e-11,
+            atol=1e-13,
+        )
+        x = sol.y[:, -1]
+        errs[k] = abs(C @ x - ref(tr.t[k] + tr.dt)[0])
+    return float(errs.max())
+
+
+def fitted_order(dts, errs) -> float:
+    """Least-squares slope of log(error) over log(dt)."""
+    return float(np.polyfit(np.log(dts), np.log(errs), 1)[0])
+
+
 def test_held_input_lands_on_the_reference_at_fourth_order():
     model = torsional()
     errs = [
-        held_tracking_error(
-            HeldInputFeedforward(model, REF, dt, substeps=1).solve(T_END), model
-        )
+        held_tracking_error(HeldInputFeedforward(model, REF, dt, substeps=1).solve(T_END), model)
         for dt in (2e-3, 1e-3, 5e-4)
     ]
     print(f"held input, 1 RK4 step per sample: {errs}")
@@ -68,11 +105,14 @@ def test_held_input_beats_the_pointwise_schemes_under_a_hold():
 
 def test_held_input_refuses_relative_degree_two_and_bad_arguments():
     with pytest.raises(ValueError, match=r"needs relative degree 1.*sampling zeros"):
-        HeldInputFeedforward(torsional("angle"), PolynomialTransition(0, 1, 0, 1), 1e-3)
+        HeldInputFeedforward(
+            torsional("angle"), PolynomialTransition(0, 1, 0, 1), 1e-3, method="exact"
+        )
     for kw, msg in (
         ({"dt": 0.0}, "dt must be"),
         ({"dt": 1e-3, "substeps": 0}, "substeps must be"),
         ({"dt": 1e-3, "tol": float("nan")}, "tol must be"),
+        ({"dt": 1e-3, "method": "gauss"}, "method must be"),
     ):
         with pytest.raises(ValueError, match=msg):
             HeldInputFeedforward(torsional(), REF, **kw)
@@ -106,3 +146,131 @@ def test_feedforward_on_grid_takes_the_held_feedforward():
     u, iters = feedforward_on_grid(ff, grid, 1)
     np.testing.assert_array_equal(u, ff.solve(0.5).u)
     assert iters.shape == (501,) and iters.max() >= 1
+
+
+# ------------------------------------------------ midpoint: every relative degree
+STEP = PolynomialTransition(0.0, 1.0, 0.0, 1.0)  # torsional angle, rad, in 1 s
+LOAD = PolynomialTransition(0.0, 10.0, 0.0, 4.0)  # three-mass load velocity, rad/s, in 4 s
+
+
+def sampled_zeros(model, dt: float) -> np.ndarray:
+    """Invariant zeros of the zero-order-hold discretisation (the exact held inverse's poles)."""
+    lin = model.linearize()
+    n, m = lin.n, lin.m
+    aug = np.zeros((n + m, n + m))
+    aug[:n, :n], aug[:n, n:] = lin.A, lin.B
+    E = expm(aug * dt)
+    return invariant_zeros(E[:n, :n], E[:n, n:], lin.C, lin.D)
+
+
+def test_the_exact_held_inverse_is_not_stable_at_relative_degree_two_and_three():
+    """The numbers of the module docstring: the sampling zeros (Astrom et al. 1984)."""
+    z2 = sampled_zeros(torsional("angle"), 1e-3)
+    z2 = z2[np.argmin(z2.real)]
+    assert z2.real == pytest.approx(-0.99996, abs=1e-5) and abs(z2.imag) < 1e-12
+    for dt, expected in ((1e-3, -5.389), (1e-4, -3.896), (1e-5, -3.748)):
+        z3 = sampled_zeros(three_mass_chain(), dt)
+        assert z3.real.min() == pytest.approx(expected, abs=1e-3)  # -> -2 - sqrt(3)
+    assert abs(sampled_zeros(torsional("angle"), 1e-5).real.min() + 1.0) < 1e-6  # -> -1
+    # relative degree 1: no sampling zero, the held-exact inverse is stable
+    assert np.abs(sampled_zeros(torsional(), 1e-3)).max() <= 1.0 + 1e-12
+
+
+def test_default_method_is_exact_at_relative_degree_one_and_midpoint_above():
+    assert HeldInputFeedforward(torsional(), REF, 1e-3).method == "exact"
+    ff = HeldInputFeedforward(torsional("angle"), STEP, 1e-3)
+    assert ff.method == "midpoint" and ff.reference_compiled
+    ff3 = HeldInputFeedforward(three_mass_chain(), LOAD, 1e-3)
+    assert ff3.method == "midpoint" and ff3.relative_degree == (3,)
+    # its fastest zero-dynamics eigenvalue (-1000 rad/s) sets the RK4 steps: |lambda| h = 0.1
+    assert np.abs(ff3.zero_dynamics).max() == pytest.approx(1000.0)
+    assert ff3.substeps == 10
+
+
+def test_midpoint_reads_the_continuous_inverse_at_the_midpoints():
+    """u_k = u_c(t_k + dt/2), u_c the independent internal-dynamics inverse of the tests."""
+    for dt, bound in ((2e-3, 5e-9), (1e-3, 4e-10)):  # measured 2.7e-9, 1.6e-10 of 6.6
+        tr = HeldInputFeedforward(torsional("angle"), STEP, dt).solve(2.0)
+        exact = np.asarray(exact_angle_output(STEP, tr.t + dt / 2)).reshape(-1)
+        assert np.abs(tr.u[:, 0] - exact).max() < bound
+
+
+@pytest.mark.parametrize("case", ["torsional angle, r = 2", "three-mass load velocity, r = 3"])
+def test_midpoint_held_tracking_is_second_order_and_beats_the_euler_scheme(case):
+    """The held input on the continuous model (DOP853 per sample): order 2 as dt halves."""
+    if case.startswith("torsional"):
+        model, ref, t_end, dts = torsional("angle"), STEP, 1.2, (4e-3, 2e-3, 1e-3)
+    else:
+        model, ref, t_end, dts = three_mass_chain(), LOAD, 1.5, (4e-3, 2e-3, 1e-3)
+    errs = [
+        held_tracking_error_ivp(
+            HeldInputFeedforward(model, ref, dt).solve(t_end), model, ref, t_end
+        )
+        for dt in dts
+    ]
+    order = fitted_order(dts, errs)
+    euler = held_tracking_error_ivp(
+        ServoConstraintFeedforward(model, ref, dts[-1]).solve(t_end, estimate_error=False),
+        model,
+        ref,
+        t_end,
+    )
+    print(f"{case}: midpoint held errors {errs}, order {order:.3f}; Euler at 1 ms {euler:.3g}")
+    assert 1.8 <= order <= 2.3
+    assert errs[-1] < 1e-2 * euler  # measured: 6.3e-7 vs 1.6e-3 (r = 2), 3.9e-7 vs 4.6e-3
+
+
+def test_midpoint_online_equals_offline_and_is_causal():
+    """Online = offline bit for bit; sample k reads y_ref at t <= t_k + dt/2 only."""
+    dt = 1e-3
+    seen = []
+
+    def rec(order):
+        def f(t):
+            seen.append(float(np.max(t)))
+            return STEP(np.asarray(t), order)
+
+        return f
+
+    numpy_ref = CallableReference(rec(0), 1, [rec(j) for j in (1, 2)], vectorized=True)
+    ff = HeldInputFeedforward(torsional("angle"), numpy_ref, dt)
+    assert not ff.reference_compiled
+    seen.clear()
+    online = []
+    for k in range(400):
+        online.append(ff.step(k * dt))
+        assert max(seen) <= k * dt + dt / 2 + 1e-15
+        seen.clear()
+    tr = ff.solve(399 * dt)
+    np.testing.assert_array_equal(np.array(online), tr.u)
+    compiled = HeldInputFeedforward(torsional("angle"), STEP, dt).solve(399 * dt)
+    np.testing.assert_allclose(compiled.u, tr.u, rtol=0, atol=1e-11)
+    ff.reset()
+    assert ff.t == 0.0 and np.array_equal(ff.step(), tr.u[0])
+
+
+def test_midpoint_states_are_the_held_models_and_stay_on_the_manifold():
+    """q, v of the trajectory: the model under the held input at t_k (close to y_ref)."""
+    tr = HeldInputFeedforward(three_mass_chain(), LOAD, 1e-3).solve(6.0)
+    assert np.abs(tr.v[:, 2] - LOAD(tr.t)[:, 0]).max() < 1e-5
+    assert tr.iterations.max() == 1 and tr.residual.max() < 1e-12  # one projection step
+    assert tr.formulation == "held-midpoint" and np.abs(tr.q).max() > 30.0
+
+
+def test_midpoint_refuses_what_it_cannot_do():
+    with pytest.raises(ValueError, match=r"substeps = 1 is too few.*\|lambda\| = 1000.*>= 2"):
+        HeldInputFeedforward(three_mass_chain(), LOAD, 4e-3, substeps=1)
+    no_derivs = CallableReference(lambda t: STEP(t), 1, [lambda t: STEP(t, 1)])
+    with pytest.raises(ValueError, match=r"derivatives up to order 2.*provides 1"):
+        HeldInputFeedforward(torsional("angle"), no_derivs, 1e-3)
+
+
+def test_midpoint_reports_a_non_finite_inverse_with_the_time():
+    bad = CallableReference(
+        lambda t: STEP(t), 1, [lambda t: STEP(t, 1), lambda t: np.inf if t > 0.05 else 0.0]
+    )
+    from servofunnel.core.reference import ReferenceValueError
+
+    ff = HeldInputFeedforward(torsional("angle"), bad, 1e-2)
+    with pytest.raises((NewtonFailure, ReferenceValueError), match=r"t = 0\.0[5-7]|finite"):
+        ff.solve(0.2)

@@ -6,8 +6,9 @@ BDF2 with a compiled Newton driver, online (one step per control period) or offl
 refuses outputs whose relative degree is not defined along the solution
 (:class:`IllPosedOutput`);
 :class:`FeedforwardTable` reads an offline solution as a lookup table;
-:class:`HeldInputFeedforward` computes, for relative degree 1, the input that held over a
-sample brings the continuous nominal model onto the reference;
+:class:`HeldInputFeedforward` computes the value to hold over each sample: at relative
+degree 1 the one that lands the continuous nominal model on the reference, above it the
+continuous inverse input at the sample's midpoint (held tracking error ``O(dt^2)``);
 :class:`StableInversionFeedforward` solves the servo-constraints of a non-minimum-phase
 output as a boundary value problem with pre-actuation;
 :class:`LearningFeedforward` learns the tuning factors ``f_act``, ``f_fric`` online (RLS),

@@ -1,28 +1,68 @@
-"""Held-input-exact feedforward: the input that, held over a sample, lands on ``y_ref``.
+"""Held-input feedforward: the value to hold over a sample, for every relative degree.
 
 A sampled loop applies ``u_k`` unchanged over ``[t_k, t_{k+1})``. The servo-constraint
 schemes (:mod:`servofunnel.core.feedforward.servo`) compute ``u_{k+1}`` as an
 approximation of the continuous inverse input at ``t_{k+1}``: accurate *at the instants*,
-but the held value is not what brings the continuous model onto ``y_ref(t_{k+1})``.
-:class:`HeldInputFeedforward` solves for that held value directly: with the continuous
-nominal model integrated over the sample inside the residual (``substeps`` classical
-Runge-Kutta steps, symbolic, so that Newton has the exact Jacobian),
+but held from there the continuous model tracks ``y_ref`` only to first order in ``dt``
+whatever the scheme's own order. :class:`HeldInputFeedforward` computes the value to hold,
+by one of two methods.
 
-.. code-block:: text
+``method="exact"`` (the default at relative degree 1)
+    The held value that lands the continuous nominal model on ``y_ref(t_{k+1})``: with the
+    model integrated over the sample inside the Newton residual (``substeps`` classical
+    Runge-Kutta steps, symbolic, so that Newton has the exact Jacobian),
 
-    x_{k+1} = Phi_dt(x_k, u_k),      h(x_{k+1}) = y_ref(t_{k+1})      (m equations in u_k)
+    .. code-block:: text
 
-and then advances ``x_{k+1}``. Applied to the continuous model, the held input reproduces
-``y_ref`` at every sample instant up to the integrator's error, ``O((dt / substeps)^4)``,
-and the tolerance.
+        x_{k+1} = Phi_dt(x_k, u_k),      h(x_{k+1}) = y_ref(t_{k+1})      (m equations in u_k)
 
-Relative degree 1 only. For ``r >= 2`` the map from held inputs to the output at the
-samples has *sampling zeros* that tend to the roots of the Euler-Frobenius polynomials as
-``dt -> 0`` (``-1`` for ``r = 2``, ``-2 +- sqrt(3)`` for ``r = 3``; Astrom, Hagander,
-Sternby 1984, "Zeros of sampled systems", Automatica 20(1)): the exact held inverse is
-then marginally stable (``r = 2``, an undamped alternating mode) or unstable (``r >= 3``),
-so it is refused; use :class:`~servofunnel.core.feedforward.servo.ServoConstraintFeedforward`
-there.
+    Applied to the continuous model, the held input reproduces ``y_ref`` at every sample
+    instant up to the integrator's error, ``O((dt / substeps)^4)``, and the tolerance.
+
+    Relative degree 1 only. For ``r >= 2`` the map from held inputs to the output at the
+    samples has *sampling zeros* that tend to the roots of the Euler-Frobenius polynomials
+    as ``dt -> 0`` (``-1`` for ``r = 2``, ``-2 -+ sqrt(3)`` for ``r = 3``; Astrom,
+    Hagander, Sternby 1984, "Zeros of sampled systems", Automatica 20(1)); the exact held
+    inverse has them as poles. Measured (``tests/core/feedforward/test_held.py``, the
+    zero-order-hold discretisation's invariant zeros): the torsional oscillator's angle
+    (``r = 2``) at 1 kHz has a sampling zero at ``-0.99996``: an alternating mode whose
+    amplitude shrinks by 4e-5 per sample, i.e. hardly at all over a run; the three-mass chain's load
+    velocity (``r = 3``, behaving as ``r = 5`` below its zeros at -750 and -1000 rad/s) has
+    one at ``-5.39`` at 1 kHz (``-3.90`` at 10 kHz, ``-3.75`` at 100 kHz): the exact held
+    inverse grows by 5.4 per sample. So ``"exact"`` refuses ``r >= 2``.
+``method="midpoint"`` (the default at relative degree 2 and above, any relative degree)
+    Hold the continuous inverse input at the interval's midpoint, ``u_k = u_c(t_k + dt /
+    2)``. Why it works: over ``[t_k, t_{k+1})`` with ``m_k = t_k + dt/2``, ``u_c(t) = u_c(m_k)
+    + u_c'(m_k) (t - m_k) + O(dt^2)``, so the hold error ``u_k - u_c`` has zero mean up to
+    ``O(dt^2)``; the state error it leaves at ``t_{k+1}`` is ``int e^{A (t_{k+1} - s)} B
+    (u_k - u_c(s)) ds = B O(dt^3) + A B u_c'(m_k) dt^3 / 12 + ...``, ``O(dt^3)`` per sample
+    and so ``O(dt^2)`` globally, for any relative degree, and the held inverse has no
+    sampling-zero poles: the continuous inverse is integrated forward and read, never
+    inverted through the hold (its stability is that of the continuous zero dynamics).
+    The held tracking error falls by 4 per halving of ``dt`` (measured on the continuous
+    model, DOP853 per sample, at 4, 2, 1 ms: order 2.000 for the torsional angle, ``r =
+    2``, 1.999 for the three-mass load velocity, ``r = 3``; 6.3e-7 rad and 3.9e-7 rad/s at
+    1 kHz, where the paper's Euler scheme, held, gives 1.6e-3 and 2.3e-3). The interval
+    mean (a Gauss rule over ``u_c``) has the same order: one held value per sample cannot
+    cancel both the mean and the first moment of the hold error.
+
+    The continuous inverse: the normal-form inverse ``u_c = D(x)^{-1} (y_ref^{(r)}(t) -
+    L_f^r h(x))`` (``D`` the decoupling matrix) on the state of the inverse model, which is
+    integrated by ``substeps`` RK4 steps per sample on the grid shifted by ``dt / 2`` and
+    projected back onto the constraint manifold ``L_f^j h(x) = y_ref^{(j)}``, ``j < r``,
+    after each sample (a Gauss-Newton step, minimum-norm): without it, the ``r``
+    integrators of the output direction would accumulate the truncation and rounding
+    errors polynomially. Its error, ``O((dt / substeps)^4)``, is far below the hold's
+    ``O(dt^2)`` (so it is not the limit), and it reads the reference, including the
+    derivatives up to ``r``, at times ``<= t_k + dt/2`` only: causal, one step per sample
+    like the other feedforwards. The RK4 steps must resolve the fastest zero-dynamics
+    eigenvalue ``lambda`` (the inverse model's only non-zero eigenvalues, e.g. -1000 rad/s
+    for the three-mass chain): by default ``substeps = max(4, ceil(10 dt |lambda|))``
+    (``|lambda| h <= 0.1``; with ``|lambda| h = 0.25`` the three-mass chain's held error
+    at 1 kHz was 8 % above its converged value), and a setting with ``dt |lambda| /
+    substeps > 2.5`` (RK4's stability limit is 2.79) is refused. Why not the
+    servo-constraint DAE by BDF2 on the shifted grid: its ``O(dt^2)`` input error at 1 kHz
+    (``3.7e-5`` N m on the middle of the three-mass chain) would be the limit.
 """
 
 from __future__ import annotations
@@ -39,13 +79,22 @@ from servofunnel.core.feedforward.arguments import (
     positive,
 )
 from servofunnel.core.feedforward.initial_values import InitialValueProblem
-from servofunnel.core.feedforward.newton import NewtonFailure
-from servofunnel.core.feedforward.residual import lie_structure
+from servofunnel.core.feedforward.newton import NewtonFailure, at_floor
+from servofunnel.core.feedforward.residual import LieStructure, lie_structure
 from servofunnel.core.feedforward.trajectory import FeedforwardTrajectory
+from servofunnel.core.feedforward.wellposed import WellPosedness, check_zero_dynamics
 from servofunnel.core.kernels import compile_functions
 from servofunnel.core.model import MultibodyModel
 
-__all__ = ["HeldInputFeedforward"]
+__all__ = ["HELD_METHODS", "HeldInputFeedforward"]
+
+#: The methods of :class:`HeldInputFeedforward` (module docstring).
+HELD_METHODS = ("exact", "midpoint")
+
+#: RK4 steps must keep ``|lambda| h`` below this (the real stability limit is 2.79).
+_RK4_LIMIT = 2.5
+#: ``|lambda| h`` of the default substeps of the midpoint method (RK4 error ~ (lambda h)^4).
+_RK4_ACCURATE = 0.1
 
 
 def _rk4_flow(model: MultibodyModel, substeps: int) -> tuple[ca.SX, ...]:
@@ -67,39 +116,171 @@ def _rk4_flow(model: MultibodyModel, substeps: int) -> tuple[ca.SX, ...]:
     return x, u, dt, p, xs
 
 
+def _reference_rows(reference, t: ca.SX, rows) -> ca.SX | None:
+    """``y_ref_i^{(j)}(t)`` for each ``(i, j)`` of ``rows`` from the reference's symbolic
+    face, or ``None`` if it has none (the values are then kernel inputs)."""
+    cache: dict[int, ca.SX] = {}
+    out = []
+    for i, j in rows:
+        if j not in cache:
+            e = reference.symbolic(t, j)
+            if e is None:
+                return None
+            cache[j] = ca.reshape(e, reference.m, 1)
+        out.append(cache[j][i])
+    return ca.vertcat(*out)
+
+
+def _rk4_step(f, x, h):
+    """One classical RK4 step of ``x' = f(x, j)``, ``j = 0, 1, 2`` the stage time ``a + j
+    h / 2`` (symbolic)."""
+    k1 = f(x, 0)
+    k2 = f(x + 0.5 * h * k1, 1)
+    k3 = f(x + 0.5 * h * k2, 1)
+    k4 = f(x + h * k3, 2)
+    return x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def _inverse_functions(
+    model: MultibodyModel, lie: LieStructure, reference, substeps: int
+) -> tuple[list, bool]:
+    """The midpoint method's kernels, and whether the reference is compiled into them.
+
+    * ``sf_held_inv(x, a, H, Y, p) -> x_end``: ``substeps`` RK4 steps of the inverse model
+      ``x' = f(x, u_c(x, t))`` over ``[a, a + H]``; ``y_ref^{(r)}`` at the stage times
+      from the reference's symbolic face, else from ``Y`` (``2 substeps + 1`` equally
+      spaced times, ``m`` values each);
+    * ``sf_held_proj(x, t, ylow, p) -> (c(x) - y_low(t), dc/dx, y_low(t))``, ``c`` the
+      constraint stack ``L_f^j h``, ``j < r``;
+    * ``sf_held_u(x, t, ytop, p) -> u_c``, the normal-form inverse input;
+    * ``sf_held_hold(x, u, H, p) -> x_end``: the model under the held ``u``.
+
+    The substeps are a loop in the generated C (``mapaccum``), not unrolled, so that the
+    code, and the compile time, does not grow with them.
+    """
+    s = model.sym
+    n, m = model.n, model.m
+    r = lie.relative_degree
+    top_rows = list(enumerate(r))
+    low_rows = [(i, j) for i, ri in enumerate(r) for j in range(ri)]
+    ytop = ca.SX.sym("ytop", m)
+    rhs = ytop - ca.substitute(lie.top, s.u, ca.DM.zeros(m, 1))
+    u_expr = rhs / lie.decoupling if m == 1 else ca.solve(lie.decoupling, rhs)
+    u_c = ca.Function("u_c", [s.q, s.v, ytop, s.p], [u_expr])
+    ode = model.functions["ode"]
+
+    x, uh = ca.SX.sym("x", 2 * n), ca.SX.sym("u", m)
+    a, h, t = ca.SX.sym("a"), ca.SX.sym("h"), ca.SX.sym("t")
+    y3 = ca.SX.sym("y3", 3 * m)  # y_ref^(r) at a, a + h/2, a + h (numeric fallback)
+    ylow = ca.SX.sym("ylow", len(low_rows))
+    p = ca.SX.sym("p", s.p.numel())
+    compiled = _reference_rows(reference, t, top_rows + low_rows) is not None
+
+    def inverse(xs, j):
+        if compiled:
+            y = _reference_rows(reference, a + 0.5 * j * h, top_rows)
+        else:
+            y = y3[j * m : (j + 1) * m]
+        return ode(xs, u_c(xs[:n], xs[n:], y, p), p)
+
+    rk4 = ca.Function("sf_held_rk4", [x, a, h, y3, p], [_rk4_step(inverse, x, h)])
+    plant = ca.Function(
+        "sf_held_plant", [x, uh, h, p], [_rk4_step(lambda xs, _j: ode(xs, uh, p), x, h)]
+    )
+    X, A, H, U = ca.MX.sym("x", 2 * n), ca.MX.sym("a"), ca.MX.sym("H"), ca.MX.sym("u", m)
+    Y, P = ca.MX.sym("Y", (2 * substeps + 1) * m), ca.MX.sym("p", s.p.numel())
+    hm = H / substeps
+    starts = A + hm * ca.DM(np.arange(substeps)).T
+    Ys = ca.horzcat(*[Y[2 * i * m : (2 * i + 3) * m] for i in range(substeps)])
+    xi = rk4.mapaccum("sf_held_rk4_loop", substeps)(X, starts, hm, Ys, P)
+    xh = plant.mapaccum("sf_held_plant_loop", substeps)(X, U, hm, P)
+
+    c = ca.vertcat(*[phi for chain in lie.phi for phi in chain])
+    c = ca.substitute(c, ca.vertcat(s.q, s.v, s.p), ca.vertcat(x[:n], x[n:], p))
+    yl = _reference_rows(reference, t, low_rows) if compiled else ylow
+    yt = _reference_rows(reference, t, top_rows) if compiled else ytop
+    return [
+        ca.Function("sf_held_inv", [X, A, H, Y, P], [xi[:, -1]], ["x", "a", "H", "Y", "p"], ["x1"]),
+        ca.Function(
+            "sf_held_proj",
+            [x, t, ylow, p],
+            [c - yl, ca.jacobian(c, x), yl],
+            ["x", "t", "ylow", "p"],
+            ["F", "G", "ylow_t"],
+        ),
+        ca.Function(
+            "sf_held_u", [x, t, ytop, p], [u_c(x[:n], x[n:], yt, p)], ["x", "t", "ytop", "p"], ["u"]
+        ),
+        ca.Function("sf_held_hold", [X, U, H, P], [xh[:, -1]], ["x", "u", "H", "p"], ["x1"]),
+    ], compiled
+
+
 class HeldInputFeedforward:
-    """Feedforward whose held input brings the continuous nominal model onto ``y_ref``.
+    """Feedforward whose held input makes the continuous nominal model track ``y_ref``.
 
     An online feedforward (:class:`~servofunnel.core.protocols.Feedforward`: ``step``,
     ``reset``, ``solve``), usable wherever :class:`ServoConstraintFeedforward` is, e.g. in
-    :class:`~servofunnel.core.twodof.TwoDOFController`.
+    :class:`~servofunnel.core.twodof.TwoDOFController`. Two methods (module docstring):
+    ``"exact"``, relative degree 1, lands on ``y_ref(t_{k+1})`` to the integrator's error;
+    ``"midpoint"``, any relative degree, the continuous inverse input at ``t_k + dt/2``,
+    held tracking error ``O(dt^2)``.
 
     Parameters
     ----------
     model : MultibodyModel
-        The nominal model, ``n_out == m``, every output of relative degree 1.
+        The nominal model, ``n_out == m``, with a (vector) relative degree and stable zero
+        dynamics at the initial point.
     reference : servofunnel.core.reference.Reference
-        ``y_ref`` with ``m`` components.
+        ``y_ref`` with ``m`` components; for ``"midpoint"`` with derivatives up to the
+        relative degree.
     dt : float
         The sample period (the hold interval), ``> 0``.
-    substeps : int
-        RK4 steps per sample inside the residual, ``>= 1``.
+    method : {None, "exact", "midpoint"}
+        ``None``: ``"exact"`` when every output has relative degree 1, else
+        ``"midpoint"``. ``"exact"`` refuses ``r >= 2`` (the sampling zeros).
+    substeps : int, optional
+        RK4 steps per sample, ``>= 1``: of the model inside the residual (``"exact"``,
+        default 4) or of the inverse model (``"midpoint"``, default ``max(4, ceil(10 dt
+        |lambda|))`` for the fastest zero-dynamics eigenvalue ``lambda``; refused if
+        ``dt |lambda| / substeps > 2.5``).
     p : array_like, optional
         Model parameter vector (default ``model.p_default``).
     max_iter : int
-        Maximum Newton updates per sample, ``>= 1``.
+        Maximum Newton updates (``"exact"``) or projection steps (``"midpoint"``) per
+        sample, ``>= 1``.
     tol : float
-        Tolerance on ``max_i |h_i(x_{k+1}) - y_ref,i| / (1 + |y_ref,i|)``, ``> 0``.
+        Tolerance on ``max_i |h_i(x_{k+1}) - y_ref,i| / (1 + |y_ref,i|)`` (``"exact"``)
+        or on the constraint rows ``|L_f^j h_i - y_ref,i^(j)| / (1 + |y_ref,i^(j)|)``
+        after the projection (``"midpoint"``, where a row at its rounding floor also
+        passes, :mod:`servofunnel.core.feedforward.newton`), ``> 0``.
     x0 : tuple (q0, v0) of array_like, optional
         Initial state, checked for consistency; ``None``: the consistent rest state.
     t0 : float
         Start time.
+    unstable_zero_dynamics : {"raise", "allow"}
+        An output with unstable zero dynamics at the initial point is refused
+        (:class:`~servofunnel.core.feedforward.wellposed.UnstableZeroDynamics`: the
+        forward inverse diverges) unless ``"allow"``.
+
+    Attributes
+    ----------
+    method : str
+        The method used.
+    substeps : int
+        The RK4 steps per sample used.
+    relative_degree : tuple of int
+        Per output.
+    zero_dynamics : numpy.ndarray or None
+        The zero-dynamics eigenvalues at the initial point (``None`` with ``"allow"``).
 
     Raises
     ------
     ValueError
-        On an invalid argument, or an output of relative degree other than 1 (module
-        docstring: the sampling zeros).
+        On an invalid argument (named, with its range), ``"exact"`` at a relative degree
+        other than 1 (the sampling zeros), a reference without the derivatives
+        ``"midpoint"`` needs, or substeps too few for the zero dynamics.
+    UnstableZeroDynamics
+        If the output is non-minimum phase at the initial point.
     """
 
     def __init__(
@@ -108,49 +289,109 @@ class HeldInputFeedforward:
         reference,
         dt: float,
         *,
-        substeps: int = 4,
+        method: str | None = None,
+        substeps: int | None = None,
         p=None,
         max_iter: int = 10,
         tol: float = 1e-12,
         x0=None,
         t0: float = 0.0,
+        unstable_zero_dynamics: str = "raise",
     ):
         check_square(model, reference)
         self.dt = positive(dt, "dt")
         self.tol = positive(tol, "tol")
+        if method not in (None, *HELD_METHODS):
+            raise ValueError(f"method must be None, 'exact' or 'midpoint', got {method!r}")
+        if unstable_zero_dynamics not in ("raise", "allow"):
+            raise ValueError(
+                f"unstable_zero_dynamics must be 'raise' or 'allow', got {unstable_zero_dynamics!r}"
+            )
         for name, val in (("substeps", substeps), ("max_iter", max_iter)):
+            if name == "substeps" and val is None:
+                continue
             if isinstance(val, bool) or not isinstance(val, int | np.integer) or val < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {val!r}")
         self.t0 = float(t0)
         if not math.isfinite(self.t0):
             raise ValueError(f"t0 must be finite, got {t0}")
         self.model, self.reference = model, reference
-        self.substeps, self.max_iter = int(substeps), int(max_iter)
+        self.max_iter = int(max_iter)
         self.p = check_parameters(model, p)
         lie = lie_structure(model, model.q0, model.v0, self.p)
-        if max(lie.relative_degree) != 1:
+        self.lie = lie
+        self.relative_degree = lie.relative_degree
+        r = max(lie.relative_degree)
+        if method is None:
+            method = "exact" if r == 1 else "midpoint"
+        if method == "exact" and r != 1:
             raise ValueError(
                 f"held-input-exact feedforward needs relative degree 1, model {model.name} "
                 f"has {lie.relative_degree}: at r >= 2 the sampled inverse has sampling zeros "
                 "at or outside the unit circle (-1 for r = 2, -3.73 for r = 3), so it is not "
-                "stable; use ServoConstraintFeedforward"
+                "stable; use method='midpoint'"
             )
-        self.relative_degree = lie.relative_degree
+        if method == "midpoint" and r > reference.max_order:
+            raise ValueError(
+                f"method 'midpoint' needs reference derivatives up to order {r} (the relative "
+                f"degree), the reference provides {reference.max_order}"
+            )
+        self.method = method
         self.q0, self.v0, self.u0 = InitialValueProblem(model, reference, lie, self.p).solve(
             x0, self.t0
         )
-        x, u, dts, p_s, x1 = _rk4_flow(model, self.substeps)
-        yr = ca.SX.sym("yr", model.m)
-        n = model.n
-        F = model.functions["h"](x1[:n], x1[n:], p_s) - yr
-        args = [u, x, yr, dts, p_s]
-        names = ["u", "x", "yr", "dt", "p"]
-        res = ca.Function("sf_held_res", args, [F, x1, ca.jacobian(F, u)], names, ["F", "x1", "J"])
-        self._kernel = compile_functions([res]).kernel("sf_held_res")
-
+        self.zero_dynamics = (
+            check_zero_dynamics(model, self.q0, self.v0, self.u0, self.p)
+            if unstable_zero_dynamics == "raise"
+            else None
+        )
+        self.substeps = self._choose_substeps(substeps)
+        self.reference_compiled = False
+        if method == "exact":
+            x, u, dts, p_s, x1 = _rk4_flow(model, self.substeps)
+            yr = ca.SX.sym("yr", model.m)
+            n = model.n
+            F = model.functions["h"](x1[:n], x1[n:], p_s) - yr
+            args = [u, x, yr, dts, p_s]
+            names = ["u", "x", "yr", "dt", "p"]
+            res = ca.Function(
+                "sf_held_res", args, [F, x1, ca.jacobian(F, u)], names, ["F", "x1", "J"]
+            )
+            self._kernel = compile_functions([res]).kernel("sf_held_res")
+        else:
+            fns, self.reference_compiled = _inverse_functions(model, lie, reference, self.substeps)
+            lib = compile_functions(fns)
+            self._inv = lib.kernel("sf_held_inv")
+            self._proj = lib.kernel("sf_held_proj")
+            self._ufun = lib.kernel("sf_held_u")
+            self._hold = lib.kernel("sf_held_hold")
+            self._monitor = WellPosedness(model, lie, self.p, self.q0, self.v0, 1e-6)
+            # (output i, derivative order j) of the constraint rows and of the input row
+            self._low = [(i, j) for i, ri in enumerate(lie.relative_degree) for j in range(ri)]
+            self._top = list(enumerate(lie.relative_degree))
+            self._no_y = np.zeros((2 * self.substeps + 1, model.m))
+            self._no_low = np.zeros(len(self._low))
+            self._no_top = np.zeros(model.m)
         self.m = model.m
         self._x = np.zeros(2 * model.n)
         self.reset()
+
+    def _choose_substeps(self, substeps: int | None) -> int:
+        """The RK4 steps per sample (class docstring), checked against the zero dynamics."""
+        if self.method == "exact":
+            return 4 if substeps is None else int(substeps)
+        z = self.zero_dynamics
+        fast = float(np.max(np.abs(z), initial=0.0)) if z is not None and z.size else 0.0
+        if substeps is None:
+            return max(4, math.ceil(self.dt * fast / _RK4_ACCURATE - 1e-9))
+        if self.dt * fast / substeps > _RK4_LIMIT:
+            raise ValueError(
+                f"substeps = {substeps} is too few for the zero dynamics of model "
+                f"{self.model.name}: dt |lambda| / substeps = {self.dt * fast / substeps:.3g} "
+                f"(|lambda| = {fast:.4g} rad/s) exceeds {_RK4_LIMIT} (RK4's stability "
+                f"limit); use substeps >= {math.ceil(self.dt * fast / _RK4_LIMIT)}"
+            )
+        return int(substeps)
 
     # ------------------------------------------------------------------ one sample
     def _advance(self, x: np.ndarray, u: np.ndarray, y1: np.ndarray, t1: float):
@@ -174,6 +415,80 @@ class HeldInputFeedforward:
                 continue
             raise NewtonFailure(t1, self.dt, it, norm, self.tol, self.max_iter, reason)
 
+    def _stage_times(self, k: int) -> tuple[np.ndarray, float]:
+        """Stage times of the inverse model's RK4 steps of sample ``k``, and their span.
+
+        Sample 0 integrates ``[t0, t0 + dt/2]``, sample ``k >= 1`` ``[t_k - dt/2, t_k +
+        dt/2]``; the last stage time is the midpoint ``t_k + dt/2``.
+        """
+        j = np.arange(2 * self.substeps + 1) / (2 * self.substeps)
+        if k == 0:
+            return self.t0 + 0.5 * j * self.dt, 0.5 * self.dt
+        return self.t0 + (k - 0.5 + j) * self.dt, self.dt
+
+    def _ref_rows(self, ta: np.ndarray, rows) -> np.ndarray:
+        """``y_ref_i^{(j)}`` at times ``ta`` for each ``(i, j)`` of ``rows``: ``(len(ta), K)``."""
+        cache: dict[int, np.ndarray] = {}
+        cols = []
+        for i, j in rows:
+            if j not in cache:
+                cache[j] = np.asarray(self.reference(ta, order=j), dtype=float).reshape(
+                    ta.size, self.m
+                )
+            cols.append(cache[j][:, i])
+        return np.column_stack(cols)
+
+    def _midpoint(self, k: int, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, float]:
+        """Sample ``k`` of the midpoint method from the inverse state ``x`` (at ``t_k -
+        dt/2``, or ``t0`` for ``k = 0``): ``(u_k, x at t_k + dt/2, projections, norm)``."""
+        ta, span = self._stage_times(k)
+        a, tm = float(ta[0]), float(ta[-1])
+        if self.reference_compiled:
+            Y, ylow, ytop = self._no_y, self._no_low, self._no_top
+        else:
+            Y = self._ref_rows(ta, self._top)
+            ylow = self._ref_rows(np.array([tm]), self._low)[0]
+            ytop = Y[-1]
+        (xe,) = self._inv(x, a, span, Y.reshape(-1), self.p)
+        xe = np.array(xe, dtype=float).reshape(-1)
+        it = 0
+        while True:
+            F, G, yl = self._proj(xe, tm, ylow, self.p)
+            F = np.array(F, dtype=float).reshape(-1)
+            G = np.asarray(G, dtype=float).T.reshape(F.size, xe.size)
+            scale = 1.0 + np.abs(yl.reshape(-1))
+            norm = float(np.max(np.abs(F) / scale))
+            if not (math.isfinite(norm) and np.all(np.isfinite(G))):
+                reason = "non-finite state of the inverse model"
+            elif it >= 1 and at_floor(F, scale, G, xe, self.tol):
+                break
+            elif it >= self.max_iter:
+                reason = "projection onto the constraint manifold did not converge"
+            else:
+                xe -= np.linalg.lstsq(G, F, rcond=None)[0]
+                it += 1
+                continue
+            raise NewtonFailure(tm, span, it, norm, self.tol, self.max_iter, reason)
+        (u,) = self._ufun(xe, tm, ytop, self.p)
+        u = np.array(u, dtype=float).reshape(self.m)
+        if not np.all(np.isfinite(u)):
+            raise NewtonFailure(
+                tm,
+                span,
+                it,
+                norm,
+                self.tol,
+                self.max_iter,
+                f"non-finite inverse input {u.tolist()} at q = {xe[: self.model.n].tolist()}, "
+                f"v = {xe[self.model.n :].tolist()}",
+            )
+        if self.lie.state_dependent:
+            n = self.model.n
+            why, self._det_prev = self._monitor.check_state(xe[:n], xe[n:], self._det_prev)
+            if why is not None:
+                raise self._monitor.error(tm, xe[:n], xe[n:], why, self.t0)
+        return u, xe, it, norm
+
     # ---------------------------------------------------------------------- online
     def reset(self, t0: float | None = None) -> None:
         """Restart the online solve at the initial state.
@@ -196,6 +511,7 @@ class HeldInputFeedforward:
         self._x[:] = np.concatenate([self.q0, self.v0])
         self._u = self.u0.copy()
         self._n = 0
+        self._det_prev = self._monitor.det0 if self.method == "midpoint" else 0.0
         self.last_iterations = 0
 
     @property
@@ -220,7 +536,11 @@ class HeldInputFeedforward:
         ValueError
             If ``t`` is not the solver's time.
         NewtonFailure
-            If the Newton iteration misses the tolerance (the state is not advanced).
+            If the Newton iteration (``"exact"``) or the projection (``"midpoint"``)
+            misses the tolerance, or a value is not finite (the state is not advanced).
+        IllPosedOutput
+            If the relative degree does not hold at the inverse model's state
+            (``"midpoint"``).
         """
         tn = self.t
         if t is not None and not abs(float(t) - tn) <= 1e-9 * self.dt:
@@ -228,9 +548,12 @@ class HeldInputFeedforward:
                 f"step(t): t = {t!r} does not match the solver's time t_n = {tn!r}; "
                 "call reset() to restart"
             )
-        t1 = self.t0 + (self._n + 1) * self.dt
-        y1 = np.asarray(self.reference(t1), dtype=float).reshape(self.m)
-        u, x1, it, _ = self._advance(self._x, self._u, y1, t1)
+        if self.method == "midpoint":
+            u, x1, it, _ = self._midpoint(self._n, self._x)
+        else:
+            t1 = self.t0 + (self._n + 1) * self.dt
+            y1 = np.asarray(self.reference(t1), dtype=float).reshape(self.m)
+            u, x1, it, _ = self._advance(self._x, self._u, y1, t1)
         self._u, self._x[:] = u, x1
         self._n += 1
         self.last_iterations = it
@@ -248,29 +571,46 @@ class HeldInputFeedforward:
         -------
         FeedforwardTrajectory
             ``u[k]`` is held over ``[t_k, t_{k+1})``; ``q``, ``v`` the nominal model's
-            state at ``t_k``; ``method = "held"``, ``formulation = "held-input"``.
+            state at ``t_k`` under the held inputs (RK4, ``substeps`` per sample);
+            ``iterations`` and ``residual`` those of the Newton iteration (``"exact"``) or
+            of the projection (``"midpoint"``); ``method = "held"``, ``formulation =
+            "held-input"`` or ``"held-midpoint"``.
 
         Raises
         ------
         ValueError
             If ``t_end`` is not a grid point.
         NewtonFailure
-            If a sample's Newton iteration misses the tolerance.
+            If a sample misses the tolerance (as :meth:`step`).
+        IllPosedOutput
+            As :meth:`step`.
         """
         N = grid_steps(t_end, self.t0, self.dt)
         n, m = self.model.n, self.model.m
         steps = N + 1
         t = self.t0 + np.arange(steps + 1) * self.dt
-        Y = np.asarray(self.reference(t[1:]), dtype=float).reshape(steps, m)
         X = np.zeros((steps + 1, 2 * n))
         X[0] = np.concatenate([self.q0, self.v0])
         U = np.zeros((steps, m))
         iters = np.zeros(steps, dtype=int)
         resid = np.zeros(steps)
-        u = self.u0.copy()
-        for k in range(steps):
-            u, X[k + 1], iters[k], resid[k] = self._advance(X[k], u, Y[k], t[k + 1])
-            U[k] = u
+        if self.method == "midpoint":
+            det_prev, self._det_prev = self._det_prev, self._monitor.det0
+            xi = X[0].copy()
+            try:
+                for k in range(steps):
+                    U[k], xi, iters[k], resid[k] = self._midpoint(k, xi)
+            finally:
+                self._det_prev = det_prev
+            for k in range(steps):
+                (x1,) = self._hold(X[k], U[k], self.dt, self.p)
+                X[k + 1] = x1.reshape(-1)
+        else:
+            Y = np.asarray(self.reference(t[1:]), dtype=float).reshape(steps, m)
+            u = self.u0.copy()
+            for k in range(steps):
+                u, X[k + 1], iters[k], resid[k] = self._advance(X[k], u, Y[k], t[k + 1])
+                U[k] = u
         return FeedforwardTrajectory(
             t=t[:-1],
             u=U,
@@ -281,5 +621,5 @@ class HeldInputFeedforward:
             converged=np.ones(steps, dtype=bool),
             method="held",
             dt=self.dt,
-            formulation="held-input",
+            formulation="held-input" if self.method == "exact" else "held-midpoint",
         )
