@@ -455,16 +455,26 @@ def parse_measurement(data, n: int, m: int, y_out, u_out=None) -> tuple[int, flo
     tuple of (seq, t, status) or None
         ``None`` for a malformed datagram (wrong magic, version, kind, ``m`` or length).
     """
-    h = parse_header(data, n)
-    if h is None or h[0] != KIND_MEASUREMENT or h[1] != m or n != _HEADER_SIZE + 8 + 16 * m:
+    whole = _MEASUREMENT.get(m)
+    if whole is None:
+        whole = _MEASUREMENT[m] = struct.Struct(f"<4sBBHQII{1 + 2 * m}d")
+    if n != whole.size or len(data) < n:
         return None
-    (t,) = _F64.unpack_from(data, _HEADER_SIZE)
-    for i in range(m):
-        y_out[i] = _F64.unpack_from(data, _HEADER_SIZE + 8 + 8 * i)[0]
-    if u_out is not None:
-        for i in range(m):
-            u_out[i] = _F64.unpack_from(data, _HEADER_SIZE + 8 + 8 * (m + i))[0]
-    return h[2], t, h[3]
+    v = whole.unpack_from(data, 0)  # one call: this is on the loop's receive-to-send path
+    if v[0] != MAGIC or v[1] != VERSION or v[2] != KIND_MEASUREMENT or v[3] != m:
+        return None
+    if m == 1:
+        y_out[0] = v[8]
+        if u_out is not None:
+            u_out[0] = v[9]
+    else:
+        y_out[:] = v[8 : 8 + m]
+        if u_out is not None:
+            u_out[:] = v[8 + m :]
+    return v[4], v[7], v[5]
+
+
+_MEASUREMENT: dict[int, struct.Struct] = {}  # m -> the whole measurement's layout
 
 
 def parse_command(data, n: int, m: int, u_out) -> tuple[int, int] | None:

@@ -219,7 +219,7 @@ class SafetyLayer:
 
     def _control(self, seq: int, t: float, y: np.ndarray) -> bool:
         """Step the controller; return whether its output is a good command (in :attr:`u`)."""
-        if not self._finite(y):
+        if not (math.isfinite(y[0]) if self._scalar else self._finite(y)):
             self._fault("nonfinite", t, f"non-finite measurement y = {y.tolist()} at seq {seq}")
             return False
         try:
@@ -237,7 +237,7 @@ class SafetyLayer:
         self.computed = True
         last = self.ctrl.last
         out = last.get("outside")
-        if out is not None and out[0] != 0:
+        if out is not None and out[0]:
             e = float(np.linalg.norm(last["e"]))
             psi = float(last["psi"][0])
             self._fault(
@@ -246,6 +246,15 @@ class SafetyLayer:
                 f"|e| = {e:.6g} reached psi = {psi:.6g} at t = {t:.6g} s",
                 {"e_norm": e, "psi": psi},
             )
+            return False
+        if self._scalar:
+            u0 = u[0]
+            if not math.isfinite(u0):
+                self._fault("nonfinite", t, f"non-finite controller output u = {u.tolist()}")
+                return False
+            if self.fault is None:
+                self.u[0] = u0
+                return True
             return False
         if not self._finite(u):
             self._fault("nonfinite", t, f"non-finite controller output u = {u.tolist()}")
@@ -343,7 +352,13 @@ class SafetyLayer:
                     flags |= P.CMD_RATE_LIMITED
                     self.counts["rate_limited"] += 1
             if ok:
-                self.u_good[:] = u
-        self.u_prev[:] = u
+                if self._scalar:
+                    self.u_good[0] = u[0]
+                else:
+                    self.u_good[:] = u
+        if self._scalar:
+            self.u_prev[0] = u[0]
+        else:
+            self.u_prev[:] = u
         self.counts["handled"] += 1
         return flags
