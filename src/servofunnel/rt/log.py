@@ -142,6 +142,12 @@ class ChunkLog:
             self._thread = threading.Thread(target=self._writer, name="rt-log-writer", daemon=True)
             self._thread.start()
 
+    @property
+    def threads(self) -> tuple[int, ...]:
+        """Native thread ids of the writer thread (empty without one)."""
+        t = self._thread
+        return (t.native_id,) if t is not None and t.native_id is not None else ()
+
     def _writer(self) -> None:
         while True:
             item = self._todo.get()

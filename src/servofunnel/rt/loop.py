@@ -538,7 +538,7 @@ def run_controller(
     log = ChunkLog(out, names, chunk=opts.chunk, meta=meta, background=True)
     run = _Run(ep, ctrl, dt, n, opts, log)
     old_term = signal.signal(signal.SIGTERM, raise_terminate)
-    report = setup.apply()
+    report = setup.apply(helpers=log.threads)
     run.t0 = time.perf_counter_ns()
     try:
         if run.connect(rate):

@@ -532,7 +532,7 @@ def serve(
         for ev in b.early_events:
             log.event(ev)
         setup = setup or RealtimeSetup()
-        report = setup.apply()
+        report = setup.apply(helpers=log.threads)
         dt_ns = round(dt * 1e9)
         wd_ns = int(watchdog * 1e9)
         status = "ok"

@@ -6,6 +6,13 @@ and falls back to the normal scheduler when that is not permitted (no ``CAP_SYS_
 keeps 5 % of each second for other tasks under ``SCHED_FIFO``
 (``/proc/sys/kernel/sched_rt_runtime_us``), and the loops only busy-wait a bounded spin
 before each deadline, so a real-time run cannot starve the machine.
+
+Helper threads of the run (the log's writer thread) get ``SCHED_FIFO`` priority
+:data:`HELPER_FIFO`, below the loop's, when the loop got ``SCHED_FIFO``: the writer shares
+the interpreter lock with the loop, and a writer under the normal scheduler can be
+preempted by any other process *while it holds the lock*, stalling the loop for a time
+slice (seen as held samples clustered just after every chunk hand-over). Above every
+normal task, it gives the lock back within the switch interval.
 """
 
 from __future__ import annotations
@@ -18,10 +25,12 @@ from dataclasses import dataclass, field
 
 from servofunnel.rt.transport import RTRunError
 
-__all__ = ["AUTO_FIFO", "RealtimeSetup"]
+__all__ = ["AUTO_FIFO", "HELPER_FIFO", "RealtimeSetup"]
 
 AUTO_FIFO = 50
 """SCHED_FIFO priority asked for by default (``fifo="auto"``)."""
+HELPER_FIFO = 1
+"""SCHED_FIFO priority of the run's helper threads (below the loop's, above normal tasks)."""
 _PR_SET_TIMERSLACK = 29
 
 
@@ -56,6 +65,7 @@ class RealtimeSetup:
     freeze_gc: bool = True
     report: list[str] = field(default_factory=list)
     applied_fifo: int | None = None
+    helpers: list[int] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         if self.cpu is not None and (int(self.cpu) != self.cpu or self.cpu < 0):
@@ -69,8 +79,14 @@ class RealtimeSetup:
         if self.timer_slack_ns is not None and self.timer_slack_ns < 1:
             raise RTRunError(f"timer slack: must be >= 1 ns, got {self.timer_slack_ns!r}")
 
-    def apply(self) -> list[str]:
-        """Apply the settings to the calling process.
+    def apply(self, helpers=()) -> list[str]:
+        """Apply the settings to the calling thread (and its helper threads).
+
+        Parameters
+        ----------
+        helpers : iterable of int
+            Native thread ids of the run's helper threads (e.g. the log writer's): with
+            ``SCHED_FIFO`` for the loop they get priority :data:`HELPER_FIFO`.
 
         Returns
         -------
@@ -96,6 +112,7 @@ class RealtimeSetup:
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
                 self.applied_fifo = prio
                 rep.append(f"scheduler: SCHED_FIFO priority {prio}{how}")
+                self._helpers(helpers, min(HELPER_FIFO, prio))
             except OSError as exc:
                 rep.append(
                     f"scheduler: SCHED_FIFO {prio}{how} not permitted "
@@ -123,14 +140,30 @@ class RealtimeSetup:
             rep.append("gc: collected, frozen and disabled for the run")
         return rep
 
+    def _helpers(self, tids, prio: int) -> None:
+        done = []
+        for tid in tids:
+            try:
+                os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(prio))
+                done.append(int(tid))
+            except OSError as exc:
+                self.report.append(f"helper thread {tid}: SCHED_FIFO {prio} failed ({exc})")
+        if done:
+            self.helpers = done
+            self.report.append(
+                f"helper threads (log writer): SCHED_FIFO priority {prio}, below the loop"
+            )
+
     def restore(self) -> None:
         """Back to the normal scheduler; re-enable the garbage collector."""
         if self.applied_fifo is not None:
-            try:
-                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-            except OSError:
-                pass
+            for tid in [0, *self.helpers]:
+                try:
+                    os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+                except OSError:  # a helper that has ended
+                    pass
             self.applied_fifo = None
+            self.helpers = []
         if self.freeze_gc:
             gc.unfreeze()
             gc.enable()
