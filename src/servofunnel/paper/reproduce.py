@@ -13,6 +13,13 @@ sensitivity study over the bench values the paper does not give, and writes
     comparison.md           the paper's table rebuilt from the runs, and the findings
     sensitivity.csv         finding verdicts per varied bench value
     report.html             everything above on one page (figures embedded)
+
+Scheduling: every simulation and most figures run on the worker processes, queued so that
+no worker waits: the main runs, one sensitivity setting per worker, the figures of the main
+runs (this process draws those still queued, from the back of the queue), the
+side-by-side's seeds, then the rest of the sensitivity study. A sensitivity setting is one
+task over the paper's runs (:func:`~servofunnel.paper.pool.sensitivity_task`) that sends
+back only the findings.
 """
 
 from __future__ import annotations
@@ -33,7 +40,13 @@ from servofunnel.paper.benches import (
     run_side_by_side,
     side_by_side_markdown,
 )
-from servofunnel.paper.figures import draw_figures
+from servofunnel.paper.figures import (
+    FigureJob,
+    draw_job,
+    figure_jobs,
+    save_figure,
+    sensitivity_figure,
+)
 from servofunnel.paper.findings import PAPER_RUNS, Finding, compare_table, evaluate_findings
 from servofunnel.paper.pool import (
     RunPool,
@@ -87,6 +100,30 @@ def _paper_seed() -> int:
         got = ", ".join(f"{n}={s}" for n, s in seeds.items())
         raise UserError(f"sensitivity: the paper's runs must share one noise seed, got {got}")
     return int(next(iter(seeds.values())))
+
+
+def _draw_here_or_there(
+    jobs: Sequence[FigureJob], futures: Sequence[Future], figdir: Path
+) -> dict[str, Path]:
+    """Each figure's PNG: the workers draw from the front, this process from the back.
+
+    A job still queued (its future can be cancelled) is drawn here instead of waiting for
+    a worker; the others are collected from the workers.
+    """
+    here: dict[str, Path] = {}
+    for job, fut in zip(reversed(jobs), reversed(futures)):
+        if fut.cancel():
+            here[job[0]] = draw_job(job, figdir)
+    out = {}
+    for job, fut in zip(jobs, futures):
+        if job[0] in here:
+            out[job[0]] = here[job[0]]
+            continue
+        try:
+            out[job[0]] = fut.result()
+        except Exception as exc:
+            raise RuntimeError(f"figure {job[0]} failed: {type(exc).__name__}: {exc}") from exc
+    return out
 
 
 def _now(call: Any) -> Future:
@@ -203,40 +240,41 @@ def reproduce(
     pool = RunPool(min(jobs, max(1, len(names) + len(todo))))
     helper = ThreadPoolExecutor(1) if pool.jobs > 1 and record is not None else None
     try:
-        # every task is queued at once, the main runs first: the workers never wait for
-        # this process, which draws the figures while they run the rest
+        # the main runs first, then one sensitivity task per worker so none waits for the
+        # main runs' last results; then the figures of the main runs (drawn by the workers
+        # and this process), the side-by-side's seeds, and the rest of the sensitivity study
         t0 = time.perf_counter()
         bar = Progress(len(names), "runs       ", enabled=progress)
         futs = [pool.submit((n, (), str(out / "runs" / n))) for n in names]
         with_progress(futs, bar)
-        sfuts = [pool.submit_call(sensitivity_task, {p: v}, seed) for p, v in todo]
+        sfuts = [pool.submit_call(sensitivity_task, {p: v}, seed) for p, v in todo[: pool.jobs]]
         done = gather(futs, names, bar)
         wall_main = time.perf_counter() - t0
-        sbar = None
-        if todo:  # drawn once the first bar is done
-            sbar = Progress(len(todo) * len(PAPER_RUNS), "sensitivity", enabled=progress)
-            with_progress(sfuts, sbar, step=len(PAPER_RUNS))
         results = {n: r for n, (r, _) in zip(names, done)}
         rows = [run_row(n, r, w) for n, (r, w) in zip(names, done)]
 
+        fjobs = figure_jobs(results)
+        ffuts = [pool.submit_call(draw_job, job, figdir) for job in fjobs]
         side_fut: Any = None
-        if record is not None:  # seeds 1.. and the second bench, queued behind the rest
+        if record is not None:
             call = partial(run_side_by_side, record, documented=[results], pool=pool)
             side_fut = helper.submit(call) if helper is not None else _now(call)
-        pngs = draw_figures(results, figdir)
         findings = evaluate_findings(results) if complete else []
         cells = compare_table(results) if complete else []
-        study = (
-            _sensitivity(settings, todo, sfuts, findings, sbar) if settings and complete else None
-        )
+        pngs = _draw_here_or_there(fjobs, ffuts, figdir)
+        sfuts += [pool.submit_call(sensitivity_task, {p: v}, seed) for p, v in todo[pool.jobs :]]
+        sbar = None
+        if todo:
+            sbar = Progress(len(todo) * len(PAPER_RUNS), "sensitivity", enabled=progress)
+            with_progress(sfuts, sbar, step=len(PAPER_RUNS))
         side = side_fut.result() if side_fut is not None else None
-        if side is not None:
+        if side is not None:  # drawn while the workers run the sensitivity study
             pngs.update(draw_side_figures(side, figdir))
-        if study is not None:
-            from servofunnel.paper import figures as plots
-
-            fig = plots.sensitivity_figure(study.rows, study.finding_ids, study.verdicts)
-            pngs["sensitivity"] = plots.save_figure(fig, figdir / "sensitivity")[0]
+        study = None
+        if settings and complete:
+            study = _sensitivity(settings, todo, sfuts, findings, sbar)
+            fig = sensitivity_figure(study.rows, study.finding_ids, study.verdicts)
+            pngs["sensitivity"] = save_figure(fig, figdir / "sensitivity")[0]
     finally:
         if helper is not None:
             helper.shutdown(wait=False, cancel_futures=True)
