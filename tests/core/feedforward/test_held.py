@@ -274,3 +274,64 @@ def test_midpoint_reports_a_non_finite_inverse_with_the_time():
     ff = HeldInputFeedforward(torsional("angle"), bad, 1e-2)
     with pytest.raises((NewtonFailure, ReferenceValueError), match=r"t = 0\.0[5-7]|finite"):
         ff.solve(0.2)
+
+
+def _held_errors(tr, model, ref, t_end) -> tuple[np.ndarray, np.ndarray]:
+    """Signed y(t_{k+1}) - y_ref(t_{k+1}) of the continuous model (exact hold), and t_{k+1}."""
+    lin = model.linearize()
+    n = lin.n
+    E = expm(np.block([[lin.A, lin.B], [np.zeros((lin.m, n + lin.m))]]) * tr.dt)
+    x = np.concatenate([tr.q[0], tr.v[0]])
+    steps = round(t_end / tr.dt)
+    e = np.empty(steps)
+    for k in range(steps):
+        x = E[:n, :n] @ x + E[:n, n:] @ tr.u[k]
+        e[k] = lin.C[0] @ x - ref(tr.t[k] + tr.dt)[0]
+    return e, tr.t[:steps] + tr.dt
+
+
+@pytest.mark.parametrize(
+    ("model", "ref", "t_end", "rel"),
+    [(torsional("angle"), STEP, 1.2, 1e-4), (three_mass_chain(), LOAD, 6.0, 5e-3)],
+    ids=["r = 2", "r = 3"],
+)
+def test_midpoint_held_error_is_dt2_over_24_times_the_references_curvature(model, ref, t_end, rel):
+    """Closed form at r >= 2: y(t_k) - y_ref(t_k) = dt^2/24 y_ref''(t_k) + O(dt^4).
+
+    (For the double integrator by Taylor expansion: the midpoint hold integrates y'' by the
+    midpoint rule; measured to 4.6e-5 (r = 2) and 2.1e-3 (r = 3) of the error at 1 kHz.)
+    """
+    dt = 1e-3
+    e, t = _held_errors(HeldInputFeedforward(model, ref, dt).solve(t_end), model, ref, t_end)
+    predicted = dt**2 / 24 * ref(t, 2)[:, 0]
+    assert np.abs(e - predicted).max() < rel * np.abs(e).max()
+
+
+def test_midpoint4_removes_that_error_and_is_fourth_order():
+    """method="midpoint4" inverts y_ref - dt^2/24 y_ref'' instead: order 4 (16 per halving)."""
+    dts = (4e-3, 2e-3, 1e-3)
+    errs = [
+        np.abs(
+            _held_errors(
+                HeldInputFeedforward(torsional("angle"), STEP, dt, method="midpoint4").solve(1.2),
+                torsional("angle"),
+                STEP,
+                1.2,
+            )[0]
+        ).max()
+        for dt in dts
+    ]
+    print(f"midpoint4, torsional angle: {errs}")  # measured 8.0e-9, 5.0e-10, 3.1e-11
+    assert 3.7 <= fitted_order(dts, errs) <= 4.3
+    e3 = _held_errors(
+        HeldInputFeedforward(three_mass_chain(), LOAD, 1e-3, method="midpoint4").solve(6.0),
+        three_mass_chain(),
+        LOAD,
+        6.0,
+    )[0]
+    assert np.abs(e3).max() < 2e-9  # measured 8.4e-10 (midpoint 3.9e-7), a rounding floor
+    with pytest.raises(ValueError, match="'midpoint4' needs relative degree >= 2"):
+        HeldInputFeedforward(torsional(), REF, 1e-3, method="midpoint4")
+    two = CallableReference(lambda t: STEP(t), 1, [lambda t: STEP(t, 1), lambda t: STEP(t, 2)])
+    with pytest.raises(ValueError, match=r"'midpoint4' needs reference derivatives up to order 4"):
+        HeldInputFeedforward(torsional("angle"), two, 1e-3, method="midpoint4")

@@ -5,7 +5,7 @@ schemes (:mod:`servofunnel.core.feedforward.servo`) compute ``u_{k+1}`` as an
 approximation of the continuous inverse input at ``t_{k+1}``: accurate *at the instants*,
 but held from there the continuous model tracks ``y_ref`` only to first order in ``dt``
 whatever the scheme's own order. :class:`HeldInputFeedforward` computes the value to hold,
-by one of two methods.
+by one of three methods.
 
 ``method="exact"`` (the default at relative degree 1)
     The held value that lands the continuous nominal model on ``y_ref(t_{k+1})``: with the
@@ -42,9 +42,19 @@ by one of two methods.
     The held tracking error falls by 4 per halving of ``dt`` (measured on the continuous
     model, DOP853 per sample, at 4, 2, 1 ms: order 2.000 for the torsional angle, ``r =
     2``, 1.999 for the three-mass load velocity, ``r = 3``; 6.3e-7 rad and 3.9e-7 rad/s at
-    1 kHz, where the paper's Euler scheme, held, gives 1.6e-3 and 2.3e-3). The interval
-    mean (a Gauss rule over ``u_c``) has the same order: one held value per sample cannot
-    cancel both the mean and the first moment of the hold error.
+    1 kHz, where the paper's Euler scheme, held, gives 1.6e-3 and 2.3e-3). At ``r >= 2``
+    the error has a closed form, ``y(t_k) - y_ref(t_k) = (dt^2 / 24) y_ref''(t_k) +
+    O(dt^4)``: for the double integrator ``y'' = u`` by Taylor expansion (the midpoint hold
+    integrates ``y''`` by the midpoint rule), and measured on the torsional angle (``r =
+    2``), the three-mass load velocity (``r = 3``) and the middle of a three-mass chain
+    (``r = 4``) to 5e-5, 2e-3 and 1e-6 of the error. The interval mean of ``u_c`` (a Gauss
+    rule) is worse, ``dt^2 / 12``.
+``method="midpoint4"`` (relative degree 2 and above)
+    The midpoint method applied to the corrected reference ``y_ref - (dt^2 / 24)
+    y_ref''`` (whose derivatives need the reference's up to ``r + 2``): the closed-form
+    error cancels and the held tracking error is ``O(dt^4)``: 16 per halving, 3.1e-11 rad
+    at 1 kHz on the torsional angle (``midpoint``: 6.3e-7), 8.4e-10 rad/s on the three-mass
+    load velocity (a rounding floor; ``midpoint``: 3.9e-7).
 
     The continuous inverse: the normal-form inverse ``u_c = D(x)^{-1} (y_ref^{(r)}(t) -
     L_f^r h(x))`` (``D`` the decoupling matrix) on the state of the inverse model, which is
@@ -89,7 +99,7 @@ from servofunnel.core.model import MultibodyModel
 __all__ = ["HELD_METHODS", "HeldInputFeedforward"]
 
 #: The methods of :class:`HeldInputFeedforward` (module docstring).
-HELD_METHODS = ("exact", "midpoint")
+HELD_METHODS = ("exact", "midpoint", "midpoint4")
 
 #: RK4 steps must keep ``|lambda| h`` below this (the real stability limit is 2.79).
 _RK4_LIMIT = 2.5
@@ -114,6 +124,31 @@ def _rk4_flow(model: MultibodyModel, substeps: int) -> tuple[ca.SX, ...]:
         k4 = ode(xs + h * k3, u, p)
         xs = xs + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
     return x, u, dt, p, xs
+
+
+class _Corrected:
+    """``y_ref - kappa y_ref''`` with its derivatives (the ``"midpoint4"`` method's target).
+
+    Parameters
+    ----------
+    reference : servofunnel.core.reference.Reference
+        The reference.
+    kappa : float
+        ``dt^2 / 24``.
+    """
+
+    def __init__(self, reference, kappa: float):
+        self.ref, self.kappa, self.m = reference, kappa, reference.m
+        self.max_order = reference.max_order - 2
+
+    def __call__(self, t, order: int = 0) -> np.ndarray:
+        """``y^(order) - kappa y^(order + 2)`` (numpy face)."""
+        return self.ref(t, order) - self.kappa * self.ref(t, order + 2)
+
+    def symbolic(self, t, order: int = 0):
+        """The same on the symbolic face, or ``None``."""
+        a, b = self.ref.symbolic(t, order), self.ref.symbolic(t, order + 2)
+        return None if a is None or b is None else a - self.kappa * b
 
 
 def _reference_rows(reference, t: ca.SX, rows) -> ca.SX | None:
@@ -220,10 +255,11 @@ class HeldInputFeedforward:
 
     An online feedforward (:class:`~servofunnel.core.protocols.Feedforward`: ``step``,
     ``reset``, ``solve``), usable wherever :class:`ServoConstraintFeedforward` is, e.g. in
-    :class:`~servofunnel.core.twodof.TwoDOFController`. Two methods (module docstring):
+    :class:`~servofunnel.core.twodof.TwoDOFController`. Three methods (module docstring):
     ``"exact"``, relative degree 1, lands on ``y_ref(t_{k+1})`` to the integrator's error;
     ``"midpoint"``, any relative degree, the continuous inverse input at ``t_k + dt/2``,
-    held tracking error ``O(dt^2)``.
+    held tracking error ``O(dt^2)``; ``"midpoint4"``, ``r >= 2``, the same for a corrected
+    reference, ``O(dt^4)``.
 
     Parameters
     ----------
@@ -235,9 +271,11 @@ class HeldInputFeedforward:
         relative degree.
     dt : float
         The sample period (the hold interval), ``> 0``.
-    method : {None, "exact", "midpoint"}
+    method : {None, "exact", "midpoint", "midpoint4"}
         ``None``: ``"exact"`` when every output has relative degree 1, else
-        ``"midpoint"``. ``"exact"`` refuses ``r >= 2`` (the sampling zeros).
+        ``"midpoint"``. ``"exact"`` refuses ``r >= 2`` (the sampling zeros);
+        ``"midpoint4"`` (fourth order) needs ``r >= 2`` and reference derivatives up to
+        ``r + 2``.
     substeps : int, optional
         RK4 steps per sample, ``>= 1``: of the model inside the residual (``"exact"``,
         default 4) or of the inverse model (``"midpoint"``, default ``max(4, ceil(10 dt
@@ -302,7 +340,9 @@ class HeldInputFeedforward:
         self.dt = positive(dt, "dt")
         self.tol = positive(tol, "tol")
         if method not in (None, *HELD_METHODS):
-            raise ValueError(f"method must be None, 'exact' or 'midpoint', got {method!r}")
+            raise ValueError(
+                f"method must be None, 'exact', 'midpoint' or 'midpoint4', got {method!r}"
+            )
         if unstable_zero_dynamics not in ("raise", "allow"):
             raise ValueError(
                 f"unstable_zero_dynamics must be 'raise' or 'allow', got {unstable_zero_dynamics!r}"
@@ -331,12 +371,20 @@ class HeldInputFeedforward:
                 "at or outside the unit circle (-1 for r = 2, -3.73 for r = 3), so it is not "
                 "stable; use method='midpoint'"
             )
-        if method == "midpoint" and r > reference.max_order:
+        if method == "midpoint4" and r == 1:
             raise ValueError(
-                f"method 'midpoint' needs reference derivatives up to order {r} (the relative "
-                f"degree), the reference provides {reference.max_order}"
+                "method 'midpoint4' needs relative degree >= 2 (its correction is that of the "
+                f"midpoint hold at r >= 2), model {model.name} has {lie.relative_degree}"
+            )
+        need = {"exact": 0, "midpoint": r, "midpoint4": r + 2}[method]
+        if need > reference.max_order:
+            raise ValueError(
+                f"method {method!r} needs reference derivatives up to order {need}, the "
+                f"reference provides {reference.max_order}"
             )
         self.method = method
+        kappa = self.dt**2 / 24.0 if method == "midpoint4" else 0.0
+        self._target = _Corrected(reference, kappa) if kappa else reference
         self.q0, self.v0, self.u0 = InitialValueProblem(model, reference, lie, self.p).solve(
             x0, self.t0
         )
@@ -359,7 +407,9 @@ class HeldInputFeedforward:
             )
             self._kernel = compile_functions([res]).kernel("sf_held_res")
         else:
-            fns, self.reference_compiled = _inverse_functions(model, lie, reference, self.substeps)
+            fns, self.reference_compiled = _inverse_functions(
+                model, lie, self._target, self.substeps
+            )
             lib = compile_functions(fns)
             self._inv = lib.kernel("sf_held_inv")
             self._proj = lib.kernel("sf_held_proj")
@@ -432,7 +482,7 @@ class HeldInputFeedforward:
         cols = []
         for i, j in rows:
             if j not in cache:
-                cache[j] = np.asarray(self.reference(ta, order=j), dtype=float).reshape(
+                cache[j] = np.asarray(self._target(ta, order=j), dtype=float).reshape(
                     ta.size, self.m
                 )
             cols.append(cache[j][:, i])
@@ -511,7 +561,7 @@ class HeldInputFeedforward:
         self._x[:] = np.concatenate([self.q0, self.v0])
         self._u = self.u0.copy()
         self._n = 0
-        self._det_prev = self._monitor.det0 if self.method == "midpoint" else 0.0
+        self._det_prev = self._monitor.det0 if self.method != "exact" else 0.0
         self.last_iterations = 0
 
     @property
@@ -548,7 +598,7 @@ class HeldInputFeedforward:
                 f"step(t): t = {t!r} does not match the solver's time t_n = {tn!r}; "
                 "call reset() to restart"
             )
-        if self.method == "midpoint":
+        if self.method != "exact":
             u, x1, it, _ = self._midpoint(self._n, self._x)
         else:
             t1 = self.t0 + (self._n + 1) * self.dt
@@ -594,7 +644,7 @@ class HeldInputFeedforward:
         U = np.zeros((steps, m))
         iters = np.zeros(steps, dtype=int)
         resid = np.zeros(steps)
-        if self.method == "midpoint":
+        if self.method != "exact":
             det_prev, self._det_prev = self._det_prev, self._monitor.det0
             xi = X[0].copy()
             try:
