@@ -21,11 +21,14 @@ command, the bench seals a measurement and opens a command) against the same cyc
 unauthenticated, measured alternately in the same loop; median over 20,000 cycles in this
 process (target: <= 2 us added per side). ``--auth-only`` runs only this part.
 
-Printed per rate: held (missed) samples of baseline and real and their ratio (target: real
-within 2x of the baseline), the controller's missed deadlines, its compute time (median
-target <= 10 us; *compute* is ``controller.step`` plus the safety layer, ``perf_counter_ns``
-around it), and the load average before and after (the machine is shared: the ratio, not
-the absolute numbers, is what carries over).
+Printed per rate (and per ``--spin-us`` value given, each against the same baseline):
+held (missed) samples of baseline and real and their ratio (target: real within 2x of the
+baseline), the controller's missed deadlines, its compute time (median target <= 10 us;
+*compute* runs from the return of the receive with the measurement to the moment the reply
+is packed: parsing, the status bits, the safety layer and ``controller.step``), its
+receive-to-send time (to the return of ``sendto``, which on loopback includes waking the
+bench), and the load average before and after (the machine is shared: the ratio, not the
+absolute numbers, is what carries over).
 """
 
 from __future__ import annotations
@@ -132,7 +135,7 @@ def _taskset(cpu_index: int, cpu: bool) -> list[str]:
     return ["taskset", "-c", str(cpu_index)] if cpu else []
 
 
-def real(rate: float, seconds: float, cpu: bool, tmp: Path) -> dict:
+def real(rate: float, seconds: float, cpu: bool, tmp: Path, spin_us: float | None = None) -> dict:
     from servofunnel.rt.log import load_log
     from servofunnel.rt.timing import summarize
 
@@ -145,7 +148,7 @@ def real(rate: float, seconds: float, cpu: bool, tmp: Path) -> dict:
         f"duration={seconds}",
     ]
     exp = "combined_P6_2kHz"
-    d = tmp / f"real-{rate:g}"
+    d = tmp / f"real-{rate:g}-{spin_us}"
     cli = [sys.executable, "-m", "servofunnel.cli.rt"]
     bench = subprocess.Popen(
         [
@@ -182,6 +185,7 @@ def real(rate: float, seconds: float, cpu: bool, tmp: Path) -> dict:
             "--hold-max",
             "3600",
             *(["--cpu", "1"] if cpu else []),
+            *(["--spin-us", str(spin_us)] if spin_us is not None else []),
         ],
         capture_output=True,
         text=True,
@@ -197,6 +201,8 @@ def real(rate: float, seconds: float, cpu: bool, tmp: Path) -> dict:
         "missed": int(np.sum(c["rt.missed"])),
         "n_ctrl": len(c),
         "compute": comp,
+        "latency": summarize(c["rt.latency_us"]),
+        "spin": "default" if spin_us is None else f"{spin_us:g}",
         "setup": setup,
         "rtt": summarize((b["rt.cmd_recv_ns"] - b["rt.send_ns"]) / 1e3),
         "out": ctrl.stdout + out_b,
@@ -364,6 +370,13 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0, help="s per run (default 10)")
     ap.add_argument("--rates", type=float, nargs="+", default=[1000.0, 2000.0])
     ap.add_argument("--cpu", action="store_true", help="pin bench to CPU 0, the other to CPU 1")
+    ap.add_argument(
+        "--spin-us",
+        type=float,
+        nargs="+",
+        default=[None],
+        help="controller spin windows to compare (rt --spin-us; default: rt's default)",
+    )
     ap.add_argument("--verbose", action="store_true", help="print both sides' full reports")
     ap.add_argument("--auth-only", action="store_true", help="only the authentication cost")
     ap.add_argument("--role", choices=("bench", "echo"), help=argparse.SUPPRESS)
@@ -385,25 +398,27 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for rate in a.rates:
             bm, bn, brep = baseline(rate, a.seconds, a.cpu)
-            r = real(rate, a.seconds, a.cpu, Path(tmp))
-            if a.verbose:
-                print(r["out"])
-            rows.append((rate, bm, bn, r))
             print(f"{rate:g} Hz baseline: {bm} of {bn} missed ({100 * bm / bn:.2f} %); {brep}")
+            for spin in a.spin_us:
+                r = real(rate, a.seconds, a.cpu, Path(tmp), spin)
+                if a.verbose:
+                    print(r["out"])
+                rows.append((rate, bm, bn, r))
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     print(
-        "\n| rate | baseline missed | real held (bench) | ratio | controller missed | "
-        "compute median / p99.9 (us) | round trip median (us) | statuses |"
+        "\n| rate | rt --spin-us | baseline missed | real held (bench) | ratio | controller "
+        "missed | compute median / p99.9 (us) | receive-to-send median (us) | round trip "
+        "median (us) | statuses |"
     )
-    print("|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for rate, bm, bn, r in rows:
         pb, pr = 100 * bm / bn, 100 * r["held"] / max(r["n"], 1)
         ratio = pr / pb if pb > 0 else float("inf") if pr > 0 else 1.0
         print(
-            f"| {rate:g} Hz | {pb:.2f} % | {pr:.2f} % | {ratio:.2f}x (target <= 2) | "
+            f"| {rate:g} Hz | {r['spin']} | {pb:.2f} % | {pr:.2f} % | {ratio:.2f}x (target <= 2) | "
             f"{100 * r['missed'] / max(r['n_ctrl'], 1):.2f} % | {r['compute']['median']:.1f} / "
-            f"{r['compute']['p999']:.1f} (target median <= 10) | {r['rtt']['median']:.0f} | "
-            f"{r['status'][0]}, {r['status'][1]} |"
+            f"{r['compute']['p999']:.1f} (target median <= 10) | {r['latency']['median']:.1f} | "
+            f"{r['rtt']['median']:.0f} | {r['status'][0]}, {r['status'][1]} |"
         )
     print(f"\nscheduling: {rows[0][3]['setup']}")
     print_auth()

@@ -7,7 +7,9 @@ here, so nothing inside the loop allocates or prints.
 
 Quantities (all in microseconds in the summaries):
 
-* **compute** - time spent in the controller's ``step`` plus the safety checks;
+* **compute** - from the return of ``recv`` with the measurement to the end of the
+  safety layer, i.e. the moment the reply is packed: parsing (and, authenticated, the tag
+  check), the status bits, the safety checks and the controller's ``step``;
 * **latency** - receive-to-send: from the return of ``recv`` with the measurement to the
   return of ``send`` with the command;
 * **lateness** - how late a cycle started against its ideal instant ``T0 + k dt``
