@@ -1,7 +1,7 @@
 """Accuracy of the servo-constraint feedforward against exact inverses, as dt halves.
 
-Run: ``python benchmarks/accuracy_feedforward.py [--quick]``. Prints the README's accuracy
-table (Markdown): the maximum input error ``max_k |u[k] - u_exact(t_{k+1})|`` at
+Run: ``python benchmarks/accuracy_feedforward.py [--quick] [--held-only]``. Prints the
+README's accuracy table (Markdown): the maximum input error ``max_k |u[k] - u_exact(t_{k+1})|`` at
 ``dt = 2, 1, 0.5, 0.25, 0.125 ms`` (``--quick``: down to 0.5 ms), the ratio per halving
 (geometric mean over the halvings; 2 is first order, 4 second), and the step-doubling
 estimate the solver reports at 1 kHz (``FeedforwardTrajectory.error_estimate_max``), for
@@ -18,11 +18,13 @@ The exact inverses are the tests' (``tests/core/feedforward/test_servo.py``, imp
 (``direct``: the paper's scheme, differencing ``y_ref`` r times; ``projected``: index
 reduction with the reference's exact derivatives).
 
-A second table gives what a sampled loop sees: the input held over each sample, applied to
-the continuous nominal model (propagated exactly by the zero-order-hold matrix exponential;
-the models there are linear), and the error ``max_k |y(t_k) - y_ref(t_k)|`` at the sample
-instants, for the pointwise schemes and
-:class:`~servofunnel.core.feedforward.held.HeldInputFeedforward`.
+A second table (alone with ``--held-only``) gives what a sampled loop sees: the input held
+over each sample, applied to the continuous nominal model (propagated exactly by the
+zero-order-hold matrix exponential; the models there are linear), and the error ``max_k
+|y(t_k) - y_ref(t_k)|`` at the sample instants, for the pointwise schemes and
+:class:`~servofunnel.core.feedforward.held.HeldInputFeedforward` (``exact`` at relative
+degree 1, ``midpoint`` above, and ``midpoint4``), at relative degrees 1, 2, 3 (the
+three-mass chain's load velocity) and 4.
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ from tests.core.feedforward.test_servo import (  # the tests' exact inverses, no
 
 from servofunnel.core.feedforward import HeldInputFeedforward, ServoConstraintFeedforward
 from servofunnel.core.reference import PolynomialTransition, paper_reference
-from servofunnel.core.systems import planar_crane, planar_crane_flat
+from servofunnel.core.systems import planar_crane, planar_crane_flat, three_mass_chain
 
 
 def _crane_exact(ref, t: np.ndarray) -> np.ndarray:
@@ -83,15 +85,24 @@ def cases():
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="only 2, 1 and 0.5 ms")
+    ap.add_argument("--held-only", action="store_true", help="only the held-input table")
     args = ap.parse_args()
     dts = (2e-3, 1e-3, 5e-4) if args.quick else (2e-3, 1e-3, 5e-4, 2.5e-4, 1.25e-4)
+    t_start = time.perf_counter()
+    if not args.held_only:
+        pointwise_table(dts)
+    held_table(dts)
+    print(f"\n({time.perf_counter() - t_start:.0f} s)")
+
+
+def pointwise_table(dts) -> None:
+    """The input error against the exact inverses (first table)."""
     head = " | ".join(f"{dt * 1e3:g} ms" for dt in dts)
     print(
         f"| relative degree, system | method | formulation | peak u | {head} | ratio per "
         "halving | estimate at 1 ms | Newton max |"
     )
     print("|---" * (7 + len(dts)) + "|")
-    t_start = time.perf_counter()
     for label, model, ref, exact, t_end, forms in cases():
         for method in ("euler", "bdf2"):
             for form in forms:
@@ -111,6 +122,11 @@ def main() -> None:
                     f"| {label} | {method} | {form} | {peak:.3g} | {cells} | {ratio:.2f} | "
                     f"{est:.2g} | {iters} |"
                 )
+
+
+def held_table(dts) -> None:
+    """The held-input tracking error of the continuous model at the samples (second table)."""
+    head = " | ".join(f"{dt * 1e3:g} ms" for dt in dts)
     print(
         "\n| held-input tracking at the samples, system | feedforward | peak y | "
         f"{head} | ratio per halving |"
@@ -118,29 +134,39 @@ def main() -> None:
     print("|---" * (4 + len(dts)) + "|")
     step = PolynomialTransition(0.0, 1.0, 0.0, 2.0)
     fast = PolynomialTransition(0.0, 4 * np.pi, 0.0, 2.0)
+    load = PolynomialTransition(0.0, 10.0, 0.0, 4.0)
+    kinds = ("euler", "bdf2", "held")
+    high = (*kinds, "midpoint4")
     rows = [
-        ("1, torsional y = phi1', 0 -> 4 pi rad/s in 2 s", torsional(), fast, 2.2,
-         ("euler", "bdf2", "held")),
-        ("2, torsional y = phi1", torsional("angle"), step, 3.0, ("euler", "bdf2")),
-        ("4, three-mass chain, middle", chain3(), step, 3.0, ("euler", "bdf2")),
+        ("1, torsional y = phi1', 0 -> 4 pi rad/s in 2 s", torsional(), fast, 2.2, kinds),
+        ("2, torsional y = phi1", torsional("angle"), step, 3.0, high),
+        ("3, three-mass chain, load velocity, 0 -> 10 rad/s in 4 s", three_mass_chain(), load,
+         6.0, high),
+        ("4, three-mass chain, middle", chain3(), step, 3.0, high),
     ]
     for label, model, ref, t_end, kinds in rows:
         peak = float(np.abs(ref(np.linspace(0.0, t_end, 1001))).max())
         for kind in kinds:
             errs = []
             for dt in dts:
-                if kind == "held":
-                    tr = HeldInputFeedforward(model, ref, dt).solve(t_end)
+                if kind in ("held", "midpoint4"):
+                    held = HeldInputFeedforward(
+                        model, ref, dt, method=None if kind == "held" else kind
+                    )
+                    tr = held.solve(t_end)
                 else:
                     tr = ServoConstraintFeedforward(model, ref, dt, method=kind).solve(
                         t_end, estimate_error=False
                     )
                 errs.append(held_tracking_error(tr, model, ref, t_end))
             ratio = (errs[0] / errs[-1]) ** (1.0 / (len(errs) - 1))
-            name = "HeldInputFeedforward" if kind == "held" else f"{kind}, {tr.formulation}"
+            name = (
+                f"HeldInputFeedforward, {held.method}"
+                if kind in ("held", "midpoint4")
+                else f"{kind}, {tr.formulation}"
+            )
             cells = " | ".join(f"{e:.2g}" for e in errs)
             print(f"| {label} | {name} | {peak:.3g} | {cells} | {ratio:.2f} |")
-    print(f"\n({time.perf_counter() - t_start:.0f} s)")
 
 
 if __name__ == "__main__":
