@@ -41,6 +41,13 @@ def test_end_to_end_matches_offline_simulation(tmp_path):
     assert rc_c == 0, out_c
     assert rc_b == 0, out_b
     assert "controller timing" in out_c and "missed deadlines" in out_c
+    # how the loop waited is reported: the count of measurements caught while polling
+    # (a count, never asserted against a time)
+    import re
+
+    wait = re.search(r"wait: select until 100 us .* (\d+) of (\d+) measurements arrived", out_c)
+    assert wait and int(wait[1]) <= int(wait[2]), out_c
+    assert "helper threads (log writer): SCHED_FIFO" in out_c or "not permitted" in out_c
     b, c = load_log(tmp_path / "bench"), load_log(tmp_path / "ctrl")
     n = round(DUR * 1000) + 1
     assert len(b) == n and b.status == "ok"

@@ -1,5 +1,7 @@
 """The controller side of the real-time loop: answer a bench over UDP.
 
+One job (hence its length): the controller's side of the protocol, handshake to STOP.
+
 The protocol, both clocking modes and every rule are specified in ``docs/rt-protocol.md``;
 this module follows it. In short:
 
@@ -183,6 +185,7 @@ class _Run:
         self.y = np.zeros(self.m)
         self.u_bench = np.zeros(self.m)
         self.counts = {"malformed": 0, "future": 0, "no_reply": 0, "bench_held": 0}
+        self.polled = 0  # bench-clocked: measurements that arrived while polling (spinning)
         self.auth = Auth(opts.key) if opts.key else None
         self.end: str | None = None  # the run's status once it must end
         self.want = -1  # self-clocked: the sample requested
@@ -414,6 +417,7 @@ class _Run:
                 while not got and time.perf_counter_ns() < t_spin:
                     got = self.ep.drain(self.on_datagram)
                 if got:
+                    self.polled += 1
                     base = self._base(base, dt_ns)
                     continue
             if not self.ep.receive_until(now + timeout, self.on_datagram):
@@ -582,8 +586,19 @@ def run_controller(
             "timing_summary": summary,
         },
     )
+    if opts.self_clocked:
+        wait = f"wait: sleep, then spin {opts.spin_us:g} us before each deadline"
+    elif opts.spin_us:
+        wait = (
+            f"wait: select until {opts.spin_us:g} us before each expected measurement, then "
+            f"poll the socket for up to {2 * opts.spin_us:g} us (--spin-us); {run.polled} of "
+            f"{len(res)} measurements arrived while polling"
+        )
+    else:
+        wait = "wait: blocking select only (--spin-us 0)"
     lines = [
         *report,
+        wait,
         link,
         "counters: " + ", ".join(f"{k} {v}" for k, v in counts.items()),
         f"samples: {len(res)} of {n} planned",
