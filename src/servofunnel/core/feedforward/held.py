@@ -88,9 +88,10 @@ from servofunnel.core.feedforward.arguments import (
     grid_steps,
     positive,
 )
+from servofunnel.core.feedforward.held_inverse import CorrectedReference, inverse_functions
 from servofunnel.core.feedforward.initial_values import InitialValueProblem
 from servofunnel.core.feedforward.newton import NewtonFailure, at_floor
-from servofunnel.core.feedforward.residual import LieStructure, lie_structure
+from servofunnel.core.feedforward.residual import lie_structure
 from servofunnel.core.feedforward.trajectory import FeedforwardTrajectory
 from servofunnel.core.feedforward.wellposed import WellPosedness, check_zero_dynamics
 from servofunnel.core.kernels import compile_functions
@@ -124,130 +125,6 @@ def _rk4_flow(model: MultibodyModel, substeps: int) -> tuple[ca.SX, ...]:
         k4 = ode(xs + h * k3, u, p)
         xs = xs + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
     return x, u, dt, p, xs
-
-
-class _Corrected:
-    """``y_ref - kappa y_ref''`` with its derivatives (the ``"midpoint4"`` method's target).
-
-    Parameters
-    ----------
-    reference : servofunnel.core.reference.Reference
-        The reference.
-    kappa : float
-        ``dt^2 / 24``.
-    """
-
-    def __init__(self, reference, kappa: float):
-        self.ref, self.kappa, self.m = reference, kappa, reference.m
-        self.max_order = reference.max_order - 2
-
-    def __call__(self, t, order: int = 0) -> np.ndarray:
-        """``y^(order) - kappa y^(order + 2)`` (numpy face)."""
-        return self.ref(t, order) - self.kappa * self.ref(t, order + 2)
-
-    def symbolic(self, t, order: int = 0):
-        """The same on the symbolic face, or ``None``."""
-        a, b = self.ref.symbolic(t, order), self.ref.symbolic(t, order + 2)
-        return None if a is None or b is None else a - self.kappa * b
-
-
-def _reference_rows(reference, t: ca.SX, rows) -> ca.SX | None:
-    """``y_ref_i^{(j)}(t)`` for each ``(i, j)`` of ``rows`` from the reference's symbolic
-    face, or ``None`` if it has none (the values are then kernel inputs)."""
-    cache: dict[int, ca.SX] = {}
-    out = []
-    for i, j in rows:
-        if j not in cache:
-            e = reference.symbolic(t, j)
-            if e is None:
-                return None
-            cache[j] = ca.reshape(e, reference.m, 1)
-        out.append(cache[j][i])
-    return ca.vertcat(*out)
-
-
-def _rk4_step(f, x, h):
-    """One classical RK4 step of ``x' = f(x, j)``, ``j = 0, 1, 2`` the stage time ``a + j
-    h / 2`` (symbolic)."""
-    k1 = f(x, 0)
-    k2 = f(x + 0.5 * h * k1, 1)
-    k3 = f(x + 0.5 * h * k2, 1)
-    k4 = f(x + h * k3, 2)
-    return x + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-
-
-def _inverse_functions(
-    model: MultibodyModel, lie: LieStructure, reference, substeps: int
-) -> tuple[list, bool]:
-    """The midpoint method's kernels, and whether the reference is compiled into them.
-
-    * ``sf_held_inv(x, a, H, Y, p) -> x_end``: ``substeps`` RK4 steps of the inverse model
-      ``x' = f(x, u_c(x, t))`` over ``[a, a + H]``; ``y_ref^{(r)}`` at the stage times
-      from the reference's symbolic face, else from ``Y`` (``2 substeps + 1`` equally
-      spaced times, ``m`` values each);
-    * ``sf_held_proj(x, t, ylow, p) -> (c(x) - y_low(t), dc/dx, y_low(t))``, ``c`` the
-      constraint stack ``L_f^j h``, ``j < r``;
-    * ``sf_held_u(x, t, ytop, p) -> u_c``, the normal-form inverse input;
-    * ``sf_held_hold(x, u, H, p) -> x_end``: the model under the held ``u``.
-
-    The substeps are a loop in the generated C (``mapaccum``), not unrolled, so that the
-    code, and the compile time, does not grow with them.
-    """
-    s = model.sym
-    n, m = model.n, model.m
-    r = lie.relative_degree
-    top_rows = list(enumerate(r))
-    low_rows = [(i, j) for i, ri in enumerate(r) for j in range(ri)]
-    ytop = ca.SX.sym("ytop", m)
-    rhs = ytop - ca.substitute(lie.top, s.u, ca.DM.zeros(m, 1))
-    u_expr = rhs / lie.decoupling if m == 1 else ca.solve(lie.decoupling, rhs)
-    u_c = ca.Function("u_c", [s.q, s.v, ytop, s.p], [u_expr])
-    ode = model.functions["ode"]
-
-    x, uh = ca.SX.sym("x", 2 * n), ca.SX.sym("u", m)
-    a, h, t = ca.SX.sym("a"), ca.SX.sym("h"), ca.SX.sym("t")
-    y3 = ca.SX.sym("y3", 3 * m)  # y_ref^(r) at a, a + h/2, a + h (numeric fallback)
-    ylow = ca.SX.sym("ylow", len(low_rows))
-    p = ca.SX.sym("p", s.p.numel())
-    compiled = _reference_rows(reference, t, top_rows + low_rows) is not None
-
-    def inverse(xs, j):
-        if compiled:
-            y = _reference_rows(reference, a + 0.5 * j * h, top_rows)
-        else:
-            y = y3[j * m : (j + 1) * m]
-        return ode(xs, u_c(xs[:n], xs[n:], y, p), p)
-
-    rk4 = ca.Function("sf_held_rk4", [x, a, h, y3, p], [_rk4_step(inverse, x, h)])
-    plant = ca.Function(
-        "sf_held_plant", [x, uh, h, p], [_rk4_step(lambda xs, _j: ode(xs, uh, p), x, h)]
-    )
-    X, A, H, U = ca.MX.sym("x", 2 * n), ca.MX.sym("a"), ca.MX.sym("H"), ca.MX.sym("u", m)
-    Y, P = ca.MX.sym("Y", (2 * substeps + 1) * m), ca.MX.sym("p", s.p.numel())
-    hm = H / substeps
-    starts = A + hm * ca.DM(np.arange(substeps)).T
-    Ys = ca.horzcat(*[Y[2 * i * m : (2 * i + 3) * m] for i in range(substeps)])
-    xi = rk4.mapaccum("sf_held_rk4_loop", substeps)(X, starts, hm, Ys, P)
-    xh = plant.mapaccum("sf_held_plant_loop", substeps)(X, U, hm, P)
-
-    c = ca.vertcat(*[phi for chain in lie.phi for phi in chain])
-    c = ca.substitute(c, ca.vertcat(s.q, s.v, s.p), ca.vertcat(x[:n], x[n:], p))
-    yl = _reference_rows(reference, t, low_rows) if compiled else ylow
-    yt = _reference_rows(reference, t, top_rows) if compiled else ytop
-    return [
-        ca.Function("sf_held_inv", [X, A, H, Y, P], [xi[:, -1]], ["x", "a", "H", "Y", "p"], ["x1"]),
-        ca.Function(
-            "sf_held_proj",
-            [x, t, ylow, p],
-            [c - yl, ca.jacobian(c, x), yl],
-            ["x", "t", "ylow", "p"],
-            ["F", "G", "ylow_t"],
-        ),
-        ca.Function(
-            "sf_held_u", [x, t, ytop, p], [u_c(x[:n], x[n:], yt, p)], ["x", "t", "ytop", "p"], ["u"]
-        ),
-        ca.Function("sf_held_hold", [X, U, H, P], [xh[:, -1]], ["x", "u", "H", "p"], ["x1"]),
-    ], compiled
 
 
 class HeldInputFeedforward:
@@ -384,7 +261,7 @@ class HeldInputFeedforward:
             )
         self.method = method
         kappa = self.dt**2 / 24.0 if method == "midpoint4" else 0.0
-        self._target = _Corrected(reference, kappa) if kappa else reference
+        self._target = CorrectedReference(reference, kappa) if kappa else reference
         self.q0, self.v0, self.u0 = InitialValueProblem(model, reference, lie, self.p).solve(
             x0, self.t0
         )
@@ -407,7 +284,7 @@ class HeldInputFeedforward:
             )
             self._kernel = compile_functions([res]).kernel("sf_held_res")
         else:
-            fns, self.reference_compiled = _inverse_functions(
+            fns, self.reference_compiled = inverse_functions(
                 model, lie, self._target, self.substeps
             )
             lib = compile_functions(fns)
