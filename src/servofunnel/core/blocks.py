@@ -115,6 +115,10 @@ class SampleBlock:
     exogenous : callable or None
         ``exogenous(t_grid, rng) -> array (N, n_w)``: the per-sample data ``w`` for all
         samples of a run, computed before the run. ``None`` when ``n_w == 0``.
+    exogenous_into : callable or None
+        ``exogenous_into(t_grid, rng, out)``: the same data written into ``out`` (a
+        possibly strided ``(N, n_w)`` view, e.g. the block's columns of the composed
+        exogenous array), so a runner assembles no temporary. Optional.
     """
 
     name: str
@@ -123,6 +127,9 @@ class SampleBlock:
     p: np.ndarray
     log_names: tuple[str, ...] = ()
     exogenous: Exogenous | None = field(default=None, compare=False)
+    exogenous_into: Callable[[np.ndarray, np.random.Generator, np.ndarray], None] | None = field(
+        default=None, compare=False
+    )
 
     def __post_init__(self):
         fn = self.fn
@@ -188,6 +195,27 @@ class SampleBlock:
             return np.zeros((len(t_grid), 0))
         w = np.asarray(self.exogenous(t_grid, rng), dtype=float).reshape(len(t_grid), self.n_w)
         return w
+
+    def exo_into(self, t_grid: np.ndarray, rng: np.random.Generator, out: np.ndarray) -> None:
+        """Write the exogenous data for ``t_grid`` into ``out`` (shape ``(N, n_w)``).
+
+        Uses :attr:`exogenous_into` when the block has it, else copies :meth:`exo`.
+
+        Parameters
+        ----------
+        t_grid : numpy.ndarray, shape (N,)
+            The sample instants of the run, in seconds.
+        rng : numpy.random.Generator
+            Random generator (as for :meth:`exo`; the same draws in the same order).
+        out : numpy.ndarray, shape (N, n_w)
+            Destination; may be a strided view.
+        """
+        if self.n_w == 0:
+            return
+        if self.exogenous_into is not None:
+            self.exogenous_into(t_grid, rng, out)
+        else:
+            out[...] = self.exo(t_grid, rng)
 
 
 def make_block(

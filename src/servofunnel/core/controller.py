@@ -573,9 +573,16 @@ class SampledController(Controller):
             signature of :class:`~servofunnel.core.blocks.SampleBlock`.
         """
         t_grid = np.asarray(t_grid, dtype=float).reshape(-1)
-        n = len(t_grid)
-        cols = [np.asarray(s.grid(t_grid), dtype=float).reshape(n, s.size) for s in self.signals()]
-        return np.hstack(cols) if cols else np.zeros((n, 0))
+        out = np.empty((len(t_grid), sum(s.size for s in self.signals())))
+        self._exogenous_into(t_grid, rng, out)
+        return out
+
+    def _exogenous_into(self, t_grid: np.ndarray, rng: Any, out: np.ndarray) -> None:
+        """:meth:`exogenous` written into ``out`` (``(N, n_w)``, maybe a strided view)."""
+        n, i = len(t_grid), 0
+        for s in self.signals():
+            out[:, i : i + s.size] = np.asarray(s.grid(t_grid), dtype=float).reshape(n, s.size)
+            i += s.size
 
     def sample_block(self, dt: float) -> SampleBlock:
         """Return the law as a block: ``inp = y``, ``w`` from :meth:`exogenous`.
@@ -625,6 +632,7 @@ class SampledController(Controller):
             p=p,
             log_names=self.log_names,
             exogenous=self.exogenous if n_w else None,
+            exogenous_into=self._exogenous_into if n_w else None,
         )
 
     # ------------------------------------------------------------ the Python step path

@@ -94,10 +94,15 @@ def cache_dir() -> Path:
 
 
 def _compiler() -> str | None:
-    cc = os.environ.get("CC")
+    return _find_compiler(os.environ.get("CC") or "", os.environ.get("PATH", ""))
+
+
+@functools.lru_cache(maxsize=16)
+def _find_compiler(cc: str, path: str) -> str | None:
+    """The compiler for ``CC`` on ``PATH`` (looked up once per pair: every run asks)."""
     if cc:
-        return shutil.which(cc)
-    return shutil.which("cc") or shutil.which("gcc")
+        return shutil.which(cc, path=path or None)
+    return shutil.which("cc", path=path or None) or shutil.which("gcc", path=path or None)
 
 
 def backend() -> str:

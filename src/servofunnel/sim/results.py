@@ -280,6 +280,9 @@ def decimate(t: np.ndarray, x: np.ndarray, max_points: int = 4000) -> tuple[np.n
     return t[idx], x[idx]
 
 
+_VALID_NAMES: set[tuple[type, str]] = set()  # (class, name) pairs _check_name accepted
+
+
 class Result:
     """Sampled signals of one run with status, events and metadata.
 
@@ -293,7 +296,7 @@ class Result:
         (used for vector columns), other than ``t`` and the :class:`Result` attributes,
         so ``res.name`` always means the signal where ``name`` is an identifier (dotted
         names such as ``plant.q`` are reached with ``res["plant.q"]``). The arrays are
-        copied and made read-only.
+        copied and made read-only (see ``copy``).
     status : str
         ``"ok"``, or the ``kind`` of one of ``events`` (the event that ended the run).
     events : iterable of Event
@@ -302,6 +305,11 @@ class Result:
         Free-form, JSON-serialisable metadata. Keys with a meaning here: ``config`` (the
         resolved configuration), ``versions`` (see :func:`collect_versions`),
         ``transient`` and ``stationary`` (metric windows, pairs of seconds).
+    copy : bool
+        ``True`` (default): keep read-only copies of ``t`` and the signals. ``False``:
+        keep read-only *views* of the given arrays (no copy; e.g. rows of the simulator's
+        signal-major log); the caller hands them over and must not write to them (or to
+        the buffers they view) afterwards.
 
     Raises
     ------
@@ -324,14 +332,17 @@ class Result:
         status: str = "ok",
         events: Iterable[Event] = (),
         meta: Mapping[str, Any] | None = None,
+        *,
+        copy: bool = True,
     ) -> None:
-        tt = np.array(check_time_grid(t, ResultError), dtype=np.float64, copy=True)
+        tt = check_time_grid(t, ResultError)
+        tt = np.array(tt, dtype=np.float64, copy=True) if copy else tt.view()
         tt.setflags(write=False)
         n = tt.size
         sig: dict[str, np.ndarray] = {}
         for name, values in signals.items():
             self._check_name(name)
-            arr = np.array(values, copy=True)
+            arr = np.array(values, copy=True) if copy else np.asarray(values).view()
             if arr.dtype.kind not in "biuf":
                 raise ResultError(
                     f"signals[{name!r}]: must be numeric or boolean, got dtype {arr.dtype}"
@@ -364,6 +375,8 @@ class Result:
 
     @classmethod
     def _check_name(cls, name: Any) -> None:
+        if isinstance(name, str) and (cls, name) in _VALID_NAMES:
+            return
         if not isinstance(name, str) or not name.strip() or any(c in name for c in "[]\n"):
             raise ResultError(
                 f"signal name: must be a non-empty string without '[', ']' or newlines, "
@@ -373,6 +386,8 @@ class Result:
             raise ResultError(
                 f"signal name {name!r}: clashes with a Result attribute; choose another name"
             )
+        if len(_VALID_NAMES) < 4096:
+            _VALID_NAMES.add((cls, name))
 
     @property
     def t(self) -> np.ndarray:

@@ -111,22 +111,32 @@ _STOP_FLAGS = ("outside", "diverged")
 
 
 def _group(names: tuple[str, ...], log: np.ndarray) -> dict[str, np.ndarray]:
-    """``log`` is signal-major: ``log[i]`` holds signal ``names[i]`` for every sample."""
-    """Regroup flat log columns ``a``, ``b[0]``, ``b[1]`` into named signals."""
-    out: dict[str, list[tuple[int, np.ndarray]]] = {}
+    """Regroup flat log rows ``a``, ``b[0]``, ``b[1]`` into named signals, without copies.
+
+    ``log`` is signal-major: ``log[i]`` holds signal ``names[i]`` for every sample. A scalar
+    signal is the row ``log[i]``; a vector signal whose entries are consecutive rows in
+    index order (as :func:`~servofunnel.core.protocols.expand_names` writes them) is the
+    view ``log[i:i + k].T``; only a vector in another order is copied into columns.
+    """
+    out: dict[str, list[tuple[int, int]]] = {}
     for i, name in enumerate(names):
         if name.endswith("]") and "[" in name:
             base, idx = name[:-1].split("[", 1)
-            out.setdefault(base, []).append((int(idx), log[i]))
+            out.setdefault(base, []).append((int(idx), i))
         else:
-            out.setdefault(name, []).append((-1, log[i]))
+            out.setdefault(name, []).append((-1, i))
     signals: dict[str, np.ndarray] = {}
     for base, cols in out.items():
         if len(cols) == 1 and cols[0][0] == -1:
-            signals[base] = cols[0][1]
+            signals[base] = log[cols[0][1]]
+            continue
+        cols.sort(key=lambda c: c[0])
+        rows = [r for _, r in cols]
+        k, r0 = len(rows), rows[0]
+        if [c for c, _ in cols] == list(range(k)) and rows == list(range(r0, r0 + k)):
+            signals[base] = log[r0 : r0 + k].T
         else:
-            cols.sort(key=lambda c: c[0])
-            signals[base] = np.column_stack([c[1] for c in cols])
+            signals[base] = np.column_stack([log[r] for r in rows])
     return signals
 
 
@@ -654,14 +664,14 @@ class Simulator:
                 "(shorten the run or raise max_memory)"
             )
         t_grid = (np.arange(N) - k_pre) * self.dt
-        W = np.zeros((N, lay.n_w))
+        W = np.empty((N, lay.n_w))  # every column is written (blocks, reference)
         events: list[Event] = []
         ref = getattr(self.controller, "reference", None)
-        y_ref_max = self._y_ref_max(ref, t_grid)
         failure: Event | None = None
         try:
             self._fill_exogenous(W, t_grid, np.random.default_rng(seed))
         except NewtonFailure as exc:
+            y_ref_max = self._y_ref_max(ref, t_grid)  # over the whole grid, as planned
             # The feedforward, solved before the run, has no input for the step ending at
             # exc.t: run the samples before it (as the online solver would have), then end
             # with the failure, its time and residual.
@@ -686,6 +696,8 @@ class Simulator:
                 )
         if "reference" in lay.w_slices:
             W[:, lay.w_slices["reference"]] = np.asarray(ref(t_grid)).reshape(N, -1)
+        if failure is None:
+            y_ref_max = self._y_ref_max_of(W, ref, t_grid)
         X = self.initial_state(q0, v0)
         P = self.parameters(y_ref_max)
         if self.compiled_controller:
@@ -714,6 +726,26 @@ class Simulator:
         res = self._result(t_grid[:k_done], log, status, events, seed, duration, names=names)
         return res
 
+    def _y_ref_max_of(self, W: np.ndarray, ref, t_grid: np.ndarray) -> float:
+        """``max |y_ref|`` on the grid, read from the exogenous data where it is there.
+
+        The reference columns (Python path) or the controller's ``y_ref`` signal hold
+        ``ref(t_grid)`` already: the reference is not evaluated a second time.
+        """
+        if ref is None:
+            return 0.0
+        lay = self._layout
+        if "reference" in lay.w_slices:
+            return float(np.max(np.abs(W[:, lay.w_slices["reference"]])))
+        signals = getattr(self.controller, "signals", None)
+        if "controller" in lay.w_slices and callable(signals):
+            i = lay.w_slices["controller"].start
+            for sg in signals():
+                if sg.name == "y_ref":
+                    return float(np.max(np.abs(W[:, i : i + sg.size])))
+                i += sg.size
+        return self._y_ref_max(ref, t_grid)
+
     def _y_ref_max(self, ref, t_grid: np.ndarray) -> float:
         """``max |y_ref|`` on the grid, kept for repeated runs on the same grid."""
         if ref is None:
@@ -732,7 +764,7 @@ class Simulator:
         for name in ("plant", "sensor", "controller", "actuator"):
             blk = self.blocks.get(name)
             if blk is not None and blk.n_w:
-                W[:, lay.w_slices[name]] = blk.exo(t_grid, rng)
+                blk.exo_into(t_grid, rng, W[:, lay.w_slices[name]])
 
     def _stop_indices(self, names: tuple[str, ...]) -> tuple[np.ndarray, list[str]]:
         """Log columns whose non-zero value ends a run, and the status each one means."""
@@ -748,7 +780,7 @@ class Simulator:
     def _run_compiled(self, t_grid, X, W, P):
         lay = self._layout
         N = len(t_grid)
-        log = np.zeros((len(lay.names), N))  # signal-major
+        log = np.empty((len(lay.names), N))  # signal-major; read only up to k_done
         stop, _ = self._stop_indices(lay.names)
         if self._run_c is not None:
             k_done = ctypes.c_longlong(0)
@@ -872,7 +904,10 @@ class Simulator:
         estimate = feedforward_estimate(self.controller)
         if estimate is not None:
             meta["feedforward_estimate"] = estimate
-        return Result(t=np.asarray(t), signals=signals, status=status, events=events, meta=meta)
+        # the signals are views of this run's log (no copies): nothing else holds it
+        return Result(
+            t=np.asarray(t), signals=signals, status=status, events=events, meta=meta, copy=False
+        )
 
 
 def _check_measurement_size(sensor: SampleBlock, controller: Any, cblock: Any) -> None:

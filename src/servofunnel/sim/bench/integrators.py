@@ -129,7 +129,7 @@ class ButcherTable:
         """Number of stages ``s``."""
         return self.b.size
 
-    def step(self, rhs: Callable, t, x, h):
+    def step(self, rhs: Callable, t, x, h, frac=None):
         """One step ``x(t) -> x(t + h)`` of ``x' = rhs(t, x)``.
 
         Works on numbers, numpy arrays and CasADi expressions alike (stage coefficients
@@ -145,6 +145,11 @@ class ButcherTable:
             State at the start of the step.
         h : float or casadi.SX
             Step length.
+        frac : float or casadi.SX, optional
+            The step is ``frac * h``, its stage coefficients computed as
+            ``(h * a_ij) * frac`` (the association CasADi's constant folding gives when
+            ``h`` is a number: a split substep with ``h`` a parameter then rounds as it did
+            with ``h`` a constant). Default: the step is ``h``.
 
         Returns
         -------
@@ -155,13 +160,18 @@ class ButcherTable:
             xi = x
             for j in range(i):
                 if self.A[i, j] != 0.0:
-                    xi = xi + (h * self.A[i, j]) * ks[j]
-            ks.append(rhs(t + self.c[i] * h, xi))
+                    xi = xi + _coef(h, self.A[i, j], frac) * ks[j]
+            ks.append(rhs(t + _coef(h, self.c[i], frac), xi))
         out = x
         for i in range(self.stages):
             if self.b[i] != 0.0:
-                out = out + (h * self.b[i]) * ks[i]
+                out = out + _coef(h, self.b[i], frac) * ks[i]
         return out
+
+
+def _coef(h, a, frac):
+    """``h a`` for a step ``h``, ``(h a) frac`` for a step ``frac h``."""
+    return h * a if frac is None else (h * a) * frac
 
 
 EULER = ButcherTable("euler", [[0.0]], [1.0], [0.0], 1)

@@ -263,7 +263,7 @@ class Plant:
         z = ca.solve(K, ca.mtimes(D, rhs))
         return ca.vertcat(*[ca.if_else(d[i], z[i], 0.0) for i in range(nf)])
 
-    def _phase(self, q, v, tau, pm, pf, h, force_stop=None):
+    def _phase(self, q, v, tau, pm, pf, h, force_stop=None, frac=None):
         """Integrate over ``h`` with the mode decided at the start (steps 1-3 of the scheme).
 
         Returns ``(q, v, stuck, friction impulse, stopped, theta)``: ``stopped[j]`` marks
@@ -271,6 +271,8 @@ class Plant:
         fraction of ``h`` (linear interpolation of the velocity; 1 where none stopped).
         ``force_stop[j]`` ends the phase with coordinate ``j`` stuck even without a sign
         change (used to end the first part of a split substep exactly at the crossing).
+        With ``frac`` the phase is ``frac * h`` long (a part of a split substep; see
+        :meth:`ButcherTable.step <servofunnel.sim.bench.integrators.ButcherTable.step>`).
         """
         model = self.model
         n = model.n
@@ -324,7 +326,9 @@ class Plant:
                 a[i] = ca.if_else(d[j], 0.0, a[i])
             return ca.vertcat(vv, a, Fs_ + lam)
 
-        y = self.table.step(rhs, 0.0, ca.vertcat(q, v, ca.SX.zeros(nf)), h)
+        y = self.table.step(rhs, 0.0, ca.vertcat(q, v, ca.SX.zeros(nf)), h, frac)
+        if frac is not None:
+            h = frac * h
         q1 = ca.vertcat(*[y[k] for k in range(n)])
         v1 = ca.vertcat(*[y[n + k] for k in range(n)])
         J = y[2 * n :]
@@ -400,8 +404,9 @@ class Plant:
         fA = ca.Function("plant_slip", [q, v, tau, pm, pfs, h], outA)
         ths, firsts = ca.SX.sym("th"), ca.SX.sym("first", nf)
         fstop = [firsts[j] for j in range(nf)]
-        qB, vB, _, JB, _, _, _ = self._phase(q, v, tau, pm, pf, ths * h, force_stop=fstop)
-        qC, vC, stC, JC, _, _, _ = self._phase(qB, vB, tau, pm, pf, (1.0 - ths) * h)
+        # the parts ths h and (1 - ths) h, as fractions of h (see ButcherTable.step)
+        qB, vB, _, JB, _, _, _ = self._phase(q, v, tau, pm, pf, h, force_stop=fstop, frac=ths)
+        qC, vC, stC, JC, _, _, _ = self._phase(qB, vB, tau, pm, pf, h, frac=1.0 - ths)
         fBC = ca.Function(
             "plant_split",
             [q, v, tau, pm, pfs, h, ths, firsts],

@@ -5,7 +5,8 @@ plant state ``[q; v]`` at ``t_k`` (before integration over the next period) and 
 ``out`` is the measurement ``y_k`` (``model.n_out`` entries). Noise is white Gaussian,
 drawn before the run by the block's ``exogenous(t_grid, rng)`` as standard normal numbers
 (``w``) and scaled by ``noise_std`` from ``p``: the same seed gives the same noise, and
-the noise level can be swept without recompiling.
+the noise level can be swept without recompiling. A sensor built with ``noise_std = 0``
+draws nothing (its ``w`` is zero: the numbers would be multiplied by 0).
 
 :class:`IdealSensor`
     ``y_k = h(q_k, v_k) + noise_std * w_k``.
@@ -59,8 +60,16 @@ def _nonneg(owner: str, name: str, value: float) -> float:
     return value
 
 
-def _normal(n: int):
+def _normal(n: int, std: float = 1.0):
+    """Standard normal numbers ``(N, n)`` for the noise; zeros (none drawn) if ``std == 0``.
+
+    The block multiplies them by its ``noise_std``: when that is 0 the numbers do not
+    matter, and drawing them took a tenth of a warm run.
+    """
+
     def exogenous(t_grid: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        if std == 0.0:
+            return np.zeros((len(t_grid), n))
         return rng.standard_normal((len(t_grid), n))
 
     return exogenous
@@ -266,7 +275,7 @@ class IdealSensor:
             fn=fn,
             x0=np.zeros(0),
             p=np.concatenate([pm, [self.noise_std]]),
-            exogenous=_normal(ny),
+            exogenous=_normal(ny, self.noise_std),
         )
 
     def __repr__(self) -> str:
@@ -445,7 +454,7 @@ class EncoderVelocitySensor:
             x0=self.x0(),
             p=np.array([self.counts_per_rev, filt.cutoff_hz, self.noise_std, dt]),
             log_names=tuple(expand_names("v_raw", 1)),
-            exogenous=_normal(1),
+            exogenous=_normal(1, self.noise_std),
         )
 
     def __repr__(self) -> str:
