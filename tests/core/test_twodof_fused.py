@@ -32,8 +32,9 @@ pytestmark = pytest.mark.skipif(backend() != "c", reason="the fused step needs a
 def _pair(unreachable=False, **ffw_kw):
     """A controller on the fused step and an identical one on the two-call path.
 
-    ``unreachable``: every Newton step fails (a negative tolerance, set in the C driver's
-    context, since the constructor accepts only tolerances > 0).
+    ``unreachable``: every Newton step fails (no Newton update allowed, max_iter = 0, set in
+    the C driver's context, since the constructor accepts only max_iter >= 1; a tolerance
+    alone cannot do it, a step at the rounding floor of its residual converges).
     """
     out = []
     for fused in (True, False):
@@ -45,7 +46,7 @@ def _pair(unreachable=False, **ffw_kw):
             c._build_fused = lambda: None
         c.reset(0.0, DT)
         if unreachable:
-            ffw._ctx.tol = -1.0
+            ffw._ctx.max_iter = 0
         out.append(c)
     a, b = out
     assert a._fused is not None and b._fused is None
@@ -137,8 +138,8 @@ def test_steps_after_flagged_failures_report_convergence_again():
     y = np.array([0.005])
     for k in range(12):
         for c in (a, b):
-            # an unreachable (negative) tolerance on steps 3-5, as in _pair
-            c.feedforward._ctx.tol = -1.0 if 3 <= k <= 5 else c.feedforward.tol
+            # no Newton update allowed on steps 3-5, as in _pair
+            c.feedforward._ctx.max_iter = 0 if 3 <= k <= 5 else c.feedforward.max_iter
         np.testing.assert_array_equal(a.step(k * DT, y), b.step(k * DT, y))
         assert a.feedforward.last_converged == (not 3 <= k <= 5)
         _same_state(a, b)
