@@ -5,10 +5,12 @@
  *
  * The Newton iteration is the one of the Python controller's C driver, operation for
  * operation (predictor (q_n + dt v_n, v_n, u_n); at least one update; scaled residual
- * max_i |F_i| / S_i <= tol; rows scaled by the fixed power-of-two row scaling; LU with
- * partial pivoting), so the commands agree with the Python controller's bit for bit when
+ * max_i |F_i| / S_i <= tol, or every row within tol S_i or at its rounding floor
+ * 64 eps (|J| |z|)_i, tested after the Jacobian; rows scaled by the fixed power-of-two row
+ * scaling; LU with partial pivoting), so the commands agree with the Python controller's bit for bit when
  * compiled without value-changing optimisations (no -ffast-math, no FMA contraction).
  */
+#include <float.h>
 #include <math.h>
 #include <string.h>
 
@@ -231,10 +233,6 @@ static int ffw_step(@P@_ctx *c, int *iters)
             status = 0;
             break;
         }
-        if (it >= c->par.max_iter) {
-            status = 1;
-            break;
-        }
         res[0] = J;
         @P@_ffw_jac(arg, res, iw, w, 0);
         for (i = 0; i < @PU@_NZ * @PU@_NZ; ++i)
@@ -242,6 +240,24 @@ static int ffw_step(@P@_ctx *c, int *iters)
                 *iters = it;
                 return 2;
             }
+        if (it >= 1) { /* rows at the rounding floor of their evaluation (newton.c) */
+            int row, col, floor_ok = 1;
+            for (row = 0; row < @PU@_NZ && floor_ok; ++row) {
+                double f = fabs(F[row]), r = 0.0;
+                if (f <= c->par.tol * S[row]) continue;
+                for (col = 0; col < @PU@_NZ; ++col)
+                    r += fabs(J[row + col * @PU@_NZ]) * fabs(z[col]);
+                if (!(f <= 64.0 * DBL_EPSILON * r)) floor_ok = 0;
+            }
+            if (floor_ok) {
+                status = 0;
+                break;
+            }
+        }
+        if (it >= c->par.max_iter) {
+            status = 1;
+            break;
+        }
         {
             int col;
             for (col = 0; col < @PU@_NZ; ++col)

@@ -57,6 +57,8 @@ class RealtimeSetup:
         One line per setting: what was applied, or why not.
     applied_fifo : int or None
         The SCHED_FIFO priority in effect after :meth:`apply`.
+    helpers : list of int
+        Native ids of the helper threads given ``SCHED_FIFO`` by :meth:`apply`.
     """
 
     cpu: int | None = None
@@ -65,7 +67,7 @@ class RealtimeSetup:
     freeze_gc: bool = True
     report: list[str] = field(default_factory=list)
     applied_fifo: int | None = None
-    helpers: list[int] = field(default_factory=list)
+    helpers: list[int] = field(default_factory=list, init=False)
 
     def __post_init__(self) -> None:
         if self.cpu is not None and (int(self.cpu) != self.cpu or self.cpu < 0):
