@@ -240,7 +240,7 @@ static int ffw_step(@P@_ctx *c, int *iters)
                 *iters = it;
                 return 2;
             }
-        if (it >= 1) { /* rows at the rounding floor of their evaluation (newton.c) */
+        if (it >= 1 && c->par.tol >= 64.0 * DBL_EPSILON) { /* rounding floor (newton.c) */
             int row, col, floor_ok = 1;
             for (row = 0; row < @PU@_NZ && floor_ok; ++row) {
                 double f = fabs(F[row]), r = 0.0;

@@ -71,10 +71,12 @@ def _rows(seed: int, k: int):
 @given(seed=st.integers(0, 2**32 - 1), k=st.integers(2, 12))
 def test_floor_admits_the_rounded_root_and_rejects_a_relative_error_of_1e_10(seed, k):
     J, z, b = _rows(seed, k)
-    S = np.ones(k)
+    S = np.full(k, 1e-300)  # the tol S_i test passes nothing: the floor alone decides
+    tol = 1e-13
     F = J @ z - b  # evaluated in floating point at the root
-    assert at_floor(F, S, J, z, 0.0)  # the rounding floor is attainable (gamma_k < FLOOR eps)
+    assert at_floor(F, S, J, z, tol)  # the rounding floor is attainable (gamma_k < FLOOR eps)
     zp = z * (1.0 + 1e-10 * np.where(np.arange(k) % 2, 1.0, -1.0))
-    assert not at_floor(J @ zp - b, S, J, zp, 0.0)
-    assert at_floor(J @ zp - b, S * 1e300, J, zp, 1e-10)  # within tol S: accepted
+    assert not at_floor(J @ zp - b, S, J, zp, tol)
+    assert at_floor(J @ zp - b, np.full(k, 1e300), J, zp, tol)  # within tol S: accepted
+    assert not at_floor(F, S, J, z, 1e-15)  # a tolerance below FLOOR eps: the floor is off
     assert FLOOR * np.finfo(float).eps < 1e-13

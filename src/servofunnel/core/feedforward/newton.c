@@ -110,11 +110,13 @@ static int sf_lu_solve(double *A, double *b, int n)
 }
 
 /* 1 if every row is within its tolerance tol S_i or at its rounding floor
- * SF_FLOOR eps (|J| |z|)_i (J column-major, unscaled), else 0. */
+ * SF_FLOOR eps (|J| |z|)_i (J column-major, unscaled), else 0. A tolerance below
+ * SF_FLOOR eps asks for more than rounding allows: the floor is then off (0). */
 static int sf_at_floor(const double *F, const double *S, const double *J, const double *z,
                        double tol)
 {
     int i, j;
+    if (!(tol >= SF_FLOOR * DBL_EPSILON)) return 0;
     for (i = 0; i < SF_NZ; ++i) {
         double f = fabs(F[i]), r = 0.0;
         if (f <= tol * S[i]) continue;

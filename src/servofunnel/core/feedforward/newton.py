@@ -33,7 +33,9 @@ s of ``three_mass_rd3_1kHz``) the row's floor is ``2.3e-10 S``, above the defaul
 terms exceed its scale by ``tol / (FLOOR eps) ~ 7e3`` (at ``tol = 1e-10``), and a real
 non-convergence (the residual above rounding) is still a :class:`NewtonFailure`. It is
 checked with the Jacobian the next update needs anyway (no cost while converging
-normally). The reported norm is ``||F||_S`` throughout.
+normally). The reported norm is ``||F||_S`` throughout. A tolerance below ``FLOOR eps =
+1.4e-14`` asks for more than rounding allows; the floor is then off, and such a tolerance
+fails where it always did (a way to force failures, used by tests).
 
 Linear-system scaling: the rows of ``J dz = -F`` are multiplied by a fixed power-of-two row
 scaling ``D_r`` obtained by Ruiz equilibration of the Jacobian at the initial point
@@ -229,9 +231,9 @@ def at_floor(F: np.ndarray, S: np.ndarray, J: np.ndarray, z: np.ndarray, tol: fl
     ----------
     F, S : numpy.ndarray, shape (k,)
         Residual and row scale.
-    J : numpy.ndarray, shape (k, k)
+    J : numpy.ndarray, shape (k, l)
         The Jacobian ``dF/dz`` (unscaled).
-    z : numpy.ndarray, shape (k,)
+    z : numpy.ndarray, shape (l,)
         The iterate.
     tol : float
         Tolerance on ``|F_i| / S_i``.
@@ -240,8 +242,10 @@ def at_floor(F: np.ndarray, S: np.ndarray, J: np.ndarray, z: np.ndarray, tol: fl
     -------
     bool
         ``True`` if ``|F_i| <= tol S_i`` or ``|F_i| <= FLOOR eps (|J| |z|)_i`` for every
-        ``i`` (as ``sf_at_floor`` in ``newton.c``).
+        ``i`` (as ``sf_at_floor`` in ``newton.c``); ``False`` if ``tol < FLOOR eps``.
     """
+    if not tol >= FLOOR * np.finfo(float).eps:
+        return False
     f = np.abs(F)
     floor = FLOOR * np.finfo(float).eps * (np.abs(J) @ np.abs(z))
     return bool(np.all((f <= tol * S) | (f <= floor)))
