@@ -51,8 +51,13 @@ def test_forward_servo_constraints_diverge_on_the_non_minimum_phase_output():
         torsional_relocated(LAM), REF, DT, unstable_zero_dynamics="allow"
     )
     res = _run(torsional_bench(), TwoDOFController(fwd, **TUNING))
-    assert res.status == "newton_failed"  # the internal dynamics grow like exp(16.8 t)
-    assert res.t[-1] < 2.0 and res.events[-1].kind == "newton_failed"
+    # solved to rounding (servofunnel.core.feedforward.newton: the rounding floor), the
+    # forward inverse input grows like exp(16.8 t), the internal dynamics' unstable
+    # eigenvalue; the bench saturates and the output error reaches hundreds of rad/s
+    u_ffw = np.abs(np.asarray(res["u_ffw"], dtype=float).reshape(len(res.t), -1)[:, 0])
+    k1, k2 = round(1.5 / DT), round(2.0 / DT)
+    assert np.log(u_ffw[k2] / u_ffw[k1]) / 0.5 == pytest.approx(16.8, rel=0.03)
+    assert np.max(np.abs(res.e_true)) > 100.0
 
 
 @pytest.mark.parametrize(
