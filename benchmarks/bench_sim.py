@@ -17,6 +17,10 @@ Run: ``python benchmarks/bench_sim.py [--rounds N] [--skip-baseline]``.
 * python-control 0.10: the *linear* loop (reduced torsional model, no friction, ideal
   sensor, no delay) sampled at 2 kHz: ``c2d`` plant + discrete ``nlsys`` funnel
   controller with the feedforward as an input + ``input_output_response``.
+* a sweep over 20 rates (250-2000 Hz, 2 s each, the full bench with the funnel
+  controller): one simulator rebound to each rate (``Simulator.rebind(rate=...)``), in an
+  empty kernel cache; the number of libraries compiled is counted
+  (:func:`servofunnel.core.kernels.compile_stats`), wall time includes the compiler.
 
 Times are CPU time of this process (``time.process_time``: the machine is shared, wall
 time includes other processes' turns), the two servofunnel rows interleaved in rounds;
@@ -47,6 +51,7 @@ from servofunnel import (
     torsional_oscillator,
     torsional_reduced_linear,
 )
+from servofunnel.core import kernels
 from servofunnel.core.kernels import cflags
 from servofunnel.sim.bench import torsional_bench
 from servofunnel.sim.simulator import Simulator
@@ -112,6 +117,41 @@ def python_control_baseline(ref) -> tuple[float, float]:
 def equal_physics_bench():
     """The bench reduced to what the python-control baseline simulates."""
     return torsional_bench(Fc=0.0, Fs=0.0, sensor="ideal", delay=0, saturation=None, lag=None)
+
+
+SWEEP_RATES = np.linspace(250.0, 2000.0, 20)  # the bench's 100 Hz filter needs > 200 Hz
+
+
+def rate_sweep(ref) -> dict[str, float]:
+    """A 20-rate sweep in an empty kernel cache: compilations counted, wall time (s)."""
+    import tempfile
+
+    def ctrl():
+        fb = FunnelController(ref, ExponentialFunnel(5.0, 0.3, 0.3), on_boundary="saturate")
+        return TwoDOFController(None, fb)
+
+    saved_env, saved_loaded = os.environ.get("SERVOFUNNEL_CACHE"), kernels._loaded
+    with tempfile.TemporaryDirectory(prefix="sf_sweep_") as d:
+        os.environ["SERVOFUNNEL_CACHE"] = d
+        kernels._loaded = {}  # nothing loaded in this process either: a build compiles
+        try:
+            n0 = kernels.compile_stats()["compiled"]
+            w0 = time.perf_counter()
+            sim = Simulator(torsional_bench(), ctrl(), SWEEP_RATES[0])
+            first = time.perf_counter() - w0
+            for rate in SWEEP_RATES:
+                if sim.rebind(torsional_bench(), ctrl(), rate=float(rate)) is not None:
+                    raise RuntimeError(f"rate sweep: no rebind to {rate} Hz")
+                sim.run(2.0)
+            wall = time.perf_counter() - w0
+            compiled = kernels.compile_stats()["compiled"] - n0
+        finally:
+            kernels._loaded = saved_loaded
+            if saved_env is None:
+                os.environ.pop("SERVOFUNNEL_CACHE", None)
+            else:
+                os.environ["SERVOFUNNEL_CACHE"] = saved_env
+    return {"compiled": compiled, "first": first, "wall": wall}
 
 
 def _cpu(fn) -> float:
@@ -235,6 +275,18 @@ def main() -> None:
         )
         print(f"  ratio python-control / full bench      : {base / full:9.0f}x (target >= 250x)")
         print(f"  ratio python-control / equal physics   : {base / eqm:9.0f}x (target >= 500x)")
+    sw = rate_sweep(ref)
+    n = len(SWEEP_RATES)
+    print(f"rate sweep, {n} rates {SWEEP_RATES[0]:.0f}-{SWEEP_RATES[-1]:.0f} Hz, 2 s each, "
+          "empty kernel cache (wall time, compiler included)")  # fmt: skip
+    print(
+        f"  now: one map rebound to each rate      : {sw['compiled']} compilation(s), "
+        f"{sw['wall']:.2f} s (first build and compile {sw['first']:.2f} s)"
+    )
+    print(
+        "  before (dt a constant in the code)     : one compilation per rate; not "
+        f"reproducible with this code: about {n} x {sw['first']:.2f} s = {n * sw['first']:.1f} s"
+    )
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(f"peak memory (max RSS of this process)    : {rss:9.0f} MB")
 

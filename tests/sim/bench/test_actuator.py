@@ -91,9 +91,9 @@ def test_lag_step_response_closed_form_and_lag_through_p():
     # mean of 1 - exp(-t/T) over [k dt, (k+1) dt)
     expect = [1.0 - T / dt * (1 - a) * a**k for k in range(3)]
     np.testing.assert_allclose(log[:, 0], expect, rtol=0, atol=1e-14)
-    p = block.p.copy()
-    p[2] = 1e-4  # another time constant, same kernel
-    _, log2 = run(block, np.ones((1, 1)), p=p)
+    other = Actuator(gain=1.0, saturation=None, lag=1e-4).sample_block(dt, 1, 1)
+    assert other.fn is block.fn  # another time constant, same function: only p differs
+    _, log2 = run(block, np.ones((1, 1)), p=other.p)
     assert log2[0, 0] == pytest.approx(1.0 - 1e-4 / dt * (1 - np.exp(-dt / 1e-4)), abs=1e-14)
 
 
@@ -133,7 +133,8 @@ def test_current_loop_substep_torque_is_the_exact_mean_of_the_second_order_torqu
     u = rng.uniform(-1, 1, size=(6, 1))
     act = Actuator(gain=g, saturation=None, current_loop=(fn, zeta))
     block = act.sample_block(dt, ns, 1)
-    assert block.n_x == 2 and block.p.size == 5 and block.p[-1] == dt  # [g, sat, w, zeta, dt]
+    # [g, sat, w, zeta, dt, exp(A h) (4), -2 zeta / w, w^2]
+    assert block.n_x == 2 and block.p.size == 11 and block.p[4] == dt
     out, log = run(block, u)
     h = dt / ns
     z = np.zeros(2)

@@ -142,3 +142,32 @@ def test_sensor_validation():
     assert enc.counts_per_rev == 10000.0 and enc.filter.kind == "first_order"
     assert enc.filter.cutoff_hz == 100.0
     assert enc.sample_block(1e-3, MODEL).log_names == ("v_raw",)
+
+
+@pytest.mark.parametrize("kind", ["first_order", "butter2", "none"])
+@pytest.mark.parametrize(("fc", "dt"), [(100.0, 1e-3), (150.0, 5e-4), (100.0, 1.0 / 700.0)])
+def test_filter_coefficients_once_per_run_equal_the_per_sample_form_to_the_bit(kind, fc, dt):
+    """The block's coefficients from p (computed once) give what apply() computes each sample."""
+    import casadi as ca
+
+    filt = LowPassFilter(kind, fc)
+    z, r = ca.SX.sym("z", filt.n_state), ca.SX.sym("r")
+    fcs = ca.SX.sym("fc")
+    coef = filt.coefficients(dt)
+    cs = ca.SX.sym("c", coef.size)
+    z_a, y_a = filt.apply(z, r, fcs, dt)  # dt a constant, the cutoff a symbol (as before)
+    z_s, y_s = filt.step(z, r, [cs[i] for i in range(coef.size)])
+    per_sample = ca.Function("a", [z, r, fcs], [ca.vertcat(z_a, y_a)])
+    once = ca.Function("s", [z, r, cs], [ca.vertcat(z_s, y_s)])
+    rng = np.random.default_rng(4)
+    for _ in range(300):
+        zk, rk = rng.standard_normal(filt.n_state) * 50.0, rng.standard_normal() * 50.0
+        a = np.asarray(per_sample(zk, rk, fc), dtype=float)
+        b = np.asarray(once(zk, rk, coef), dtype=float)
+        assert np.array_equal(a, b)
+    if kind == "butter2":  # the numbers are the design's (independent: scipy)
+        b, a = signal.butter(2, fc, fs=1.0 / dt)
+        D, b1, a1, a2 = coef
+        np.testing.assert_allclose([1.0 / D, b1, 1.0 / D, a1, a2], [*b, *a[1:]], rtol=1e-12)
+    elif kind == "first_order":
+        assert coef[0] == pytest.approx(math.exp(-2.0 * math.pi * fc * dt), rel=1e-15)

@@ -21,14 +21,16 @@ Block layout (:meth:`Actuator.sample_block`): ``inp = u_k`` (``m`` entries); sta
 ``x = [u_{k-1}, ..., u_{k-d}  (d*m, newest first); tau (m, lag state, only with a lag)]``;
 (with a second-order current loop: ``tau (m), tau' (m)``); ``out`` = torque for each
 substep, ``n_sub * m`` entries substep-major; ``log`` = the mean torque applied over the
-period (``tau`` or ``tau[i]``); ``p = [gain (m), saturation (m), T, dt]`` (``T`` only with
-a lag; ``w, zeta`` instead with a current loop), so gain, limits, time constants and the
-sampling period vary without recompiling. Structural (a new function): the delay ``d``
+period (``tau`` or ``tau[i]``); ``p = [gain (m), saturation (m), T, dt, coefficients]``
+(``T`` only with a lag; ``w, zeta`` instead with a current loop; the lag's coefficients
+for the substep, see :meth:`Actuator.block_parameters`), so gain, limits, time constants
+and the sampling period vary without recompiling. Structural (a new function): the delay ``d``
 (the state size), lag or current loop or neither, the substep count and ``m``.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import casadi as ca
@@ -200,7 +202,7 @@ class Actuator:
         dt = _positive_dt(dt)
         n_sub = _substeps(n_sub, "n_sub")
         m = _substeps(m, "m")
-        pv = self.block_parameters(dt, m)
+        pv = self.block_parameters(dt, n_sub, m)
         key = ("actuator", self.delay, self._n_lag, n_sub, m)
         fn = cached_function(key, lambda: self._function(n_sub, m, pv.size))
         return SampleBlock(
@@ -211,22 +213,45 @@ class Actuator:
             log_names=tuple(expand_names("tau", m)),
         )
 
-    def block_parameters(self, dt: float, m: int) -> np.ndarray:
-        """The block's parameter vector for sampling period ``dt``: :meth:`params`, then ``dt``.
+    def block_parameters(self, dt: float, n_sub: int, m: int) -> np.ndarray:
+        """The block's parameter vector for sampling period ``dt``.
+
+        The lag's coefficients for the substep ``h = dt / n_sub`` are computed here, once
+        per run, in the operations (and library functions) the compiled code used to
+        repeat every sample, so the results are the same to the bit.
 
         Parameters
         ----------
         dt : float
             Sampling period in s (> 0).
+        n_sub : int
+            Plant substeps per period (>= 1).
         m : int
             Number of inputs (>= 1).
 
         Returns
         -------
         numpy.ndarray
-            ``[gain (m), saturation (m), T or (w, zeta) if any, dt]``.
+            :meth:`params`, then ``dt``, then with a lag ``exp(-h/T), (T/h)(1 - exp(-h/T))``;
+            with a current loop the entries of ``exp(A h)`` (``e00, e01, e10, e11``) and
+            ``-2 zeta / w``, ``w^2``.
         """
-        return np.concatenate([self.params(m), [_positive_dt(dt)]])
+        dt = _positive_dt(dt)
+        h = dt / _substeps(n_sub, "n_sub")
+        pv = self.params(m)
+        extra: list[float] = []
+        if self.current_loop is not None:
+            w, zeta = float(pv[2 * m]), float(pv[2 * m + 1])
+            sigma, wd = zeta * w, w * math.sqrt(1.0 - zeta * zeta)
+            ex = math.exp(-sigma * h)
+            c, s_ = math.cos(wd * h), math.sin(wd * h) / wd
+            extra = [ex * (c + sigma * s_), ex * s_, ex * (-w * w * s_), ex * (c - sigma * s_),
+                     -2.0 * zeta / w, w * w]  # fmt: skip
+        elif self.lag is not None:
+            T = float(pv[2 * m])
+            a = math.exp(-h / T)
+            extra = [a, T / h * (1.0 - a)]
+        return np.concatenate([pv, [dt], extra])
 
     def _function(self, n_sub: int, m: int, n_p: int) -> ca.Function:
         """The update of one period for this structure; ``dt`` is the last entry of ``p``."""
@@ -235,13 +260,9 @@ class Actuator:
         second = self.current_loop is not None
 
         def _second_order(buf_next, tau_c, z, pc, h):
-            w, zeta = pc[0], pc[1]
-            sigma, wd = zeta * w, w * ca.sqrt(1.0 - zeta * zeta)
-            ex = ca.exp(-sigma * h)
-            c, s_ = ca.cos(wd * h), ca.sin(wd * h) / wd
-            # exp(A h) with A = [[0, 1], [-w^2, -2 zeta w]]
-            e00, e01 = ex * (c + sigma * s_), ex * s_
-            e10, e11 = ex * (-w * w * s_), ex * (c - sigma * s_)
+            # pc = [e00, e01, e10, e11, -2 zeta / w, w^2]: exp(A h) with
+            # A = [[0, 1], [-w^2, -2 zeta w]], and the first row of A^{-1}
+            e00, e01, e10, e11, k0, w2 = (pc[i] for i in range(6))
             tau, rate = z[:m], z[m:]
             outs = []
             for _ in range(n_sub):
@@ -249,16 +270,18 @@ class Actuator:
                 # first row of A^{-1} (exp(A h) - I) z0, A^{-1} = [[-2 zeta / w, -1 / w^2], [1, 0]]
                 m0 = (e00 - 1.0) * a0 + e01 * a1
                 m1 = e10 * a0 + (e11 - 1.0) * a1
-                outs.append(tau_c + (-2.0 * zeta / w * m0 - m1 / (w * w)) / h)
+                outs.append(tau_c + (k0 * m0 - m1 / w2) / h)
                 tau, rate = tau_c + e00 * a0 + e01 * a1, e10 * a0 + e11 * a1
             total = outs[0]
             for o in outs[1:]:
                 total = total + o
             return ca.vertcat(buf_next, tau, rate), ca.vertcat(*outs), total / n_sub
 
+        i_dt = 2 * m + (2 if second else 1 if has_lag else 0)  # dt, then the coefficients
+
         def body(t, x, inp, w, p):
             gain, sat = p[:m], p[m : 2 * m]
-            h = p[n_p - 1] / n_sub
+            h = p[i_dt] / n_sub
             buf = x[: d * m]
             u = buf[(d - 1) * m : d * m] if d else inp
             u = ca.fmin(ca.fmax(u, -sat), sat)
@@ -270,10 +293,8 @@ class Actuator:
                 return ca.vertcat(buf_next), out, tau_c
             if second:
                 z = x[d * m : d * m + 2 * m]
-                return _second_order(buf_next, tau_c, z, p[2 * m : 2 * m + 2], h)
-            T = p[2 * m]
-            a = ca.exp(-h / T)
-            mean_factor = T / h * (1.0 - a)
+                return _second_order(buf_next, tau_c, z, p[i_dt + 1 : i_dt + 7], h)
+            a, mean_factor = p[i_dt + 1], p[i_dt + 2]
             tau = x[d * m : d * m + m]
             outs = []
             for _ in range(n_sub):

@@ -209,6 +209,70 @@ class LowPassFilter:
         z1 = b2 * r - a2 * y
         return ca.vertcat(z0, z1), y
 
+    def coefficients(self, dt: float) -> np.ndarray:
+        """The numbers of one filter step at period ``dt`` (what :meth:`step` takes).
+
+        Computed once per run, in the same operations as :meth:`apply` does symbolically
+        (the same library functions), so a block that takes them from its parameters
+        gives the results of one that computes them every sample, to the bit.
+
+        Parameters
+        ----------
+        dt : float
+            The period (s) they are for; the cutoff must lie below ``1 / (2 dt)``.
+
+        Returns
+        -------
+        numpy.ndarray
+            ``[a, 1 - a]`` with ``a = exp(-2 pi f_c dt)`` (``first_order``),
+            ``[D, b1, a1, a2]`` with ``b0 = b2 = 1 / D`` (``butter2``; the step divides by
+            ``D`` as the symbolic form did), empty (``none``).
+        """
+        if self.kind == "none":
+            return np.zeros(0)
+        # (2 pi dt) f_c, not (2 pi f_c) dt: the association the block had when dt was a
+        # constant in its code (CasADi folds the two constants first)
+        fc = self.cutoff_hz
+        if self.kind == "first_order":
+            a = math.exp(-2.0 * math.pi * dt * fc)
+            return np.array([a, 1.0 - a])
+        # as CasADi simplified the symbolic coefficients: r2 K -> r2 / T, x (1 / D) -> x / D
+        T = math.tan(math.pi * dt * fc)
+        r2, K = math.sqrt(2.0), 1.0 / T
+        D = (1.0 + r2 / T) + K * K
+        return np.array([D, 2.0 / D, (2.0 * (1.0 - K * K)) / D, ((1.0 - r2 / T) + K * K) / D])
+
+    def step(self, z, r, c):
+        """One filter step with given coefficients ``c`` (:meth:`coefficients`).
+
+        Parameters
+        ----------
+        z : casadi.SX, shape (n_state,)
+            Filter state at the previous sample.
+        r : casadi.SX
+            Scalar raw input at this sample.
+        c : sequence of casadi.SX or float
+            The coefficients, as :meth:`coefficients` orders them (may be parameter
+            symbols).
+
+        Returns
+        -------
+        z_next : casadi.SX, shape (n_state,)
+            The state after this sample.
+        y : casadi.SX
+            The filtered output.
+        """
+        if self.kind == "none":
+            return ca.SX(0, 1), r
+        if self.kind == "first_order":
+            y = c[0] * z[0] + c[1] * r
+            return y, y
+        D, b1, a1, a2 = (c[i] for i in range(4))
+        y = r / D + z[0]
+        z0 = b1 * r - a1 * y + z[1]
+        z1 = r / D - a2 * y
+        return ca.vertcat(z0, z1), y
+
     def __repr__(self) -> str:
         return f"LowPassFilter({self.kind!r}, cutoff_hz={self.cutoff_hz:g})"
 
@@ -414,10 +478,11 @@ class EncoderVelocitySensor:
         -------
         SampleBlock
             State ``[started, previous count, filter states]``; ``w`` = one standard
-            normal number per sample; ``p = [counts_per_rev, cutoff_hz, noise_std, dt]``
-            (the sampling period is a number: one function serves every rate; the
-            coordinate and the filter kind are its structure); log = raw velocity
-            (``v_raw``).
+            normal number per sample; ``p = [counts_per_rev, cutoff_hz, noise_std, dt,
+            filter coefficients]`` (:meth:`LowPassFilter.coefficients`, computed once per
+            run instead of every sample); the sampling period is a number: one function
+            serves every rate, the coordinate and the filter kind are its structure; log
+            = raw velocity (``v_raw``).
         """
         dt = _positive_dt(dt)
         if not isinstance(model, MultibodyModel):
@@ -428,22 +493,24 @@ class EncoderVelocitySensor:
         self.filter.check(dt)
         c = self.resolve(model)
         filt = self.filter
+        coef = filt.coefficients(dt)
+        n_coef = coef.size
 
         def build() -> ca.Function:
             def body(t, x, inp, w, p):
-                cpr, fc, sd, dts = p[0], p[1], p[2], p[3]
+                cpr, sd, dts = p[0], p[2], p[3]
                 started, prev = x[0], x[1]
                 z = x[2:]
                 count = ca.floor(inp[c] * cpr / (2.0 * math.pi))
                 raw = ca.if_else(
                     started > 0.5, (count - prev) * (2.0 * math.pi) / (cpr * dts), 0.0
                 )
-                z_next, y = filt.apply(z, raw, fc, dts)
+                z_next, y = filt.step(z, raw, [p[4 + i] for i in range(n_coef)])
                 y = y + sd * w[0]
                 return ca.vertcat(1.0, count, z_next), y, raw
 
             return make_block(
-                "sensor", n_x=self.x0().size, n_in=2 * model.n, n_w=1, n_p=4, body=body,
+                "sensor", n_x=self.x0().size, n_in=2 * model.n, n_w=1, n_p=4 + n_coef, body=body,
                 log_names=tuple(expand_names("v_raw", 1)), exogenous=_normal(1),
             ).fn  # fmt: skip
 
@@ -452,7 +519,7 @@ class EncoderVelocitySensor:
             name="sensor",
             fn=fn,
             x0=self.x0(),
-            p=np.array([self.counts_per_rev, filt.cutoff_hz, self.noise_std, dt]),
+            p=np.array([self.counts_per_rev, filt.cutoff_hz, self.noise_std, dt, *coef]),
             log_names=tuple(expand_names("v_raw", 1)),
             exogenous=_normal(1, self.noise_std),
         )
