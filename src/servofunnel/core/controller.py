@@ -608,7 +608,8 @@ class SampledController(Controller):
         p = np.asarray(self.parameters(dt), dtype=float).reshape(-1)
         n_w = sum(s.size for s in self.signals())
         fn = getattr(self, "_block_fn", None)  # (a subclass may not call __init__ first)
-        if fn is None or fn.numel_in(4) != p.size or fn.numel_in(3) != n_w:
+        sizes = [self.n_x, self.n_in, n_w, p.size]  # what the function was built for
+        if fn is None or [fn.numel_in(i) for i in (1, 2, 3, 4)] != sizes:
 
             def body(t, x, inp, w, pp):
                 x_next, u, log = self.law(t, x, inp, self._split(w), pp)
