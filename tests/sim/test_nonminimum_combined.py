@@ -53,9 +53,14 @@ def test_forward_servo_constraints_diverge_on_the_non_minimum_phase_output():
     res = _run(torsional_bench(), TwoDOFController(fwd, **TUNING))
     # solved to rounding (servofunnel.core.feedforward.newton: the rounding floor), the
     # forward inverse input grows like exp(16.8 t), the internal dynamics' unstable
-    # eigenvalue; the bench saturates and the output error reaches hundreds of rad/s
+    # eigenvalue; the bench saturates (10 units), so the plant stays bounded, and the run
+    # ends "diverged" when the command passes 1e6 x the saturation (at 1.87 s), never "ok"
+    assert res.status == "diverged"
+    (ev,) = res.events
+    assert ev.kind == "diverged" and "command limit" in ev.message
+    assert ev.values["limit"] == 1e7 and ev.values["u"] > 1e7 and 1.5 < ev.t < 2.0
     u_ffw = np.abs(np.asarray(res["u_ffw"], dtype=float).reshape(len(res.t), -1)[:, 0])
-    k1, k2 = round(1.5 / DT), round(2.0 / DT)
+    k1, k2 = round(1.3 / DT), round(1.8 / DT)
     assert np.log(u_ffw[k2] / u_ffw[k1]) / 0.5 == pytest.approx(16.8, rel=0.03)
     assert np.max(np.abs(res.e_true)) > 100.0
 
@@ -100,3 +105,22 @@ def test_collocated_plan_arguments(plan):
         collocated_plan(tr, advance=-1)
     with pytest.raises(ValueError, match="t_end must be finite and >="):
         collocated_plan(tr, t_end=0.0)
+
+
+def test_the_command_limit_is_a_parameter_and_off_without_saturation():
+    """``command_limit``: refused when not > 0; ``math.inf`` (or an actuator that does not
+    saturate) turns it off, and the same diverging run then goes on past 1.87 s."""
+    import math
+
+    fwd = ServoConstraintFeedforward(
+        torsional_relocated(LAM), REF, DT, unstable_zero_dynamics="allow"
+    )
+    ctrl = TwoDOFController(fwd, **TUNING)
+    with pytest.raises(ValueError, match="command_limit must be > 0"):
+        Simulator(torsional_bench(), ctrl, 1.0 / DT, command_limit=0.0)
+    res = Simulator(torsional_bench(), ctrl, 1.0 / DT, command_limit=math.inf).run(2.0)
+    assert res.status == "ok" and res.t[-1] == pytest.approx(2.0)
+    sim = Simulator(torsional_bench(), ctrl, 1.0 / DT)
+    assert sim._command_limit() == 1e7
+    sim.bench.actuator.saturation = None
+    assert sim._command_limit() == math.inf

@@ -188,6 +188,14 @@ class Simulator:
     divergence_limit : float, optional
         A run whose true output exceeds this magnitude ends with status
         ``"diverged"``. Default ``1e3 * (1 + max |y_ref|)`` per run.
+    command_limit : float, optional
+        A run whose controller command ``u_k`` exceeds this magnitude in any channel ends
+        with status ``"diverged"`` (input units, > 0). An actuator that saturates keeps the
+        plant bounded whatever the command, so the output limit alone would not see a
+        controller that diverged, e.g. a feedforward whose internal dynamics are unstable
+        (``unstable_zero_dynamics="allow"``). Default ``1e6`` times the actuator's largest
+        saturation; no limit if the actuator does not saturate (the output limit then
+        catches a diverging command); ``math.inf``: no limit.
     stop_on_exit : bool
         End the run when the error leaves the funnel (default). If false, the run
         continues under the controller's boundary policy; every exit is a
@@ -217,6 +225,7 @@ class Simulator:
         *,
         substeps: int | None = None,
         divergence_limit: float | None = None,
+        command_limit: float | None = None,
         stop_on_exit: bool = True,
         backend: str = "auto",
         max_memory: float = 4 * 2**30,
@@ -232,6 +241,9 @@ class Simulator:
         self.rate = float(rate)
         self.dt = 1.0 / self.rate
         self.divergence_limit = divergence_limit
+        if command_limit is not None and not float(command_limit) > 0:
+            raise ValueError(f"command_limit must be > 0, got {command_limit!r}")
+        self.command_limit = command_limit
         self.stop_on_exit = bool(stop_on_exit)
         if not max_memory > 0:
             raise ValueError(f"max_memory must be > 0 bytes, got {max_memory!r}")
@@ -282,6 +294,8 @@ class Simulator:
         ip += model.p_default.size
         p_sl["limit"] = slice(ip, ip + 1)
         ip += 1
+        p_sl["u_limit"] = slice(ip, ip + 1)
+        ip += 1
         # extra exogenous: the reference (for y_ref/e when the controller has no block)
         if ctrl is None:
             w_sl["reference"] = slice(iw, iw + m)
@@ -320,7 +334,14 @@ class Simulator:
                 parts.append(xc_next)
             parts.append(xa_next)
             X_next = ca.vertcat(*parts)
-            diverged = ca.if_else(ca.norm_inf(y_true) > P[p_sl["limit"].start], 1.0, 0.0)
+            diverged = ca.if_else(
+                ca.logic_or(
+                    ca.norm_inf(y_true) > P[p_sl["limit"].start],
+                    ca.norm_inf(u) > P[p_sl["u_limit"].start],
+                ),
+                1.0,
+                0.0,
+            )
             return X_next, ca.vertcat(y, y_true, lc, la, ls, lp, qv, diverged)
 
         yn = expand_names("y", model.n_out)
@@ -605,7 +626,18 @@ class Simulator:
         P[lay.p_slices["model"]] = self.bench.plant.p
         limit = self.divergence_limit
         P[lay.p_slices["limit"]] = limit if limit is not None else 1e3 * (1.0 + y_ref_max)
+        P[lay.p_slices["u_limit"]] = self._command_limit()
+        self._P_limit = float(P[lay.p_slices["limit"]][0])
         return P
+
+    def _command_limit(self) -> float:
+        """The command magnitude beyond which a run counts as diverged (see the class)."""
+        if self.command_limit is not None:
+            return float(self.command_limit)
+        sat = getattr(getattr(self.bench, "actuator", None), "saturation", None)
+        if sat is None:
+            return math.inf
+        return 1e6 * float(np.max(np.abs(np.asarray(sat, dtype=float))))
 
     def run(
         self, duration: float, seed: int = 0, *, q0=None, v0=None, t_pre: float = 0.0
@@ -870,16 +902,19 @@ class Simulator:
             msg, values = _exit_description(np.asarray(t), signals, len(t) - 1, self.controller)
             events.append(Event(t=float(t[-1]), kind="left_funnel", message=msg, values=values))
         if status == "diverged" and len(t):
-            yt = np.atleast_2d(signals["y_true"].T).T
-            events.append(
-                Event(
-                    t=float(t[-1]),
-                    kind="diverged",
-                    message=f"|y_true| = {np.max(np.abs(yt[-1])):.6g} exceeded the divergence "
-                    f"limit at t = {t[-1]:.6g} s",
-                    values={"y_true": float(np.max(np.abs(yt[-1])))},
+            yt = np.max(np.abs(np.atleast_2d(signals["y_true"].T).T[-1]))
+            uk = np.max(np.abs(np.atleast_2d(signals["u"].T).T[-1])) if "u" in signals else 0.0
+            u_limit = self._command_limit()
+            if uk > u_limit and not yt > getattr(self, "_P_limit", math.inf):
+                msg = (
+                    f"|u| = {uk:.6g} exceeded the command limit {u_limit:.6g} at t = "
+                    f"{t[-1]:.6g} s (the controller diverged; the actuator saturates)"
                 )
-            )
+                values = {"u": float(uk), "limit": u_limit}
+            else:
+                msg = f"|y_true| = {yt:.6g} exceeded the divergence limit at t = {t[-1]:.6g} s"
+                values = {"y_true": float(yt)}
+            events.append(Event(t=float(t[-1]), kind="diverged", message=msg, values=values))
         if status not in STATUSES:  # pragma: no cover - a status outside the one table
             raise AssertionError(f"simulator produced status {status!r}, not in sim.status")
         ref = getattr(self.controller, "reference", None)

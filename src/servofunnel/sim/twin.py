@@ -45,7 +45,9 @@ class BenchTwin:
     """
 
     def __init__(self, bench: Any, rate: float, *, substeps: int | None = None):
-        self._sim = Simulator(bench, None, rate, substeps=substeps, divergence_limit=math.inf)
+        self._sim = Simulator(
+            bench, None, rate, substeps=substeps, divergence_limit=math.inf, command_limit=math.inf
+        )
         self.dt = self._sim.dt
         self.model = bench.model
         names = self._sim.layout.names
