@@ -446,10 +446,10 @@ def test_ctrl_c_while_the_package_loads_is_one_line():
         _, err = p.communicate(timeout=120)
         assert "Traceback" not in err, (moment, err)
         if p.returncode == -signal.SIGINT:
-            # the signal came before the interpreter had installed its SIGINT handler (a
-            # loaded machine can delay start-up past the earliest moment): the default
-            # action, silent; nothing of servofunnel ran
-            assert err == "", (moment, err)
+            # the default action: the signal came before the interpreter had installed its
+            # SIGINT handler (a loaded machine can delay start-up past the earliest moment)
+            # or after finalisation removed it (the work was done: its one line is there)
+            assert err in ("", "combined_P6_1kHz: valid\n"), (moment, err)
             continue
         assert p.returncode in (0, 130), (moment, p.returncode, err)
         if p.returncode == 130:
@@ -517,3 +517,37 @@ def test_out_through_a_symlink_writes_where_it_points(tmp_path, capsys):
         )
         assert code == 0, err
     assert (tmp_path / "link").is_symlink() and check_complete(real) is None
+
+
+def test_an_import_error_caused_by_ctrl_c_is_an_interrupt(monkeypatch, capsys):
+    """numpy turns a KeyboardInterrupt inside its import into an ImportError (seen under
+    load: 'PyCapsule_Import could not import module "datetime"'): once a Ctrl-C was
+    recorded, the launcher reports an interrupt (one line, 130); without one, the error is
+    not hidden."""
+    import servofunnel_launcher as launcher
+
+    def failing_import(name, *args, **kw):
+        if name == "servofunnel.cli.main":
+            try:
+                launcher._on_sigint(signal.SIGINT, None)
+            except KeyboardInterrupt:
+                raise ImportError('PyCapsule_Import could not import module "datetime"') from None
+        return real_import(name, *args, **kw)
+
+    import builtins
+
+    real_import = builtins.__import__
+    monkeypatch.setattr(launcher, "_interrupted", False)
+    monkeypatch.setattr(builtins, "__import__", failing_import)
+    assert launcher.main() == 130
+    assert capsys.readouterr().err == "servofunnel: interrupted\n"
+    monkeypatch.setattr(launcher, "_interrupted", False)
+
+    def plain_failure(name, *args, **kw):
+        if name == "servofunnel.cli.main":
+            raise ImportError("a real import error")
+        return real_import(name, *args, **kw)
+
+    monkeypatch.setattr(builtins, "__import__", plain_failure)
+    with pytest.raises(ImportError, match="a real import error"):
+        launcher.main()
