@@ -244,6 +244,7 @@ class Simulator:
         if command_limit is not None and not float(command_limit) > 0:
             raise ValueError(f"command_limit must be > 0, got {command_limit!r}")
         self.command_limit = command_limit
+        self._limits = (math.inf, math.inf)  # (output, command) of the last run's P
         self.stop_on_exit = bool(stop_on_exit)
         if not max_memory > 0:
             raise ValueError(f"max_memory must be > 0 bytes, got {max_memory!r}")
@@ -627,7 +628,8 @@ class Simulator:
         limit = self.divergence_limit
         P[lay.p_slices["limit"]] = limit if limit is not None else 1e3 * (1.0 + y_ref_max)
         P[lay.p_slices["u_limit"]] = self._command_limit()
-        self._P_limit = float(P[lay.p_slices["limit"]][0])
+        # what the run's "diverged" event reports against
+        self._limits = (float(P[lay.p_slices["limit"]][0]), float(P[lay.p_slices["u_limit"]][0]))
         return P
 
     def _command_limit(self) -> float:
@@ -904,8 +906,8 @@ class Simulator:
         if status == "diverged" and len(t):
             yt = np.max(np.abs(np.atleast_2d(signals["y_true"].T).T[-1]))
             uk = np.max(np.abs(np.atleast_2d(signals["u"].T).T[-1])) if "u" in signals else 0.0
-            u_limit = self._command_limit()
-            if uk > u_limit and not yt > getattr(self, "_P_limit", math.inf):
+            y_limit, u_limit = self._limits
+            if uk > u_limit and not yt > y_limit:
                 msg = (
                     f"|u| = {uk:.6g} exceeded the command limit {u_limit:.6g} at t = "
                     f"{t[-1]:.6g} s (the controller diverged; the actuator saturates)"
