@@ -17,9 +17,9 @@ command line, and never logged.
 
 **Cost.** HMAC is computed from two SHA-256 states prepared once (the key's inner and outer
 pads, RFC 2104; the inner one of the run already fed with both nonces), so a tag costs two
-state copies, two updates and two digests in OpenSSL (about 0.7 us on the development VM,
-against 1.2 us for ``hmac.new(...).copy()`` and 1.6 us for the one-shot ``hmac.digest``;
-``benchmarks/bench_rt.py`` measures it). Tags are compared with
+state copies, two updates and two digests in OpenSSL (0.9-1.3 us on the 2-core development
+VM, against 1.75 us for ``hmac.new(...).copy()`` and 2.6 us for the one-shot ``hmac.digest``
+in the same run of ``benchmarks/bench_rt.py --auth-only``, which measures it). Tags are compared with
 :func:`hmac.compare_digest` (constant time).
 """
 
