@@ -19,8 +19,8 @@ command line, and never logged.
 pads, RFC 2104; the inner one of the run already fed with both nonces), so a tag costs two
 state copies, two updates and two digests in OpenSSL (0.9-1.3 us on the 2-core development
 VM, against 1.75 us for ``hmac.new(...).copy()`` and 2.6 us for the one-shot ``hmac.digest``
-in the same run of ``benchmarks/bench_rt.py --auth-only``, which measures it). Tags are compared with
-:func:`hmac.compare_digest` (constant time).
+in the same run of ``benchmarks/bench_rt.py --auth-only``, which measures it). Tags are
+compared with :func:`hmac.compare_digest` (constant time).
 """
 
 from __future__ import annotations
