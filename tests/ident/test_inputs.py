@@ -178,3 +178,33 @@ def test_exact_and_quasi_newton_hessians_agree():
     for name in ("k", "d"):  # the same optimum to a small fraction of the standard error
         assert abs(a.estimates[name] - b.estimates[name]) <= 0.2 * a.std_error[name]
     assert a.estimates["k"] == pytest.approx(36.0, rel=2e-3)
+
+
+def test_fit_leaves_nothing_in_the_working_directory(tmp_path, monkeypatch):
+    """CasADi's JIT writes its generated code into the working directory; none stays."""
+    from servofunnel.ident import identify
+
+    log = _short_log()
+    monkeypatch.chdir(tmp_path)
+    res = identify([log], "k", smoothing=0.01, figure=False)
+    assert res.estimates["k"] == pytest.approx(36.0, rel=2e-3)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_fit_in_a_read_only_working_directory(tmp_path, monkeypatch):
+    """Where CasADi cannot write its code, the fit runs uncompiled (warned), same optimum."""
+    import os
+
+    from servofunnel.ident import identify
+
+    log = _short_log()
+    monkeypatch.chdir(tmp_path)
+    compiled = identify([log], "k", smoothing=0.01, figure=False)
+    real_access = os.access
+    monkeypatch.setattr(
+        os, "access", lambda p, mode, **kw: False if mode == os.W_OK else real_access(p, mode)
+    )
+    with pytest.warns(RuntimeWarning, match="not writable.*not compiled"):
+        plain = identify([log], "k", smoothing=0.01, figure=False)
+    assert plain.estimates["k"] == pytest.approx(compiled.estimates["k"], rel=1e-8)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []

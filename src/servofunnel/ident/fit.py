@@ -21,10 +21,13 @@ as not identifiable from these runs.
 from __future__ import annotations
 
 import atexit
+import contextlib
 import functools
 import os
 import shutil
 import tempfile
+import threading
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -38,6 +41,9 @@ from servofunnel.ident.params import ParamSpec, bench_key
 __all__ = ["SINGULAR", "FitOutcome", "Problem"]
 
 
+_JIT_LOCK = threading.Lock()
+
+
 @functools.cache
 def _jit_dir() -> str:
     """A private directory for CasADi's JIT files (its default is the working directory),
@@ -45,6 +51,40 @@ def _jit_dir() -> str:
     d = tempfile.mkdtemp(prefix="servofunnel-jit-")
     atexit.register(shutil.rmtree, d, True)
     return d + os.sep
+
+
+def _nlpsol(name: str, nlp: dict, opts: dict) -> ca.Function:
+    """``casadi.nlpsol`` that leaves nothing in the working directory.
+
+    With ``jit`` and the shell compiler, CasADi 3.8 creates its temporary source file in
+    ``jit_options["directory"]`` but writes (and compiles) the generated code under the same
+    name in the *working directory*, and never removes that copy (only the empty file in
+    the directory). Each copy is removed here once the solver is built. Where the working
+    directory is not writable, the JIT is impossible: the solver is built without it
+    (CasADi's virtual machine, slower solves, identical results up to rounding), with a
+    :class:`RuntimeWarning`.
+    """
+    if not opts.get("jit"):
+        return ca.nlpsol(name, "ipopt", nlp, opts)
+    if not os.access(os.getcwd(), os.W_OK):
+        warnings.warn(
+            f"the working directory {os.getcwd()} is not writable, where CasADi writes its "
+            "generated code: the fit's functions are not compiled (slower solves)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        plain = {k: v for k, v in opts.items() if k not in ("jit", "compiler", "jit_options")}
+        return ca.nlpsol(name, "ipopt", nlp, plain)
+    d = opts["jit_options"]["directory"]
+    with _JIT_LOCK:  # one build at a time: the new files in ``d`` are this build's
+        before = set(os.listdir(d))
+        try:
+            return ca.nlpsol(name, "ipopt", nlp, opts)
+        finally:
+            for f in set(os.listdir(d)) - before:
+                if f.startswith("jit_") and f.endswith(".c"):
+                    with contextlib.suppress(OSError):
+                        os.remove(f)  # CasADi's copy in the working directory
 
 #: relative eigenvalue of the normalised Fisher information below which it is near-singular
 SINGULAR = 1e-8
@@ -208,7 +248,7 @@ class Problem:
             opts["hess_lag"] = ca.Function(
                 "nlp_hess_l", [w, p, lam_f, lam_g], [H], ["x", "p", "lam_f", "lam_g"], ["hess"]
             )
-        self.solver = ca.nlpsol("ident", "ipopt", {"x": w, "f": f, "g": g, "p": p}, opts)
+        self.solver = _nlpsol("ident", {"x": w, "f": f, "g": g, "p": p}, opts)
         self.n_g = int(g.numel())
         self.lbw = np.concatenate(
             [np.array([s.lower for s in specs]) / self.scale, np.full(nx * J, -np.inf)]
