@@ -143,6 +143,11 @@ def test_unexportable_parts_are_refused():
     exp = load_experiment("combined_P6_1kHz", [])
     with pytest.raises(ExportError, match="--prefix"):
         export_controller(build_controller(exp.config), "/nonexistent/x", prefix="9bad")
+    # the held-input feedforward has no C step online (not "no symbolic reference")
+    online_held = ["controller.feedforward.mode=online", "controller.feedforward.method=held"]
+    exp = load_experiment("combined_P6_1kHz", online_held)
+    with pytest.raises(ExportError, match=r"HeldInputFeedforward solved online.*as a table"):
+        export_controller(build_controller(exp.config), "/nonexistent/x")
 
 
 def _make(directory, *args):

@@ -25,6 +25,7 @@ import casadi as ca
 import numpy as np
 
 from servofunnel.core.feedback.funnel import ConstantFunnel, ExponentialFunnel
+from servofunnel.core.feedforward import ServoConstraintFeedforward
 from servofunnel.core.protocols import expand_names
 from servofunnel.core.twodof import LOG_FIELDS, TwoDOFController
 from servofunnel.errors import UserError
@@ -255,6 +256,12 @@ def controller_spec(
     ffw, fb = ctrl.feedforward, ctrl.feedback
     m = ctrl.m
     online = ffw is not None and hasattr(ffw, "solve")
+    if online and not isinstance(ffw, ServoConstraintFeedforward):
+        raise ExportError(
+            f"feedforward: a {type(ffw).__name__} solved online has no exported C step; "
+            "export its solution as a table (controller.feedforward.mode = \"table\", or a "
+            "FeedforwardTable in the API)"
+        )
     if online:
         if dt is not None and not math.isclose(float(dt), ffw.dt, rel_tol=1e-12):
             raise ExportError(f"dt: the online feedforward has dt = {ffw.dt}, got {dt}")
