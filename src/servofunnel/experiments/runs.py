@@ -27,6 +27,7 @@ import errno
 import math
 import os
 import shutil
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -298,19 +299,92 @@ def write_run(res: Result, target: Path, *, name: str, figure: bool = True) -> N
         raise
 
 
-def _draw(res: Result, name: str, path: Path) -> None:
-    import matplotlib
+_FIGURE_DPI = 110
+_PNG_OPTIONS: dict[str, Any] = {"pil_kwargs": {"compress_level": 1}}
+"""zlib level 1: the same pixels as the default level 6, about 15 % larger files, half the
+encoding time."""
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+_figure_lock = threading.Lock()
+_figures: dict[tuple[int, int], Any] = {}
+"""One run figure per (process, panel count), reused: see :func:`_run_figure`."""
 
-    fig = res.plot()
-    fig.suptitle(f"{name}: {res.status}")
-    try:
-        with atomic_writer(path) as fh:
-            fig.savefig(fh, dpi=110, format="png")
-    finally:
-        plt.close(fig)
+
+def _clean_axes(fig: Any) -> None:
+    """Remove everything :meth:`Result.plot` adds, keeping the axes, their ticks and scales."""
+    from matplotlib.transforms import Bbox
+
+    if fig._suptitle is not None:
+        fig._suptitle.set_text("")
+    for ax in fig.axes:
+        for art in (*ax.lines, *ax.collections, *ax.patches, *ax.texts, *ax.images):
+            art.remove()
+        if ax.legend_ is not None:
+            ax.legend_.remove()
+        ax.set_prop_cycle(None)
+        ax.relim()
+        # the limits of a new axes: an axes left without data keeps them, as a new one does
+        ax.viewLim.set_points(Bbox.unit().get_points())
+        ax.set_autoscalex_on(True)
+        ax.set_autoscaley_on(True)
+        ax.set_title("")
+        ax.set_title("", loc="left")
+        ax.set_title("", loc="right")
+        ax.set_xlabel("")
+        ax.set_ylabel("")
+
+
+def _run_figure(panels: int) -> Any:
+    """An empty figure of ``panels`` stacked axes sharing x, the one this process reuses.
+
+    A new figure costs about a third of drawing a run (axes, their ticks and text objects
+    are created, then laid out once more when drawn); emptying the previous one keeps all of
+    that. The figure is built like the one :meth:`Result.plot` makes without ``axes``
+    (same size, ``sharex``), outside pyplot so no ``plt.close("all")`` can take it away, and
+    it is drawn to the same pixels (``tests/experiments/test_run_figure.py``).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    key = (os.getpid(), panels)
+    fig = _figures.get(key)
+    if fig is None:
+        _figures.clear()  # a forked child drops its parent's figures
+        fig = Figure(figsize=(8, 2.4 * panels))
+        FigureCanvasAgg(fig)
+        fig.subplots(panels, 1, sharex=True, squeeze=False)
+        _figures[key] = fig
+    else:
+        _clean_axes(fig)
+    return fig
+
+
+def _draw(res: Result, name: str, path: str | os.PathLike[str]) -> None:
+    """Write a run's ``figure.png`` (:meth:`Result.plot` titled ``name: status``), atomically.
+
+    The figure and its axes are reused from the previous call in this process (emptied,
+    then drawn by :meth:`Result.plot` on them): the pixels equal those of a new figure from
+    :meth:`Result.plot`, for about 30 % less time per run.
+
+    Parameters
+    ----------
+    res : Result
+        The run.
+    name : str
+        The run's name (figure title).
+    path : str or os.PathLike
+        The PNG file to write.
+    """
+    panels = len(Result._DEFAULT_PANELS)
+    with _figure_lock:
+        fig = _run_figure(panels)
+        try:
+            res.plot(axes=fig.axes)
+            fig.suptitle(f"{name}: {res.status}")
+            with atomic_writer(path) as fh:
+                fig.savefig(fh, dpi=_FIGURE_DPI, format="png", **_PNG_OPTIONS)
+        except BaseException:
+            _figures.pop((os.getpid(), panels), None)  # half drawn: never reused
+            raise
 
 
 # ---------------------------------------------------------------------------- show
