@@ -778,10 +778,51 @@ class SampledController(Controller):
             flags = self._fast(t)
         else:
             flags = self._run_vm(t)
+        return self._finish(t, flags)
+
+    def _finish(self, t: float, flags: int) -> np.ndarray:
+        """The end of :meth:`step` after the kernel call that returned ``flags``.
+
+        Also called by a caller that ran the compiled step itself (:meth:`c_step`), so
+        that the same errors are raised and the same state is kept.
+
+        Parameters
+        ----------
+        t : float
+            The sample instant the kernel was called with.
+        flags : int
+            What the kernel returned.
+
+        Returns
+        -------
+        numpy.ndarray
+            ``u`` (as :meth:`step`).
+        """
         if flags:
             self._flags(t, flags)
         self._first = False
         return self._u
+
+    def c_step(self) -> tuple[int, int, int, int] | None:
+        """The compiled step as raw addresses, for a caller in C (the real-time fast path).
+
+        ``step(ctx, t)`` (``int (*)(void*, double)``) does all of :meth:`step` after ``y``
+        is copied into the input buffer; a non-zero result must be handed to
+        :meth:`_finish` (which raises or handles it as :meth:`step` would). Only when
+        nothing runs in Python per step (no runtime signal filled in Python).
+
+        Returns
+        -------
+        tuple of (int, int, int, int) or None
+            ``(step, ctx, y, u)``: the function, its context argument, the ``y`` input and
+            the ``u`` output buffers' addresses; None without a compiled step (or before
+            :meth:`reset`).
+        """
+        fast = self._fast
+        if not self._ready or self._runtime or fast is None or not hasattr(fast, "func"):
+            return None
+        fn = ctypes.cast(fast.func, ctypes.c_void_p).value
+        return fn, int(fast.args[0]), self._y.ctypes.data, self._u.ctypes.data
 
     def _run_vm(self, t: float) -> int:
         if not (math.isfinite(t) and np.isfinite(self._y).all()):
