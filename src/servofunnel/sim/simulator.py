@@ -110,6 +110,17 @@ int sf_run(long long N, const double* t, double* x, long long nx, const double* 
 _STOP_FLAGS = ("outside", "diverged")
 
 
+def _inline(fn: ca.Function, *args: ca.MX) -> list[ca.MX]:
+    """Call a block's function with its body inlined into the composed MX graph.
+
+    The generated code then has no call, argument pointers or copies of inputs and
+    outputs at this level (about a sixth of a warm run's compiled loop); functions the
+    body itself calls (e.g. the plant's substep branch) stay calls. The operations and
+    their order are the block's own: results are bit-identical to the plain call.
+    """
+    return fn.call(list(args), True, False)
+
+
 def _group(names: tuple[str, ...], log: np.ndarray) -> dict[str, np.ndarray]:
     """Regroup flat log rows ``a``, ``b[0]``, ``b[1]`` into named signals, without copies.
 
@@ -316,20 +327,24 @@ class Simulator:
 
         xp = part(X, "plant", x_sl)
         qv = xp[: 2 * n]
-        xs_next, y, ls = sensor.fn(
+        xs_next, y, ls = _inline(
+            sensor.fn,
             t, part(X, "sensor", x_sl), qv, part(W, "sensor", w_sl), part(P, "sensor", p_sl)
         )
-        y_true = model.functions["h"](qv[:n], qv[n:], part(P, "model", p_sl))
+        y_true = _inline(model.functions["h"], qv[:n], qv[n:], part(P, "model", p_sl))[0]
 
         def rest(u, xc_next, lc):
-            xa_next, tau, la = actuator.fn(
+            xa_next, tau, la = _inline(
+                actuator.fn,
                 t,
                 part(X, "actuator", x_sl),
                 u,
                 part(W, "actuator", w_sl),
                 part(P, "actuator", p_sl),
             )
-            xp_next, _, lp = plant.fn(t, xp, tau, part(W, "plant", w_sl), part(P, "plant", p_sl))
+            xp_next, _, lp = _inline(
+                plant.fn, t, xp, tau, part(W, "plant", w_sl), part(P, "plant", p_sl)
+            )
             parts = [xp_next, xs_next]
             if ctrl is not None:
                 parts.append(xc_next)
@@ -356,7 +371,8 @@ class Simulator:
             + ("diverged",)
         )
         if ctrl is not None:
-            xc_next, u, lc = ctrl.fn(
+            xc_next, u, lc = _inline(
+                ctrl.fn,
                 t,
                 part(X, "controller", x_sl),
                 y,

@@ -407,11 +407,12 @@ class Plant:
         # the parts ths h and (1 - ths) h, as fractions of h (see ButcherTable.step)
         qB, vB, _, JB, _, _, _ = self._phase(q, v, tau, pm, pf, h, force_stop=fstop, frac=ths)
         qC, vC, stC, JC, _, _, _ = self._phase(qB, vB, tau, pm, pf, h, frac=1.0 - ths)
-        fBC = ca.Function(
-            "plant_split",
-            [q, v, tau, pm, pfs, h, ths, firsts],
-            [ca.cse(ca.vertcat(qC, vC, stC, JB + JC))],
-        )
+        # both branches are SX functions of the same arguments (the slip phase's output
+        # ``A`` unused by the split): no MX wrapper copying inputs and outputs
+        A = ca.SX.sym("slip", outA[0].numel())
+        args = [q, v, tau, pm, pfs, h, A, ths, firsts]
+        keep = ca.Function("plant_keep", args, [A])
+        split = ca.Function("plant_split", args, [ca.cse(ca.vertcat(qC, vC, stC, JB + JC))])
         Q, V = ca.MX.sym("q", n), ca.MX.sym("v", n)
         T, PM, PF = ca.MX.sym("tau", m), ca.MX.sym("pm", pm.numel()), ca.MX.sym("pf", 4 * nf)
         H = ca.MX.sym("h")
@@ -419,10 +420,6 @@ class Plant:
         # the branch is a conditional *function* of the slip phase's outputs, so the slip
         # phase is evaluated once (a short-circuit ``if_else`` of expressions would
         # re-evaluate it inside the chosen branch)
-        A = ca.MX.sym("slip", outA.numel())
-        args = [Q, V, T, PM, PF, H, A, ca.MX.sym("th"), ca.MX.sym("first", nf)]
-        keep = ca.Function("plant_keep", args, [A])
-        split = ca.Function("plant_do_split", args, [fBC(*args[:6], *args[7:])])
         branch = ca.Function.conditional("plant_branch", [keep], split)
         out = branch(anyM, Q, V, T, PM, PF, H, outA, thM, firstM)
         return ca.Function("plant_substep", [Q, V, T, PM, PF, H], [out])
@@ -542,7 +539,7 @@ class Plant:
         q, v, stuck = x[:n], x[n : 2 * n], x[2 * n :]
         J = ca.MX.zeros(nf)
         for k in range(ns):
-            out = sub(q, v, inp[k * m : (k + 1) * m], pm, pf, h)
+            out = sub.call([q, v, inp[k * m : (k + 1) * m], pm, pf, h], True, False)[0]
             q, v = out[:n], out[n : 2 * n]
             stuck, J = out[2 * n : 2 * n + nf], J + out[2 * n + nf :]
         return ca.Function(
