@@ -211,6 +211,20 @@ def _cross_check(cfg: dict, max_memory: float = DEFAULT_MAX_MEMORY) -> None:
     ffw = cfg["controller"]["feedforward"]
     if ffw is not None and ffw["mode"] == "online" and ffw["table_rate"] is not None:
         raise ConfigError("controller.feedforward.table_rate", "applies to mode = 'table' only")
+    if ffw is not None and ffw["method"] != "held":
+        for key, neutral in (("held_method", "auto"), ("compensate", "none")):
+            if ffw[key] != neutral:
+                raise ConfigError(
+                    f"controller.feedforward.{key}",
+                    f"applies to method = 'held' only, got method = {ffw['method']!r}",
+                )
+    if ffw is not None and ffw["compensate"] == "bench" and bench.get("current_loop_hz"):
+        raise ConfigError(
+            "controller.feedforward.compensate",
+            "'bench' compensates a first-order lag (bench.lag) and a delay (bench.delay); "
+            f"bench.current_loop_hz = {bench['current_loop_hz']:g} (a second-order current "
+            "loop) is not modelled",
+        )
     if ffw is not None and ffw["method"] == "held":
         if ffw["mode"] == "stable_inversion":
             raise ConfigError(
@@ -427,11 +441,25 @@ def build_bench(cfg: dict):
     return BENCH_PRESETS[cfg["bench"]["preset"]](cfg)
 
 
-def _solver(f: dict, nominal: Any, ref: Reference, rate: float) -> Any:
+def _held_actuator(f: dict, cfg: dict) -> dict:
+    """``delay`` and ``lag`` of :class:`HeldInputFeedforward` for ``compensate``."""
+    if f["compensate"] != "bench":
+        return {}
+    b = cfg["bench"]
+    return {"delay": int(b["delay"]), "lag": float(b["lag"]) or None}
+
+
+def _solver(f: dict, nominal: Any, ref: Reference, rate: float, cfg: dict) -> Any:
     try:
         if f["method"] == "held":
             return HeldInputFeedforward(
-                nominal, ref, 1.0 / rate, max_iter=f["max_iter"], tol=f["tol"]
+                nominal,
+                ref,
+                1.0 / rate,
+                method=None if f["held_method"] == "auto" else f["held_method"],
+                max_iter=f["max_iter"],
+                tol=f["tol"],
+                **_held_actuator(f, cfg),
             )
         return ServoConstraintFeedforward(
             nominal, ref, 1.0 / rate, method=f["method"], max_iter=f["max_iter"], tol=f["tol"]
@@ -443,16 +471,17 @@ def _solver(f: dict, nominal: Any, ref: Reference, rate: float) -> Any:
     except ValueError as exc:  # held: a reference without the derivatives it needs, ...
         if f["method"] != "held":
             raise
-        raise ConfigError("controller.feedforward.method", f"'held': {exc}") from None
+        key = "held_method" if f["held_method"] != "auto" else "method"
+        raise ConfigError(f"controller.feedforward.{key}", f"'held': {exc}") from None
 
 
 def _online_ffw(f: dict, nominal: Any, ref: Reference, cfg: dict) -> Any:
-    return _solver(f, nominal, ref, float(cfg["rate"]))
+    return _solver(f, nominal, ref, float(cfg["rate"]), cfg)
 
 
 def _table_ffw(f: dict, nominal: Any, ref: Reference, cfg: dict) -> Any:
     table_rate = f["table_rate"] or float(cfg["rate"])
-    solver = _solver(f, nominal, ref, table_rate)
+    solver = _solver(f, nominal, ref, table_rate, cfg)
     try:
         traj = solver.solve(float(cfg["duration"]) + 2.0 / table_rate)
     except NewtonFailure as exc:

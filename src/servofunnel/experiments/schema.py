@@ -190,7 +190,24 @@ _FEEDFORWARD = Section(
             doc="euler, bdf2: the servo-constraint DAE's discretisation; held: the held-input "
             "feedforward (servofunnel.core.feedforward.HeldInputFeedforward: exact at relative "
             "degree 1, the continuous inverse at each sample's midpoint above; modes online "
-            "and table)",
+            "and table; its variant: held_method)",
+        ),
+        "held_method": Field(
+            str,
+            "auto",
+            choices=("auto", "exact", "midpoint", "midpoint4"),
+            doc="with method = 'held' only: auto (exact at relative degree 1, midpoint above), "
+            "exact (relative degree 1), midpoint (second order), midpoint4 (fourth order, "
+            "relative degree >= 2, reference derivatives up to r + 2)",
+        ),
+        "compensate": Field(
+            str,
+            "none",
+            choices=("none", "bench"),
+            doc="with method = 'held' only: bench = the feedforward knows the actuator's "
+            "bench.delay (sent d samples ahead) and first-order bench.lag (inverted: the "
+            "command that, through the lag, delivers the held input); not with "
+            "bench.current_loop_hz",
         ),
         "table_rate": Field(float, None, gt=0, doc="Hz, rate of the lookup table (default: rate)"),
         "interpolation": Field(str, "hold", choices=("hold", "linear"), doc="table read-out"),

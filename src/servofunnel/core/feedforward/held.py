@@ -73,6 +73,41 @@ by one of three methods.
     substeps > 2.5`` (RK4's stability limit is 2.79) is refused. Why not the
     servo-constraint DAE by BDF2 on the shifted grid: its ``O(dt^2)`` input error at 1 kHz
     (``3.7e-5`` N m on the middle of the three-mass chain) would be the limit.
+
+The actuator: ``delay`` and ``lag`` (a bench's command path)
+    A sampled bench delays the command by ``d`` whole samples (the command sent at ``t_k``
+    acts over ``[t_{k+d}, t_{k+d+1})``) and lags it by a first-order lag ``T tau' = w -
+    tau`` from the held command ``w`` to the model input ``tau``. With ``delay=d`` the
+    solver runs ``d`` samples ahead: the command sent at ``t_k`` is the held value of
+    interval ``k + d`` (the reference is read ``d`` samples ahead; the first ``d`` values,
+    for the intervals before the first command arrives, are dropped, so a start away from
+    rest, ``u0 != 0``, leaves a transient of ``d`` samples). The lag is part of the plant
+    the held value is computed for:
+
+    * ``"exact"`` (relative degree 1): the lag state ``tau`` joins the model's, solved in
+      closed form over each RK4 substep (``tau(s) = w + (tau_0 - w) exp(-s/T)``, the
+      model integrated with that input; default ``h <= T / 4``), so the Newton residual
+      lands the lagged model on ``y_ref(t_{k+1})``: the exact held-input discrete
+      equivalent of model and lag. The command now has relative degree 2 and the held
+      inverse one more pole, the lag's sampling zero ``z_0 = -(1 - e^{-x} - x e^{-x}) /
+      (x - 1 + e^{-x})``, ``x = dt / T`` (the zero of the hold-equivalent of ``1 / (s (T s
+      + 1))``; measured on the torsional velocity with ``T = 0.16`` ms: ``-0.188`` at 1
+      kHz, ``-0.812`` at 10 kHz, ``-> -1`` from inside as ``dt / T -> 0``): inside the
+      unit circle for every ``dt``, so the exact inverse stays stable, with an
+      alternating mode that decays by ``|z_0|`` per sample.
+    * ``"midpoint"``, ``"midpoint4"``: the lag is inverted exactly on the continuous
+      inverse, ``w_c = u_c + T du_c/dt`` (``du_c/dt`` along the inverse model, with
+      ``y_ref^{(r+1)}``), and ``w_c`` is held at the midpoints: the midpoint argument
+      above, applied to model and lag (relative degree ``r + 1``), gives ``O(dt^2)``.
+      Measured with ``T = 0.16`` ms, ``d = 1`` (exact hold of the linear model and lag, 4,
+      2, 1, 0.5 ms): torsional angle order 2.00 (6.3e-7 rad at 1 ms), three-mass load
+      velocity 2.00 (3.9e-7 rad/s). ``"midpoint4"``'s correction ``dt^2 / 24 y_ref''`` is
+      that of the lag-free hold; it also holds with a lag at ``dt << T`` and ``dt >> T``
+      (the chain ``1/(s^r (T s + 1))``, ``r >= 2``: the coefficient is 1/24 to 3e-3), but
+      not exactly between, so with ``dt ~ T`` the order falls below 4: measured 8.6e-8,
+      1.6e-8, 2.3e-9, 2.3e-10 rad (torsional angle, 4 .. 0.5 ms), 100 to 700 times below
+      ``"midpoint"``, order 2.4 to 3.4. (A ``"midpoint"`` hold at relative degree 1 with
+      a lag: order 2.8 over 4 .. 0.5 ms; ``"exact"`` is the default there.)
 """
 
 from __future__ import annotations
@@ -88,7 +123,11 @@ from servofunnel.core.feedforward.arguments import (
     grid_steps,
     positive,
 )
-from servofunnel.core.feedforward.held_inverse import CorrectedReference, inverse_functions
+from servofunnel.core.feedforward.held_inverse import (
+    CorrectedReference,
+    held_flow,
+    inverse_functions,
+)
 from servofunnel.core.feedforward.initial_values import InitialValueProblem
 from servofunnel.core.feedforward.newton import NewtonFailure, at_floor
 from servofunnel.core.feedforward.residual import lie_structure
@@ -108,25 +147,6 @@ _RK4_LIMIT = 2.5
 _RK4_ACCURATE = 0.1
 
 
-def _rk4_flow(model: MultibodyModel, substeps: int) -> tuple[ca.SX, ...]:
-    """Symbolic ``x_{k+1} = Phi_dt(x_k, u)`` by ``substeps`` RK4 steps, and its symbols."""
-    n, m = model.n, model.m
-    x = ca.SX.sym("x", 2 * n)
-    u = ca.SX.sym("u", m)
-    dt = ca.SX.sym("dt")
-    p = ca.SX.sym("p", model.sym.p.numel())
-    ode = model.functions["ode"]
-    h = dt / substeps
-    xs = x
-    for _ in range(substeps):
-        k1 = ode(xs, u, p)
-        k2 = ode(xs + 0.5 * h * k1, u, p)
-        k3 = ode(xs + 0.5 * h * k2, u, p)
-        k4 = ode(xs + h * k3, u, p)
-        xs = xs + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return x, u, dt, p, xs
-
-
 class HeldInputFeedforward:
     """Feedforward whose held input makes the continuous nominal model track ``y_ref``.
 
@@ -136,7 +156,8 @@ class HeldInputFeedforward:
     ``"exact"``, relative degree 1, lands on ``y_ref(t_{k+1})`` to the integrator's error;
     ``"midpoint"``, any relative degree, the continuous inverse input at ``t_k + dt/2``,
     held tracking error ``O(dt^2)``; ``"midpoint4"``, ``r >= 2``, the same for a corrected
-    reference, ``O(dt^4)``.
+    reference, ``O(dt^4)``. ``delay`` and ``lag`` make it compute the command for an
+    actuator that delays and lags it.
 
     Parameters
     ----------
@@ -176,6 +197,15 @@ class HeldInputFeedforward:
         An output with unstable zero dynamics at the initial point is refused
         (:class:`~servofunnel.core.feedforward.wellposed.UnstableZeroDynamics`: the
         forward inverse diverges) unless ``"allow"``.
+    delay : int
+        The actuator's transport delay in whole samples, ``>= 0``: :meth:`step` at
+        ``t_n`` returns the value held over ``[t_{n+d}, t_{n+d+1})`` (module docstring).
+    lag : float, optional
+        Time constant ``T`` in s (``>= 0``; ``0`` or ``None``: none) of a first-order lag
+        ``T tau' = w - tau`` between the command ``w`` and the model input ``tau``; the
+        command is computed through it (module docstring). With a lag ``"midpoint"``
+        needs reference derivatives up to ``r + 1`` (``"midpoint4"``: ``r + 3``), and
+        ``"exact"``'s default ``substeps`` is ``max(4, ceil(4 dt / T))``.
 
     Attributes
     ----------
@@ -187,6 +217,10 @@ class HeldInputFeedforward:
         Per output.
     zero_dynamics : numpy.ndarray or None
         The zero-dynamics eigenvalues at the initial point (``None`` with ``"allow"``).
+    delay : int
+        The actuator delay compensated, samples.
+    lag : float or None
+        The actuator lag compensated, s.
 
     Raises
     ------
@@ -212,6 +246,8 @@ class HeldInputFeedforward:
         x0=None,
         t0: float = 0.0,
         unstable_zero_dynamics: str = "raise",
+        delay: int = 0,
+        lag: float | None = None,
     ):
         check_square(model, reference)
         self.dt = positive(dt, "dt")
@@ -229,6 +265,15 @@ class HeldInputFeedforward:
                 continue
             if isinstance(val, bool) or not isinstance(val, int | np.integer) or val < 1:
                 raise ValueError(f"{name} must be an integer >= 1, got {val!r}")
+        if isinstance(delay, bool) or not isinstance(delay, int | np.integer) or delay < 0:
+            raise ValueError(f"delay must be an integer >= 0 (whole samples), got {delay!r}")
+        self.delay = int(delay)
+        if lag is not None:
+            if isinstance(lag, bool) or not isinstance(lag, int | float | np.floating):
+                raise ValueError(f"lag must be a time constant >= 0 s or None, got {lag!r}")
+            if not (math.isfinite(lag) and lag >= 0):
+                raise ValueError(f"lag must be a time constant >= 0 s or None, got {lag!r}")
+        self.lag = float(lag) if lag else None
         self.t0 = float(t0)
         if not math.isfinite(self.t0):
             raise ValueError(f"t0 must be finite, got {t0}")
@@ -253,7 +298,8 @@ class HeldInputFeedforward:
                 "method 'midpoint4' needs relative degree >= 2 (its correction is that of the "
                 f"midpoint hold at r >= 2), model {model.name} has {lie.relative_degree}"
             )
-        need = {"exact": 0, "midpoint": r, "midpoint4": r + 2}[method]
+        lagged = 1 if self.lag and method != "exact" else 0
+        need = {"exact": 0, "midpoint": r + lagged, "midpoint4": r + 2 + lagged}[method]
         if need > reference.max_order:
             raise ValueError(
                 f"method {method!r} needs reference derivatives up to order {need}, the "
@@ -273,10 +319,10 @@ class HeldInputFeedforward:
         self.substeps = self._choose_substeps(substeps)
         self.reference_compiled = False
         if method == "exact":
-            x, u, dts, p_s, x1 = _rk4_flow(model, self.substeps)
+            x, u, dts, p_s, x1 = held_flow(model, self.substeps, self.lag)
             yr = ca.SX.sym("yr", model.m)
             n = model.n
-            F = model.functions["h"](x1[:n], x1[n:], p_s) - yr
+            F = model.functions["h"](x1[:n], x1[n : 2 * n], p_s) - yr
             args = [u, x, yr, dts, p_s]
             names = ["u", "x", "yr", "dt", "p"]
             res = ca.Function(
@@ -285,7 +331,7 @@ class HeldInputFeedforward:
             self._kernel = compile_functions([res]).kernel("sf_held_res")
         else:
             fns, self.reference_compiled = inverse_functions(
-                model, lie, self._target, self.substeps
+                model, lie, self._target, self.substeps, self.lag, self._lag_substeps(None)
             )
             lib = compile_functions(fns)
             self._inv = lib.kernel("sf_held_inv")
@@ -296,17 +342,27 @@ class HeldInputFeedforward:
             # (output i, derivative order j) of the constraint rows and of the input row
             self._low = [(i, j) for i, ri in enumerate(lie.relative_degree) for j in range(ri)]
             self._top = list(enumerate(lie.relative_degree))
+            self._top1 = [(i, ri + 1) for i, ri in self._top]
             self._no_y = np.zeros((2 * self.substeps + 1, model.m))
             self._no_low = np.zeros(len(self._low))
             self._no_top = np.zeros(model.m)
         self.m = model.m
-        self._x = np.zeros(2 * model.n)
+        self._x = np.zeros(2 * model.n + (model.m if self.lag and method == "exact" else 0))
         self.reset()
+
+    def _lag_substeps(self, substeps: int | None) -> int:
+        """RK4 steps per sample of the model through the lag: ``h <= T / 4`` by default."""
+        if substeps is not None:
+            return int(substeps)
+        base = 4 if self.method == "exact" else self.substeps
+        if not self.lag:
+            return base
+        return max(base, math.ceil(4.0 * self.dt / self.lag - 1e-9))
 
     def _choose_substeps(self, substeps: int | None) -> int:
         """The RK4 steps per sample (class docstring), checked against the zero dynamics."""
         if self.method == "exact":
-            return 4 if substeps is None else int(substeps)
+            return self._lag_substeps(substeps)
         z = self.zero_dynamics
         fast = float(np.max(np.abs(z), initial=0.0)) if z is not None and z.size else 0.0
         if substeps is None:
@@ -371,11 +427,14 @@ class HeldInputFeedforward:
         ta, span = self._stage_times(k)
         a, tm = float(ta[0]), float(ta[-1])
         if self.reference_compiled:
-            Y, ylow, ytop = self._no_y, self._no_low, self._no_top
+            Y, ylow, ytop, ytop1 = self._no_y, self._no_low, self._no_top, self._no_top
         else:
             Y = self._ref_rows(ta, self._top)
             ylow = self._ref_rows(np.array([tm]), self._low)[0]
             ytop = Y[-1]
+            ytop1 = (
+                self._ref_rows(np.array([tm]), self._top1)[0] if self.lag else self._no_top
+            )
         (xe,) = self._inv(x, a, span, Y.reshape(-1), self.p)
         xe = np.array(xe, dtype=float).reshape(-1)
         it = 0
@@ -396,7 +455,7 @@ class HeldInputFeedforward:
                 it += 1
                 continue
             raise NewtonFailure(tm, span, it, norm, self.tol, self.max_iter, reason)
-        (u,) = self._ufun(xe, tm, ytop, self.p)
+        (u,) = self._ufun(xe, tm, ytop, ytop1, self.p)
         u = np.array(u, dtype=float).reshape(self.m)
         if not np.all(np.isfinite(u)):
             raise NewtonFailure(
@@ -420,6 +479,10 @@ class HeldInputFeedforward:
     def reset(self, t0: float | None = None) -> None:
         """Restart the online solve at the initial state.
 
+        With a ``delay`` of ``d`` samples the solver is put ``d`` samples ahead: the held
+        values of the first ``d`` intervals are computed and dropped (the actuator applies
+        its empty delay line there).
+
         Parameters
         ----------
         t0 : float, optional
@@ -430,24 +493,47 @@ class HeldInputFeedforward:
         ------
         ValueError
             If ``t0`` differs from the construction's start time.
+        NewtonFailure
+            If one of the ``delay`` samples ahead misses the tolerance.
         """
         if t0 is not None and float(t0) != self.t0:
             raise ValueError(
                 f"HeldInputFeedforward was built for t0 = {self.t0}; got reset(t0={t0})"
             )
-        self._x[:] = np.concatenate([self.q0, self.v0])
+        x0 = [self.q0, self.v0] + ([self.u0] if self.lag and self.method == "exact" else [])
+        self._x[:] = np.concatenate(x0)
         self._u = self.u0.copy()
         self._n = 0
+        self._k = 0
         self._det_prev = self._monitor.det0 if self.method != "exact" else 0.0
         self.last_iterations = 0
+        for _ in range(self.delay):
+            self._inner()
 
     @property
     def t(self) -> float:
         """Time ``t_n`` of the online state."""
         return self.t0 + self._n * self.dt
 
+    def _inner(self) -> np.ndarray:
+        """The held value of interval ``k`` (``d`` ahead of the command time); advance."""
+        if self.method != "exact":
+            u, x1, it, _ = self._midpoint(self._k, self._x)
+        else:
+            t1 = self.t0 + (self._k + 1) * self.dt
+            y1 = np.asarray(self.reference(t1), dtype=float).reshape(self.m)
+            u, x1, it, _ = self._advance(self._x, self._u, y1, t1)
+        self._u, self._x[:] = u, x1
+        self._k += 1
+        self.last_iterations = it
+        return u
+
     def step(self, t: float | None = None) -> np.ndarray:
-        """Solve the sample ``[t_n, t_{n+1})`` and return the held input.
+        """Solve the sample ``[t_n, t_{n+1})`` and return the command to send at ``t_n``.
+
+        Without a delay the command is the value held over ``[t_n, t_{n+1})``; with a
+        delay of ``d`` samples it is the value held over ``[t_{n+d}, t_{n+d+1})``, where
+        the actuator applies it.
 
         Parameters
         ----------
@@ -475,19 +561,12 @@ class HeldInputFeedforward:
                 f"step(t): t = {t!r} does not match the solver's time t_n = {tn!r}; "
                 "call reset() to restart"
             )
-        if self.method != "exact":
-            u, x1, it, _ = self._midpoint(self._n, self._x)
-        else:
-            t1 = self.t0 + (self._n + 1) * self.dt
-            y1 = np.asarray(self.reference(t1), dtype=float).reshape(self.m)
-            u, x1, it, _ = self._advance(self._x, self._u, y1, t1)
-        self._u, self._x[:] = u, x1
+        u = self._inner()
         self._n += 1
-        self.last_iterations = it
         return u.copy()
 
     def solve(self, t_end: float) -> FeedforwardTrajectory:
-        """Held inputs on the grid ``t0 .. t_end`` (``N + 1`` samples).
+        """Commands on the grid ``t0 .. t_end`` (``N + 1`` samples).
 
         Parameters
         ----------
@@ -497,11 +576,13 @@ class HeldInputFeedforward:
         Returns
         -------
         FeedforwardTrajectory
-            ``u[k]`` is held over ``[t_k, t_{k+1})``; ``q``, ``v`` the nominal model's
-            state at ``t_k`` under the held inputs (RK4, ``substeps`` per sample);
+            ``u[k]`` is the command sent at ``t_k``: the value held over ``[t_{k+d},
+            t_{k+d+1})`` (``d`` the delay, 0 by default); ``q``, ``v`` the nominal model's
+            state at ``t_k`` when each held value acts over its interval (through the lag,
+            whose state starts at the initial input; RK4, ``substeps`` per sample);
             ``iterations`` and ``residual`` those of the Newton iteration (``"exact"``) or
-            of the projection (``"midpoint"``); ``method = "held"``, ``formulation =
-            "held-input"`` or ``"held-midpoint"``.
+            of the projection (``"midpoint"``) of the value sent at ``t_k``; ``method =
+            "held"``, ``formulation = "held-input"`` or ``"held-midpoint"``.
 
         Raises
         ------
@@ -513,19 +594,21 @@ class HeldInputFeedforward:
             As :meth:`step`.
         """
         N = grid_steps(t_end, self.t0, self.dt)
-        n, m = self.model.n, self.model.m
+        n, m, d = self.model.n, self.model.m, self.delay
         steps = N + 1
-        t = self.t0 + np.arange(steps + 1) * self.dt
-        X = np.zeros((steps + 1, 2 * n))
-        X[0] = np.concatenate([self.q0, self.v0])
-        U = np.zeros((steps, m))
-        iters = np.zeros(steps, dtype=int)
-        resid = np.zeros(steps)
+        total = steps + d
+        t = self.t0 + np.arange(total + 1) * self.dt
+        lagged = self.lag is not None
+        X = np.zeros((total + 1, 2 * n + (m if lagged else 0)))
+        X[0] = np.concatenate([self.q0, self.v0] + ([self.u0] if lagged else []))
+        U = np.zeros((total, m))
+        iters = np.zeros(total, dtype=int)
+        resid = np.zeros(total)
         if self.method != "exact":
             det_prev, self._det_prev = self._det_prev, self._monitor.det0
-            xi = X[0].copy()
+            xi = X[0, : 2 * n].copy()
             try:
-                for k in range(steps):
+                for k in range(total):
                     U[k], xi, iters[k], resid[k] = self._midpoint(k, xi)
             finally:
                 self._det_prev = det_prev
@@ -533,18 +616,18 @@ class HeldInputFeedforward:
                 (x1,) = self._hold(X[k], U[k], self.dt, self.p)
                 X[k + 1] = x1.reshape(-1)
         else:
-            Y = np.asarray(self.reference(t[1:]), dtype=float).reshape(steps, m)
+            Y = np.asarray(self.reference(t[1:]), dtype=float).reshape(total, m)
             u = self.u0.copy()
-            for k in range(steps):
+            for k in range(total):
                 u, X[k + 1], iters[k], resid[k] = self._advance(X[k], u, Y[k], t[k + 1])
                 U[k] = u
         return FeedforwardTrajectory(
-            t=t[:-1],
-            u=U,
-            q=X[:-1, :n].copy(),
-            v=X[:-1, n:].copy(),
-            iterations=iters,
-            residual=resid,
+            t=t[:steps],
+            u=U[d:].copy(),
+            q=X[:steps, :n].copy(),
+            v=X[:steps, n : 2 * n].copy(),
+            iterations=iters[d:].copy(),
+            residual=resid[d:].copy(),
             converged=np.ones(steps, dtype=bool),
             method="held",
             dt=self.dt,

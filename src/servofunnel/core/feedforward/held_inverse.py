@@ -15,7 +15,56 @@ import numpy as np
 from servofunnel.core.feedforward.residual import LieStructure
 from servofunnel.core.model import MultibodyModel
 
-__all__ = ["CorrectedReference", "inverse_functions"]
+__all__ = ["CorrectedReference", "held_flow", "inverse_functions"]
+
+
+def held_flow(model: MultibodyModel, substeps: int, lag: float | None = None) -> tuple:
+    """Symbolic flow of the model under a held input over ``dt``, optionally through a lag.
+
+    Without ``lag`` the state is ``x = (q, v)`` and ``x_{k+1} = Phi_dt(x_k, u)`` by
+    ``substeps`` classical RK4 steps. With a first-order lag ``T tau' = u - tau`` between
+    the held command ``u`` and the model input ``tau``, the state is ``(q, v, tau)``: over a
+    substep of length ``h`` the lag is solved in closed form, ``tau(s) = u + (tau_0 - u)
+    exp(-s / T)``, and RK4 integrates the model with that input at its stage times ``0, h/2,
+    h``; ``tau`` is advanced exactly.
+
+    Parameters
+    ----------
+    model : MultibodyModel
+        The model.
+    substeps : int
+        RK4 steps per sample, ``>= 1``.
+    lag : float, optional
+        The lag's time constant ``T`` in s (``> 0``), or ``None`` for none.
+
+    Returns
+    -------
+    tuple of casadi.SX
+        ``(x, u, dt, p, x1)``: state, held command, sample period and parameter symbols,
+        and the state after ``dt``.
+    """
+    n, m = model.n, model.m
+    x = ca.SX.sym("x", 2 * n + (m if lag else 0))
+    u = ca.SX.sym("u", m)
+    dt = ca.SX.sym("dt")
+    p = ca.SX.sym("p", model.sym.p.numel())
+    ode = model.functions["ode"]
+    h = dt / substeps
+    xs, tau = x[: 2 * n], x[2 * n :]
+    for _ in range(substeps):
+        if lag:
+            half, full = ca.exp(-0.5 * h / lag), ca.exp(-h / lag)
+            u0, uh, u1 = tau, u + (tau - u) * half, u + (tau - u) * full
+        else:
+            u0 = uh = u1 = u
+        k1 = ode(xs, u0, p)
+        k2 = ode(xs + 0.5 * h * k1, uh, p)
+        k3 = ode(xs + 0.5 * h * k2, uh, p)
+        k4 = ode(xs + h * k3, u1, p)
+        xs = xs + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        if lag:
+            tau = u1
+    return x, u, dt, p, (ca.vertcat(xs, tau) if lag else xs)
 
 
 class CorrectedReference:
@@ -95,7 +144,12 @@ def _rk4_step(f, x, h):
 
 
 def inverse_functions(
-    model: MultibodyModel, lie: LieStructure, reference, substeps: int
+    model: MultibodyModel,
+    lie: LieStructure,
+    reference,
+    substeps: int,
+    lag: float | None = None,
+    hold_substeps: int | None = None,
 ) -> tuple[list, bool]:
     """The midpoint method's kernels, and whether the reference is compiled into them.
 
@@ -109,6 +163,14 @@ def inverse_functions(
         The reference the inverse model tracks (compiled in when it has a symbolic face).
     substeps : int
         RK4 steps per sample.
+    lag : float, optional
+        Time constant ``T`` (s, ``> 0``) of a first-order lag between the command and the
+        model input, or ``None``. With it the input row is the command that, through the
+        lag, delivers ``u_c``: ``u_c + T du_c/dt`` (the lag inverted exactly), with
+        ``du_c/dt = (du_c/dx) f(x, u_c) + (du_c/dy_ref^(r)) y_ref^(r+1)``.
+    hold_substeps : int, optional
+        Steps per sample of ``sf_held_hold`` with a lag (:func:`held_flow`; default
+        ``substeps``).
 
     Returns
     -------
@@ -125,8 +187,10 @@ def inverse_functions(
       spaced times, ``m`` values each);
     * ``sf_held_proj(x, t, ylow, p) -> (c(x) - y_low(t), dc/dx, y_low(t))``, ``c`` the
       constraint stack ``L_f^j h``, ``j < r``;
-    * ``sf_held_u(x, t, ytop, p) -> u_c``, the normal-form inverse input;
-    * ``sf_held_hold(x, u, H, p) -> x_end``: the model under the held ``u``.
+    * ``sf_held_u(x, t, ytop, ytop1, p) -> u_c``, the normal-form inverse input (with a
+      lag: ``u_c + T du_c/dt``; ``ytop1 = y_ref^{(r+1)}(t)`` is read only then);
+    * ``sf_held_hold(x, u, H, p) -> x_end``: the model under the held ``u`` (with a lag,
+      the state is ``(q, v, tau)`` and the flow :func:`held_flow`, unrolled).
 
     The substeps are a loop in the generated C (``mapaccum``), not unrolled, so that the
     code, and the compile time, does not grow with them.
@@ -135,11 +199,19 @@ def inverse_functions(
     n, m = model.n, model.m
     r = lie.relative_degree
     top_rows = list(enumerate(r))
+    top1_rows = [(i, ri + 1) for i, ri in top_rows]
     low_rows = [(i, j) for i, ri in enumerate(r) for j in range(ri)]
     ytop = ca.SX.sym("ytop", m)
     rhs = ytop - ca.substitute(lie.top, s.u, ca.DM.zeros(m, 1))
     u_expr = rhs / lie.decoupling if m == 1 else ca.solve(lie.decoupling, rhs)
+    ytop1 = ca.SX.sym("ytop1", m)
+    w_expr = u_expr
+    if lag:  # the command through the lag T tau' = w - tau that delivers tau = u_c
+        xq = ca.vertcat(s.q, s.v)
+        xdot = model.functions["ode"](xq, u_expr, s.p)
+        w_expr = u_expr + lag * (ca.jtimes(u_expr, xq, xdot) + ca.jtimes(u_expr, ytop, ytop1))
     u_c = ca.Function("u_c", [s.q, s.v, ytop, s.p], [u_expr])
+    w_c = ca.Function("w_c", [s.q, s.v, ytop, ytop1, s.p], [w_expr])
     ode = model.functions["ode"]
 
     x, uh = ca.SX.sym("x", 2 * n), ca.SX.sym("u", m)
@@ -147,7 +219,8 @@ def inverse_functions(
     y3 = ca.SX.sym("y3", 3 * m)  # y_ref^(r) at a, a + h/2, a + h (numeric fallback)
     ylow = ca.SX.sym("ylow", len(low_rows))
     p = ca.SX.sym("p", s.p.numel())
-    compiled = _reference_rows(reference, t, top_rows + low_rows) is not None
+    rows = top_rows + low_rows + (top1_rows if lag else [])
+    compiled = _reference_rows(reference, t, rows) is not None
 
     def inverse(xs, j):
         if compiled:
@@ -172,6 +245,12 @@ def inverse_functions(
     c = ca.substitute(c, ca.vertcat(s.q, s.v, s.p), ca.vertcat(x[:n], x[n:], p))
     yl = _reference_rows(reference, t, low_rows) if compiled else ylow
     yt = _reference_rows(reference, t, top_rows) if compiled else ytop
+    yt1 = _reference_rows(reference, t, top1_rows) if compiled and lag else ytop1
+    if lag:
+        fx, fu, fdt, fp, fx1 = held_flow(model, hold_substeps or substeps, lag)
+        hold = ca.Function("sf_held_hold", [fx, fu, fdt, fp], [fx1], ["x", "u", "H", "p"], ["x1"])
+    else:
+        hold = ca.Function("sf_held_hold", [X, U, H, P], [xh[:, -1]], ["x", "u", "H", "p"], ["x1"])
     return [
         ca.Function("sf_held_inv", [X, A, H, Y, P], [xi[:, -1]], ["x", "a", "H", "Y", "p"], ["x1"]),
         ca.Function(
@@ -182,7 +261,11 @@ def inverse_functions(
             ["F", "G", "ylow_t"],
         ),
         ca.Function(
-            "sf_held_u", [x, t, ytop, p], [u_c(x[:n], x[n:], yt, p)], ["x", "t", "ytop", "p"], ["u"]
+            "sf_held_u",
+            [x, t, ytop, ytop1, p],
+            [w_c(x[:n], x[n:], yt, yt1, p)],
+            ["x", "t", "ytop", "ytop1", "p"],
+            ["u"],
         ),
-        ca.Function("sf_held_hold", [X, U, H, P], [xh[:, -1]], ["x", "u", "H", "p"], ["x1"]),
+        hold,
     ], compiled
