@@ -432,9 +432,7 @@ class HeldInputFeedforward:
             Y = self._ref_rows(ta, self._top)
             ylow = self._ref_rows(np.array([tm]), self._low)[0]
             ytop = Y[-1]
-            ytop1 = (
-                self._ref_rows(np.array([tm]), self._top1)[0] if self.lag else self._no_top
-            )
+            ytop1 = self._ref_rows(np.array([tm]), self._top1)[0] if self.lag else self._no_top
         (xe,) = self._inv(x, a, span, Y.reshape(-1), self.p)
         xe = np.array(xe, dtype=float).reshape(-1)
         it = 0
