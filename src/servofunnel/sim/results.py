@@ -435,6 +435,32 @@ class Result:
                 f"no signal {name!r} (signals: {', '.join(self._signals) or 'none'})"
             ) from None
 
+    def channels(self, name: str) -> np.ndarray:
+        """A signal as ``(N, k)``, also for one channel: the shape of the model layer.
+
+        ``res[name]`` keeps a single channel one-dimensional, ``(N,)``; ``channels``
+        always returns ``(N, k)``, the shape of ``FeedforwardTrajectory.u`` and of
+        ``reference(t)`` for an array ``t``, so ``res.channels("u") - traj.u`` is
+        ``(N, m)`` (where ``res["u"] - traj.u`` would broadcast to ``(N, N)``).
+
+        Parameters
+        ----------
+        name : str
+            A signal name, or ``"t"``.
+
+        Returns
+        -------
+        numpy.ndarray, shape (N, k)
+            A read-only view of the stored array (no copy).
+
+        Raises
+        ------
+        KeyError
+            If there is no such signal (the message lists the signals).
+        """
+        arr = self[name]
+        return arr[:, np.newaxis] if arr.ndim == 1 else arr
+
     def __getattr__(self, name: str) -> np.ndarray:
         signals = self.__dict__.get("_signals")
         if signals is not None and name in signals:
