@@ -9,10 +9,12 @@ Run: ``python benchmarks/bench_sim.py [--rounds N] [--skip-baseline]``.
 * servofunnel, equal physics: the same loop with the physics python-control simulates
   (frictionless, ideal sensor, no delay, no saturation, no actuator lag, the funnel law
   with the feedforward as an input), still the nonlinear 2-DOF model with RK4 substeps;
-* the hand-written C loop of the same full bench (``c_baseline/bench_loop.c``, compiled
-  with the kernels' flags, fed the simulator's feedforward table and noise; checked to
-  equal the simulator in ``tests/sim/test_c_baseline.py``), and the simulator's compiled
-  loop alone (its one ctypes call inside ``run``);
+* the hand-written C loop of the same full bench (``c_baseline/bench_loop.c``, fed the
+  simulator's feedforward table and noise; checked to equal the simulator in
+  ``tests/sim/test_c_baseline.py``), compiled with the kernels' flags and, if those hold
+  ``-fno-tree-vectorize`` (the default), also without it (the hand-written loop is faster
+  vectorized): the ratio is taken against the faster of the two; and the simulator's
+  compiled loop alone (its one ctypes call inside ``run``);
 * the same full-bench run through the Python ``step()`` path (the real-time loop's path);
 * python-control 0.10: the *linear* loop (reduced torsional model, no friction, ideal
   sensor, no delay) sampled at 2 kHz: ``c2d`` plant + discrete ``nlsys`` funnel
@@ -181,8 +183,11 @@ def main() -> None:
     eq = Simulator(equal_physics_bench(), controller(ref), RATE)
     eq.run(DURATION, seed=0)
 
-    # the hand-written C loop of the same physics, same flags, on the simulator's data
+    # the hand-written C loop of the same physics, same flags, on the simulator's data;
+    # also vectorized (faster for hand-written C, slower for generated code)
     c_loop = compile_loop()
+    vec_flags = [f for f in cflags() if f != "-fno-tree-vectorize"]
+    c_vec = compile_loop(vec_flags) if vec_flags != cflags() else None
     c_ctrl = controller(ref)
     c_par = parameters(bench, c_ctrl, RATE)
     c_exo = exogenous(c_ctrl, RATE, DURATION, 0)
@@ -202,7 +207,7 @@ def main() -> None:
 
     sim._run_c = timed
 
-    rows = {"full": [], "equal": [], "c": [], "inner": []}
+    rows = {"full": [], "equal": [], "c": [], "c_vec": [], "inner": []}
     seed = 0
     for _ in range(a.rounds):
         for key, s_ in (("full", sim), ("equal", eq)):
@@ -214,10 +219,16 @@ def main() -> None:
             if key == "full":
                 rows["inner"].append(inner[-a.per_round :])
         rows["c"].append([_cpu(lambda: run_c(c_loop, c_par, c_exo)) for _ in range(a.per_round)])
+        if c_vec is not None:
+            rows["c_vec"].append(
+                [_cpu(lambda: run_c(c_vec, c_par, c_exo)) for _ in range(a.per_round)]
+            )
     sim._run_c = run_c_sim
     res = sim.run(DURATION, seed=0)
     stats = {}
     for key, rr in rows.items():
+        if not rr:
+            continue
         flat = np.concatenate(rr)
         meds = [np.median(r) for r in rr]
         stats[key] = (float(np.median(flat)), min(meds), max(meds))
@@ -254,12 +265,20 @@ def main() -> None:
     )
     cm, clo, chi = stats["c"]
     im, ilo, ihi = stats["inner"]
-    print(f"hand-written C loop, same physics, flags {' '.join(cflags())}")
+    print(f"hand-written C loop, same physics; max |u, y - simulator| {c_dev:.1e}, "
+          f"same samples: {c_same_len}")  # fmt: skip
     print(
-        f"  run                                    : {cm * 1e3:9.2f} ms "
-        f"(round medians {clo * 1e3:.2f}-{chi * 1e3:.2f}); max |u, y - simulator| {c_dev:.1e}, "
-        f"same samples: {c_same_len}"
+        f"  run, the kernels' flags                : {cm * 1e3:9.2f} ms "
+        f"(round medians {clo * 1e3:.2f}-{chi * 1e3:.2f}): {' '.join(cflags())}"
     )
+    if "c_vec" in stats:
+        vm, vlo, vhi = stats["c_vec"]
+        print(
+            f"  run, vectorized                        : {vm * 1e3:9.2f} ms "
+            f"(round medians {vlo * 1e3:.2f}-{vhi * 1e3:.2f}): {' '.join(vec_flags)}"
+        )
+        cm = min(cm, vm)
+    print(f"  the faster of the two                  : {cm * 1e3:9.2f} ms")
     print(
         f"  simulator's compiled loop alone        : {im * 1e3:9.2f} ms "
         f"(round medians {ilo * 1e3:.2f}-{ihi * 1e3:.2f})"

@@ -22,7 +22,8 @@ Environment variables
 ``CC``
     C compiler (default ``cc``, then ``gcc``).
 ``SERVOFUNNEL_CFLAGS``
-    Optimisation flags (default ``-O2 -fno-semantic-interposition``, see :func:`cflags`).
+    Optimisation flags (default ``-O2 -fno-semantic-interposition -fno-tree-vectorize``,
+    see :func:`cflags`).
 ``SERVOFUNNEL_CACHE_MAX_MB``, ``SERVOFUNNEL_CACHE_MAX_AGE_DAYS``
     Bounds of the cache (default 512 MiB, 30 days), applied by :func:`prune_cache` after
     every compilation of a new kernel.
@@ -68,7 +69,7 @@ __all__ = [
 ]
 
 #: Default optimisation flags (see :func:`cflags`).
-DEFAULT_CFLAGS: tuple[str, ...] = ("-O2", "-fno-semantic-interposition")
+DEFAULT_CFLAGS: tuple[str, ...] = ("-O2", "-fno-semantic-interposition", "-fno-tree-vectorize")
 #: Default bounds of the kernel cache (see :func:`prune_cache`).
 DEFAULT_CACHE_MAX_MB = 512.0
 DEFAULT_CACHE_MAX_AGE_DAYS = 30.0
@@ -373,13 +374,29 @@ def _record(key: str, functions: Sequence[ca.Function], fresh: bool) -> None:
 def cflags() -> list[str]:
     """Return the optimisation flags used for kernels (``SERVOFUNNEL_CFLAGS`` or the default).
 
-    The default, ``-O2 -fno-semantic-interposition``, lets gcc inline CasADi's helper
-    functions inside the ``-fPIC`` library (they are non-static, so without the flag every
-    call goes through the PLT); results are bit-identical to plain ``-O2`` (tested), and a
-    warm 15 s run of the torsional bench at 2 kHz took 1.15x less CPU time than with plain
-    ``-O2`` (21.4 ms against 24.7 ms, median of 15 runs, on the 2-core development VM).
-    ``-O3 -march=native`` is faster still but changes results in the last bits and ties a
-    cache entry to one CPU: set it explicitly if speed matters more than bit-reproducibility.
+    The default, ``-O2 -fno-semantic-interposition -fno-tree-vectorize``:
+
+    * ``-fno-semantic-interposition`` lets gcc inline CasADi's helper functions inside the
+      ``-fPIC`` library (they are non-static, so without the flag every call goes through
+      the PLT): a warm 15 s run of the torsional bench at 2 kHz took 1.15x less CPU time
+      than with plain ``-O2`` (21.4 ms against 24.7 ms, median of 15 runs, on the 2-core
+      development VM);
+    * ``-fno-tree-vectorize``: generated code moves its work vectors in short copies; gcc's
+      vectorizer turns them into 16-byte loads of data just written by 8-byte stores, which
+      the CPU cannot forward (a stall of the order of ten cycles each). Without it the same
+      run's compiled loop took 8.3 ms against 9.9 ms (median of 40 runs, interleaved
+      processes, load 2-3). Hand-written C of the same loop is 7 % *slower* with the flag
+      (``benchmarks/bench_sim.py`` times it at both and compares with the faster).
+
+    Neither flag changes results: no floating-point operation is reordered or contracted,
+    so they are bit-identical to plain ``-O2`` (tested). ``-O3 -march=native`` is faster
+    still but changes results in the last bits and ties a cache entry to one CPU: set it
+    explicitly if speed matters more than bit-reproducibility.
+
+    Returns
+    -------
+    list of str
+        The flags, without ``-shared -fPIC`` (always added).
     """
     env = os.environ.get("SERVOFUNNEL_CFLAGS")
     return env.split() if env is not None else list(DEFAULT_CFLAGS)

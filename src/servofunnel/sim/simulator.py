@@ -72,10 +72,11 @@ _DRIVER_C = r"""
 /* Run the generated sf_sample for up to N samples; stop early on an event.
    Returns 0 (all samples), 1 (non-finite state), 2 + j (stop flag j set), -1 (kernel error).
    *k_done is the number of samples logged. LOG is signal-major (nlog rows of N samples),
-   so every signal comes out as one contiguous array. */
+   so every signal comes out as one contiguous array. Entry j of w_k is W[k * sk + j * sj]
+   (sj == 1: sample-major, w_k used in place; else gathered, e.g. signal-major W). */
 int sf_run(long long N, const double* t, double* x, long long nx, const double* W,
-           long long nw, const double* P, double* LOG, long long nlog,
-           const long long* stop_idx, long long n_stop, long long* k_done) {
+           long long nw, long long sk, long long sj, const double* P, double* LOG,
+           long long nlog, const long long* stop_idx, long long n_stop, long long* k_done) {
     long long sz_arg, sz_res, sz_iw, sz_w, k, j;
     int status = 0;
     sf_sample_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
@@ -85,9 +86,16 @@ int sf_run(long long N, const double* t, double* x, long long nx, const double* 
     double* w = (double*)malloc(sizeof(double) * (sz_w > 1 ? sz_w : 1));
     double* xn = (double*)malloc(sizeof(double) * (nx > 1 ? nx : 1));
     double* lk = (double*)malloc(sizeof(double) * (nlog > 1 ? nlog : 1));
+    double* wk = (double*)malloc(sizeof(double) * (nw > 1 ? nw : 1));
     *k_done = 0;
     for (k = 0; k < N; ++k) {
-        arg[0] = t + k; arg[1] = x; arg[2] = W + k * nw; arg[3] = P;
+        if (sj == 1) {
+            arg[2] = W + k * sk;
+        } else {
+            for (j = 0; j < nw; ++j) wk[j] = W[k * sk + j * sj];
+            arg[2] = wk;
+        }
+        arg[0] = t + k; arg[1] = x; arg[3] = P;
         res[0] = xn; res[1] = lk;
         if (sf_sample(arg, res, iw, w, 0)) { status = -1; break; }
         for (j = 0; j < nlog; ++j) LOG[j * N + k] = lk[j];
@@ -102,12 +110,17 @@ int sf_run(long long N, const double* t, double* x, long long nx, const double* 
         if (status) break;
         memcpy(x, xn, sizeof(double) * nx);
     }
-    free(arg); free(res); free(iw); free(w); free(xn); free(lk);
+    free(arg); free(res); free(iw); free(w); free(xn); free(lk); free(wk);
     return status;
 }
 """
 
 _STOP_FLAGS = ("outside", "diverged")
+
+
+# inline the blocks' bodies into the composed map (False: plain calls, for the test that
+# both give the same bits)
+_INLINE_BLOCKS = True
 
 
 def _inline(fn: ca.Function, *args: ca.MX) -> list[ca.MX]:
@@ -118,7 +131,7 @@ def _inline(fn: ca.Function, *args: ca.MX) -> list[ca.MX]:
     body itself calls (e.g. the plant's substep branch) stay calls. The operations and
     their order are the block's own: results are bit-identical to the plain call.
     """
-    return fn.call(list(args), True, False)
+    return fn.call(list(args), _INLINE_BLOCKS, False)
 
 
 def _group(names: tuple[str, ...], log: np.ndarray) -> dict[str, np.ndarray]:
@@ -329,7 +342,11 @@ class Simulator:
         qv = xp[: 2 * n]
         xs_next, y, ls = _inline(
             sensor.fn,
-            t, part(X, "sensor", x_sl), qv, part(W, "sensor", w_sl), part(P, "sensor", p_sl)
+            t,
+            part(X, "sensor", x_sl),
+            qv,
+            part(W, "sensor", w_sl),
+            part(P, "sensor", p_sl),
         )
         y_true = _inline(model.functions["h"], qv[:n], qv[n:], part(P, "model", p_sl))[0]
 
@@ -404,6 +421,8 @@ class Simulator:
                     ctypes.c_void_p,
                     ctypes.c_longlong,
                     ctypes.c_void_p,
+                    ctypes.c_longlong,
+                    ctypes.c_longlong,
                     ctypes.c_longlong,
                     ctypes.c_void_p,
                     ctypes.c_void_p,
@@ -714,7 +733,9 @@ class Simulator:
                 "(shorten the run or raise max_memory)"
             )
         t_grid = (np.arange(N) - k_pre) * self.dt
-        W = np.empty((N, lay.n_w))  # every column is written (blocks, reference)
+        # every column is written (blocks, reference); signal-major storage, so that each
+        # block's columns W[:, i:j] are contiguous rows for numpy to write
+        W = np.empty((lay.n_w, N)).T
         events: list[Event] = []
         ref = getattr(self.controller, "reference", None)
         failure: Event | None = None
@@ -834,7 +855,9 @@ class Simulator:
         stop, _ = self._stop_indices(lay.names)
         if self._run_c is not None:
             k_done = ctypes.c_longlong(0)
-            W = np.ascontiguousarray(W)
+            if W.dtype != np.float64 or not W.flags.aligned or W.ndim != 2:
+                W = np.ascontiguousarray(W, dtype=float)
+            sk, sj = (s // 8 for s in W.strides)
             code = self._run_c(
                 N,
                 t_grid.ctypes.data,
@@ -842,6 +865,8 @@ class Simulator:
                 lay.n_x,
                 W.ctypes.data,
                 lay.n_w,
+                sk,
+                sj,
                 P.ctypes.data,
                 log.ctypes.data,
                 len(lay.names),
