@@ -220,6 +220,20 @@ def test_skipped_samples_advance_the_feedforward():
     assert s.counts["skipped"] == 4 and c.feedforward.steps == 2 + 4
 
 
+def test_a_nonfinite_measurement_steps_the_feedforward_over_it():
+    """The controller is not stepped on a NaN measurement, so the online feedforward is,
+    as over a skipped sample: the next sample is at the feedforward's own time (a fused
+    controller would otherwise refuse it, its time off the solver's grid)."""
+    c = Scripted()
+    s = layer(c, on_fault="hold")
+    for k in range(3):
+        s.step(k, y(1))
+    assert s.step(3, y(float("nan"))) == P.CMD_HOLD and c.calls == 3
+    assert c.feedforward.steps == 4 and s.fault == "nonfinite"
+    s.step(4, y(1))
+    assert c.feedforward.steps == 5 and c.calls == 4
+
+
 def test_a_seq_jump_is_refused_without_stepping_the_feedforward():
     c = Scripted()
     s = layer(c, on_fault="hold", seq_window=0.1)  # 100 samples

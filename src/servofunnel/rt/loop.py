@@ -39,6 +39,7 @@ import numpy as np
 from servofunnel.core.protocols import expand_names
 from servofunnel.rt import protocol as P
 from servofunnel.rt.auth import Auth
+from servofunnel.rt.fastpath import STEPPED, make_fast_cycle
 from servofunnel.rt.log import ChunkLog
 from servofunnel.rt.safety import FAULT_POLICIES, SafetyLayer, SafetyOptions
 from servofunnel.rt.setup import RealtimeSetup
@@ -101,6 +102,10 @@ class LoopOptions(SafetyOptions):
     key : bytes, optional
         Pre-shared key: authenticate every datagram (HMAC-SHA256, ``docs/rt-protocol.md``
         section 14); from :func:`servofunnel.rt.auth.load_key`, never logged.
+    fast_path : bool
+        Handle nominal measurements in one C call (:mod:`servofunnel.rt.fastpath`) when
+        the controller has a compiled step (default True); False: always the Python path.
+        Both send the same commands and log the same rows.
     """
 
     self_clocked: bool = False
@@ -113,6 +118,7 @@ class LoopOptions(SafetyOptions):
     duration: float | None = None
     bind: tuple[str, int] | None = None
     key: bytes | None = field(default=None, repr=False)
+    fast_path: bool = True
 
     def check(self, dt: float) -> None:
         """Validate against the sampling period ``dt``.
@@ -193,6 +199,9 @@ class _Run:
         self.t0 = 0
         _, self.cols = _columns(ctrl)
         self._views = [(v, self.cols["ctrl:" + k]) for k, v in ctrl.last.items()]
+        self.fast, self.cycle_path = make_fast_cycle(self)
+        self.handle = self.on_datagram if self.fast is None else self.on_datagram_fast
+        self._send_col = self.cols["rt.send_ns"]
 
     def event(self, kind: str, message: str, values: dict | None = None) -> None:
         t = max(self.safety.last_seq, 0) * self.dt
@@ -229,6 +238,36 @@ class _Run:
                 self.counts["malformed"] += 1
             return False
         seq, t_bench, status = parsed
+        return self._handle(seq, t_bench, status, recv, None)
+
+    def on_datagram_fast(self, nb: int, recv: int) -> bool:
+        """:meth:`on_datagram` with the nominal case in one C call (``fastpath``)."""
+        log, ta = self.log, self.timing
+        r = self.fast.call(nb, recv, log.i, ta.count)
+        if r >= 0:  # handled in C: command ready in fast.tx, log row filled but the send
+            self.safety.last_seq = r
+            self.ep.send(self.fast.tx)
+            send = time.perf_counter_ns() - self.t0
+            i = ta.count
+            if i < ta.n:
+                ta.send[i] = send
+                ta.count = i + 1
+            log.buf[log.i, self._send_col] = send
+            if log.commit():
+                self.fast.rebase()
+            return True
+        fast = self.fast
+        fast.pull()
+        try:
+            if r == STEPPED:  # the controller stepped in C and flagged: finish it here
+                seq, t_bench, status, flags = fast.pending
+                return self._handle(seq, t_bench, status, recv, flags)
+            return self.on_datagram(nb, recv)
+        finally:
+            fast.push()
+
+    def _handle(self, seq: int, t_bench: float, status: int, recv: int, stepped) -> bool:
+        """A parsed measurement (``stepped``: the flags of the controller's step run in C)."""
         last = self.safety.last_seq
         if status & P.MEAS_END:
             return self.bench_end(seq, status)
@@ -249,7 +288,7 @@ class _Run:
             return False
         if status & P.MEAS_HELD:
             self.counts["bench_held"] += 1
-        flags = self.safety.step(seq, self.y)
+        flags = self.safety.step(seq, self.y, stepped)
         if flags is None:
             return False
         cend = time.perf_counter_ns()
@@ -368,7 +407,7 @@ class _Run:
                 return self.refused(nb)
             if not self.opts.self_clocked and h is not None and h[0] == P.KIND_MEASUREMENT:
                 state["welcome"] = True  # bench-clocked: a measurement is an implicit welcome
-                self.on_datagram(nb, recv)
+                self.handle(nb, recv)
                 return True
             self.counts["malformed"] += 1
             return False
@@ -404,23 +443,25 @@ class _Run:
         spin = int(self.opts.spin_us * 1e3)
         timeout = int(self.opts.timeout * 1e9)
         base = None  # earliest arrival pattern: min_k(arrival_k - k dt)
+        if self.fast is not None:
+            self.fast.push()
         while self.end is None:
             k = self.safety.last_seq
             now = time.perf_counter_ns()
             if spin and base is not None:
                 expected = base + (k + 1) * dt_ns
-                if self.ep.receive_until(expected - spin, self.on_datagram):
+                if self.ep.receive_until(expected - spin, self.handle):
                     base = self._base(base, dt_ns)
                     continue
                 t_spin = time.perf_counter_ns() + 2 * spin
                 got = False
                 while not got and time.perf_counter_ns() < t_spin:
-                    got = self.ep.drain(self.on_datagram)
+                    got = self.ep.drain(self.handle)
                 if got:
                     self.polled += 1
                     base = self._base(base, dt_ns)
                     continue
-            if not self.ep.receive_until(now + timeout, self.on_datagram):
+            if not self.ep.receive_until(now + timeout, self.handle):
                 if self.safety.last_seq == k:
                     self.timed_out()
                     return
@@ -443,12 +484,17 @@ class _Run:
         T0 = time.perf_counter_ns() + 2 * dt_ns
         self.t0 = T0
         last_ok = T0
+        fast = self.fast
+        if fast is not None:
+            fast.push()
         for k in range(self.n):
             deadline = T0 + k * dt_ns
             self.start = wait_until(deadline, spin)
             self.want = k
+            if fast is not None:
+                fast.request(k, self.start)
             self.tx(P.pack_request(req, self.m, k))
-            got = self.ep.receive_until(deadline + reply_ns, self.on_datagram)
+            got = self.ep.receive_until(deadline + reply_ns, self.handle)
             if self.end is not None:
                 return
             if got and self.safety.last_seq == k:
@@ -459,6 +505,17 @@ class _Run:
                 self.timed_out()
                 return
         self.end = self.safety.fault or "ok"
+
+
+def _cycle_line(run: _Run) -> str:
+    """Which path handled the measurements (the summary's ``cycle:`` line)."""
+    fast = run.fast
+    if fast is None:
+        return run.cycle_path
+    if run.auth is not None and not run.auth.c_state:
+        return f"Python (authentication in {run.auth.backend})"
+    n = run.safety.counts["handled"]
+    return f"C fast path ({fast.cycles} of {n} measurements handled in C, the others in Python)"
 
 
 def run_controller(
@@ -556,6 +613,8 @@ def run_controller(
     finally:
         setup.restore()
         signal.signal(signal.SIGTERM, old_term)
+        if run.fast is not None:
+            run.fast.pull()  # the counts of the cycles handled in C
         last = max(run.safety.last_seq, 0)
         stop = run.packer.pack(last, np.zeros(run.m), P.CMD_STOP | P.CMD_ZERO)
         for _ in range(STOP_REPEATS):
@@ -574,6 +633,7 @@ def run_controller(
     )
     per = timing_report(run.timing, dt, self_clocked=opts.self_clocked)
     log.counters = dict(counts)
+    cycle = _cycle_line(run)
     summary = format_summary(per, title="controller timing")
     complete = len(per["missed"]) == log.committed
     res = log.close(
@@ -584,6 +644,7 @@ def run_controller(
             "setup": report,
             "missed_deadlines": int(np.sum(per["missed"])),
             "timing_summary": summary,
+            "cycle": cycle,
         },
     )
     if opts.self_clocked:
@@ -600,6 +661,7 @@ def run_controller(
         *report,
         wait,
         link,
+        f"cycle: {cycle}",
         "counters: " + ", ".join(f"{k} {v}" for k, v in counts.items()),
         f"samples: {len(res)} of {n} planned",
         f"status: {res.status}",

@@ -22,7 +22,8 @@
    every finite measurement, so the logged ``e``, ``psi``, ``y_ref`` are the true signals
    (its output is discarded); a funnel exit during a hold is an event of its own. For a
    non-finite measurement the controller's logged signals are NaN (:attr:`computed` is
-   False), never the stale values of an earlier sample.
+   False), never the stale values of an earlier sample, and the online feedforward is
+   stepped over it as over a skipped sample (the next sample's time is its own).
 4. **Limits.** The command is clipped to ``[-u_max, u_max]`` (``CMD_SATURATED``), then
    rate-limited to ``du_max`` per second over the time since the last command sent
    (``CMD_RATE_LIMITED``).
@@ -217,13 +218,19 @@ class SafetyLayer:
     def _finite(self, v: np.ndarray) -> bool:
         return math.isfinite(v[0]) if self._scalar else bool(np.all(np.isfinite(v)))
 
-    def _control(self, seq: int, t: float, y: np.ndarray) -> bool:
-        """Step the controller; return whether its output is a good command (in :attr:`u`)."""
+    def _control(self, seq: int, t: float, y: np.ndarray, stepped: int | None) -> bool:
+        """Step the controller (or finish the step the caller ran, ``stepped``); return
+        whether its output is a good command (in :attr:`u`)."""
         if not (math.isfinite(y[0]) if self._scalar else self._finite(y)):
             self._fault("nonfinite", t, f"non-finite measurement y = {y.tolist()} at seq {seq}")
+            if self._ffw is not None:  # as for a skipped sample: the next one is on time
+                try:
+                    self._ffw.step()
+                except NewtonFailure as exc:
+                    self._fault("newton_failed", t, f"feedforward over a bad sample: {exc}")
             return False
         try:
-            u = self.ctrl.step(t, y)
+            u = self.ctrl.step(t, y) if stepped is None else self.ctrl._finish(t, stepped)
         except FunnelViolation as exc:
             self._fault("left_funnel", t, str(exc))
             self.computed = True
@@ -264,7 +271,7 @@ class SafetyLayer:
             return True
         return False
 
-    def step(self, seq: int, y: np.ndarray) -> int | None:
+    def step(self, seq: int, y: np.ndarray, stepped: int | None = None) -> int | None:
         """Handle measurement ``seq``: the command goes to :attr:`u`; return its flags.
 
         Parameters
@@ -273,6 +280,11 @@ class SafetyLayer:
             The measurement's sample index.
         y : numpy.ndarray
             The measured outputs.
+        stepped : int, optional
+            The caller already ran the controller's compiled step on this measurement (the
+            C fast path, :mod:`servofunnel.rt.fastpath`, for the next sample, with no fault
+            latched) and it returned these flags: the step is finished with the
+            controller's ``_finish`` (raising what ``step`` would) instead of run again.
 
         Returns
         -------
@@ -311,7 +323,7 @@ class SafetyLayer:
                             self._ffw.step()
                     except NewtonFailure as exc:
                         self._fault("newton_failed", t, f"feedforward while catching up: {exc}")
-            ok = self._control(seq, t, y)
+            ok = self._control(seq, t, y, stepped)
         flags = 0
         if (
             self.fault is not None

@@ -1,0 +1,243 @@
+"""The loop's C fast path against its Python path: the same bytes, rows, counters, events.
+
+Two identical runs of the loop (``rt.loop._Run``, no sockets: a recording endpoint) on two
+identical fused controllers get the same stream of datagrams, one with the fast path and
+one without. The streams mix nominal measurements with duplicates, gaps, sequence jumps,
+NaN measurements, END / WATCHDOG / FAULT / HELD bits, values that saturate and that hit the
+rate limit, bad tags and funnel exits (drawn by hypothesis, derandomized). Every sent
+datagram, every log row (but the two timestamps the clock gives), every counter, every
+event, the run's end and the controller's state must be equal, and the fast path must have
+handled cycles itself (else the comparison would prove nothing).
+"""
+
+from __future__ import annotations
+
+import os
+from unittest import mock
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import servofunnel as sf
+from servofunnel.core.kernels import backend
+from servofunnel.rt import protocol as P
+from servofunnel.rt.auth import Auth
+from servofunnel.rt.fastpath import make_fast_cycle
+from servofunnel.rt.log import ChunkLog
+from servofunnel.rt.loop import LoopOptions, _columns, _Run
+
+DT = 1e-3
+N = 120  # planned samples
+
+pytestmark = pytest.mark.skipif(backend() != "c", reason="the fast path needs a C compiler")
+
+_CTRL: dict = {}
+
+
+def controllers(on_boundary: str) -> tuple[sf.TwoDOFController, sf.TwoDOFController]:
+    """Two identical fused controllers (built once, reset per run)."""
+    if on_boundary not in _CTRL:
+        pair = []
+        for _ in range(2):
+            ref = sf.paper_reference()
+            ffw = sf.ServoConstraintFeedforward(sf.torsional_oscillator(), ref, DT)
+            funnel = sf.ExponentialFunnel(5.0, 0.3, 0.3)
+            fb = sf.FunnelController(ref, funnel, on_boundary=on_boundary)
+            pair.append(sf.TwoDOFController(ffw, fb, f_act=0.08, f_fric=0.16))
+        _CTRL[on_boundary] = tuple(pair)
+    for c in _CTRL[on_boundary]:
+        c.reset(0.0, DT)
+    return _CTRL[on_boundary]
+
+
+class Recorder:
+    """An endpoint without a socket: the receive buffer, and every datagram sent."""
+
+    def __init__(self):
+        self.buf = bytearray(2048)
+        self.sent: list[bytes] = []
+        self.foreign = 0
+
+    def send(self, data) -> bool:
+        self.sent.append(bytes(data))
+        return True
+
+
+def make_run(tmp, ctrl, opts, key):
+    ep = Recorder()
+    names, _ = _columns(ctrl)
+    log = ChunkLog(tmp, names, chunk=7, background=False)  # small chunks: the log moves on
+    run = _Run(ep, ctrl, DT, N, opts, log)
+    bench = None
+    if key is not None:  # the handshake, by hand, with the same nonces for both runs
+        bench = Auth(key)
+        with mock.patch("servofunnel.rt.auth.os.urandom", lambda k: bytes(range(k))):
+            h = bytearray(run.auth.seal_hello(P.pack_hello(1, 1 / DT)))
+            assert bench.open_hello(h, len(h)) == 40
+            w = bytearray(bench.seal_welcome(P.pack_welcome(1, 1 / DT, 2)))
+        assert run.auth.open_reply(w, len(w), with_nonce=True) == 32
+    return run, ep, log, bench
+
+
+# one datagram of the stream: what to do with the sequence, the value, the status bits
+OPS = st.sampled_from(
+    ["next"] * 12
+    + ["dup", "gap", "jump", "nan", "end", "watchdog", "fault", "held"]
+    + ["big", "exit", "badtag", "old"]
+)
+
+
+def datagrams(ops, values, bench_auth: Auth | None, nonce_auth: Auth | None):
+    """The datagrams of a stream (the same bytes for both runs)."""
+    mp = P.MeasurementPacker(1)
+    seq, out = -1, []
+    for op, v in zip(ops, values, strict=True):
+        status, s = 0, seq + 1
+        y = float(np.sin(s * 0.01)) + v
+        if op == "dup":
+            s = max(seq, 0)
+        elif op == "old":
+            s = max(seq - 3, 0)
+        elif op == "gap":
+            s = seq + 3
+        elif op == "jump":
+            s = seq + 200  # beyond the 0.1 s window
+        elif op == "nan":
+            y = float("nan")
+        elif op == "big":
+            y = 40.0 * v  # far outside the funnel when v is not small
+        elif op == "exit":
+            y = 6.0 if v >= 0 else -6.0  # |e| >= psi(t) ~ 5.3
+        else:
+            status = {
+                "end": P.MEAS_END,
+                "watchdog": P.MEAS_WATCHDOG,
+                "fault": P.MEAS_FAULT,
+                "held": P.MEAS_HELD,
+            }.get(op, 0)
+        data = bytes(mp.pack(s, s * DT, [y], [0.25 * v], status))
+        if bench_auth is not None:
+            data = bytes(bench_auth.seal(bytearray(data)))
+            if op == "badtag":
+                data = data[:-1] + bytes([data[-1] ^ 1])
+        if op not in ("dup", "old", "badtag", "jump") and s > seq:
+            seq = s
+        out.append(data)
+    return out
+
+
+def drive(run, ep, data) -> int:
+    """Feed the datagrams until the run ends; the number handled."""
+    for k, d in enumerate(data):
+        ep.buf[: len(d)] = d
+        run.handle(len(d), 10**9 + k * 10**6)
+        if run.end is not None:
+            return k + 1
+    return len(data)
+
+
+def outcome(run, ep, log):
+    if run.fast is not None:
+        run.fast.pull()
+    log.flush()
+    parts = sorted(log.log_dir.glob("part-*.npy"))
+    rows = np.concatenate([np.load(p) for p in parts]) if parts else np.zeros((0, 1))
+    clock = [log.index["rt.compute_end_ns"], log.index["rt.send_ns"]]
+    rows = np.delete(rows, clock, axis=1) if len(rows) else rows
+    events = [(e.t, e.kind, e.message, e.values) for e in log.events + run.safety.events]
+    counts = {**run.safety.counts, **run.counts}
+    if run.auth is not None:
+        counts["bad_tag"] = run.auth.bad_tag
+    ffw = run.ctrl.feedforward
+    state = (run.ctrl._x.tolist(), ffw.steps_done, ffw.t, run.ctrl._first)
+    return ep.sent, rows, events, counts, run.end, run.safety.fault, state, run.safety.last_seq
+
+
+def compare(tmp_path, ops, values, *, on_boundary="saturate", auth=False, **kw):
+    key = os.urandom(32) if auth else None
+    a, b = controllers(on_boundary)
+    res = []
+    for ctrl, fast in ((a, True), (b, False)):
+        opts = LoopOptions(fast_path=fast, key=key, **kw)
+        run, ep, log, bench = make_run(tmp_path / f"run{fast}", ctrl, opts, key)
+        assert (run.fast is not None) == fast
+        data = datagrams(ops, values, bench, run.auth)
+        drive(run, ep, data)
+        res.append(outcome(run, ep, log))
+        if fast:
+            cycles = run.fast.cycles
+    fa, py = res
+    assert fa[0] == py[0]  # every datagram sent, byte for byte
+    np.testing.assert_array_equal(fa[1], py[1])  # every log row (NaN = NaN)
+    assert fa[2:] == py[2:]  # events, counters, end, fault, controller state, last seq
+    return cycles, fa
+
+
+@settings(max_examples=40, deadline=None, derandomize=True)
+@given(
+    ops=st.lists(OPS, min_size=5, max_size=60),
+    data=st.data(),
+    u_max=st.sampled_from([float("inf"), 0.2, 0.17, 1.0]),
+    du_max=st.sampled_from([float("inf"), 20.0, 200.0]),
+    on_fault=st.sampled_from(["hold", "zero", "stop"]),
+    auth=st.booleans(),
+)
+def test_fast_path_equals_python_path(tmp_path_factory, ops, data, u_max, du_max, on_fault, auth):
+    values = data.draw(st.lists(st.floats(-1.0, 1.0), min_size=len(ops), max_size=len(ops)))
+    compare(
+        tmp_path_factory.mktemp("fp"),
+        ops,
+        values,
+        auth=auth,
+        u_max=u_max,
+        du_max=du_max,
+        on_fault=on_fault,
+        hold_max=0.01,
+    )
+
+
+@pytest.mark.parametrize("auth", [False, True])
+@pytest.mark.parametrize("on_boundary", ["saturate", "raise"])
+def test_a_run_mostly_in_c_with_clips_rate_limits_and_a_funnel_exit(tmp_path, auth, on_boundary):
+    """A designed stream: nominal samples that saturate and hit the rate limit (flags in
+    the commands built in C), a duplicate, a gap, then a funnel exit (handed to Python)."""
+    vals = [0.0, 0.3, -0.3, 0.9, -0.9, 0.0] * 6
+    ops = ["next"] * 12 + ["dup", "gap"] + ["next"] * 20 + ["exit", "next"]
+    cycles, (sent, _, events, counts, _, fault, *_) = compare(
+        tmp_path,
+        ops,
+        vals,
+        on_boundary=on_boundary,
+        auth=auth,
+        u_max=0.2,
+        du_max=60.0,
+        on_fault="hold",
+        hold_max=0.05,
+    )
+    assert cycles >= 25  # most of the stream went through C
+    flags = [P.parse_command(s, 32, 1, np.zeros(1)) for s in sent]
+    bits = [f for _, f in flags if f is not None]
+    assert any(f & P.CMD_SATURATED for f in bits) and any(f & P.CMD_RATE_LIMITED for f in bits)
+    assert counts["saturated"] > 0 and counts["rate_limited"] > 0 and counts["stale"] == 1
+    assert fault == "left_funnel" and [e[1] for e in events][:1] == ["left_funnel"]
+    assert bits[-1] & P.CMD_HOLD
+
+
+def test_the_summary_says_which_path_ran(tmp_path):
+    a, _ = controllers("saturate")
+    for fast, word in ((True, "C fast path"), (False, "Python (fast path off)")):
+        run, *_ = make_run(tmp_path / str(fast), a, LoopOptions(fast_path=fast), None)
+        assert make_fast_cycle(run)[1] == word
+
+
+def test_a_controller_without_a_compiled_step_runs_in_python(tmp_path):
+    from tests.rt.test_safety import Scripted
+
+    ctrl = Scripted()
+    ep = Recorder()
+    names, _ = _columns(ctrl)
+    log = ChunkLog(tmp_path, names, chunk=7, background=False)
+    run = _Run(ep, ctrl, DT, N, LoopOptions(), log)
+    assert run.fast is None and run.cycle_path == "Python (the controller has no compiled step)"
