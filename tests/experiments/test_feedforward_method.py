@@ -37,8 +37,9 @@ def test_held_selects_the_held_input_feedforward_for_any_relative_degree(name, m
 def test_held_feedforward_alone_tracks_the_three_mass_load_on_a_bench_without_delay():
     """Feedforward only, on the shipped chain's bench (RK4 plant, encoder, Coulomb friction
     compensated), with the actuator's one-sample delay and 0.16 ms lag removed: held 3.9e-7,
-    Euler 2.3e-3 rad/s. With them (the shipped bench), the actuator, which no feedforward
-    models, dominates: held 9.1e-3, Euler 6.8e-3 (its half-sample lead offsets some of it)."""
+    Euler 2.3e-3 rad/s. With them (the shipped bench), the actuator dominates unless the
+    feedforward compensates it: held 9.1e-3, Euler 6.8e-3; compensate = "bench": 4.4e-7
+    (test_held_compensation.py)."""
     errs = {}
     for method in ("euler", "held"):
         exp = load_experiment(

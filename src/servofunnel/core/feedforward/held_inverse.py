@@ -4,7 +4,9 @@ Symbolic (CasADi) building blocks of ``HeldInputFeedforward(method="midpoint")``
 ``"midpoint4"`` (:mod:`servofunnel.core.feedforward.held`, where the method is derived):
 the normal-form inverse input ``u_c``, the inverse model integrated by RK4 substeps (a loop
 in the generated C), the constraint stack for the projection, the model under a held
-input, and the corrected reference ``y_ref - (dt^2 / 24) y_ref''`` of ``"midpoint4"``.
+input, and the corrected reference ``y_ref - (dt^2 / 24) y_ref''`` of ``"midpoint4"``;
+and :func:`held_flow`, the model under a held input, through an actuator lag if there is
+one (also the flow inside the ``"exact"`` method's Newton residual).
 """
 
 from __future__ import annotations
