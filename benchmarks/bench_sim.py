@@ -7,8 +7,9 @@ Run: ``python benchmarks/bench_sim.py [--rounds N] [--skip-baseline]``.
   with 4 substeps) with a prebuilt :class:`Simulator` (the compiled sample map and the
   feedforward table are reused; the first build and run are reported separately);
 * servofunnel, equal physics: the same loop with the physics python-control simulates
-  (frictionless, ideal sensor, no delay, no saturation, no actuator lag, the funnel law
-  with the feedforward as an input), still the nonlinear 2-DOF model with RK4 substeps;
+  (frictionless, ideal sensor without noise, no delay, no saturation, no actuator lag, the
+  funnel law with the feedforward as an input), still the nonlinear 2-DOF model with RK4
+  substeps;
 * the hand-written C loop of the same full bench (``c_baseline/bench_loop.c``, fed the
   simulator's feedforward table and noise; checked to equal the simulator in
   ``tests/sim/test_c_baseline.py``), compiled with the kernels' flags and, if those hold
@@ -117,8 +118,10 @@ def python_control_baseline(ref) -> tuple[float, float]:
 
 
 def equal_physics_bench():
-    """The bench reduced to what the python-control baseline simulates."""
-    return torsional_bench(Fc=0.0, Fs=0.0, sensor="ideal", delay=0, saturation=None, lag=None)
+    """The bench reduced to what the python-control baseline simulates (no noise either)."""
+    return torsional_bench(
+        Fc=0.0, Fs=0.0, sensor="ideal", noise_std=0.0, delay=0, saturation=None, lag=None
+    )
 
 
 SWEEP_RATES = np.linspace(250.0, 2000.0, 20)  # the bench's 100 Hz filter needs > 200 Hz

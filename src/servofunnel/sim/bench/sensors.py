@@ -75,6 +75,26 @@ def _normal(n: int, std: float = 1.0):
     return exogenous
 
 
+def _normal_into(n: int, std: float):
+    """:func:`_normal` written into the block's columns of a run's exogenous array.
+
+    Drawn in place when those columns are one contiguous block (the simulator stores ``W``
+    signal-major, so one noise column is), else drawn and copied; the same numbers in the
+    same order either way.
+    """
+    draw = _normal(n, std)
+
+    def exogenous_into(t_grid: np.ndarray, rng: np.random.Generator, out: np.ndarray) -> None:
+        if std == 0.0:
+            out[...] = 0.0
+        elif out.dtype == np.float64 and out.flags.c_contiguous and out.flags.writeable:
+            rng.standard_normal(out=out)
+        else:
+            out[...] = draw(t_grid, rng)
+
+    return exogenous_into
+
+
 def _model_p(model: MultibodyModel, p) -> np.ndarray:
     if p is None:
         return model.p_default.copy()
@@ -340,6 +360,7 @@ class IdealSensor:
             x0=np.zeros(0),
             p=np.concatenate([pm, [self.noise_std]]),
             exogenous=_normal(ny, self.noise_std),
+            exogenous_into=_normal_into(ny, self.noise_std),
         )
 
     def __repr__(self) -> str:
@@ -522,6 +543,7 @@ class EncoderVelocitySensor:
             p=np.array([self.counts_per_rev, filt.cutoff_hz, self.noise_std, dt, *coef]),
             log_names=tuple(expand_names("v_raw", 1)),
             exogenous=_normal(1, self.noise_std),
+            exogenous_into=_normal_into(1, self.noise_std),
         )
 
     def __repr__(self) -> str:
