@@ -1,6 +1,7 @@
 """Benchmark of the real-time loop against a bare UDP ping-pong measured in the same run.
 
-Run: ``python benchmarks/bench_rt.py [--seconds S] [--rates 1000 2000] [--cpu]``.
+Run: ``python benchmarks/bench_rt.py [--seconds S] [--rates 1000 2000] [--cpu]
+[--python-path]``.
 
 For each rate, two measurements, one after the other, on 127.0.0.1:
 
@@ -12,20 +13,26 @@ For each rate, two measurements, one after the other, on 127.0.0.1:
 * **real**: ``servofunnel bench serve`` and ``servofunnel rt`` with the experiment
   ``combined_P6_2kHz`` at that rate and *online* feedforward (one Newton solve per sample
   inside the loop), ``--on-fault hold --hold-max 3600`` so that a funnel exit caused by held
-  samples does not end the timing run.
+  samples does not end the timing run. The controller handles nominal measurements in
+  one C call (``servofunnel.rt.fastpath``); the table says which path ran (its ``cycle:``
+  line). ``--python-path`` adds, per rate, the same run with the fast path off (the
+  Python cycle, for the ratio measured in the same run).
 
 Then the cost of message authentication (``--key-file``): one tag by each method tried
 (``hmac.new().copy()``, one-shot ``hmac.digest``, precomputed pads, OpenSSL's ``HMAC()``
 through ctypes), and per cycle on each side (the controller opens a measurement and seals a
 command, the bench seals a measurement and opens a command) against the same cycle
 unauthenticated, measured alternately in the same loop; median over 20,000 cycles in this
-process (target: <= 2 us added per side). ``--auth-only`` runs only this part.
+process (target: <= 2 us added per side). The controller's cycle is also measured as the
+loop runs it: the C fast path's call on a nominal measurement, authenticated and not
+(alternately, in the same loop). ``--auth-only`` runs only this part.
 
 Printed per rate (and per ``--spin-us`` value given, each against the same baseline):
 held (missed) samples of baseline and real and their ratio (target: real within 2x of the
 baseline), the controller's missed deadlines, its compute time (median target <= 10 us;
 *compute* runs from the return of the receive with the measurement to the moment the reply
-is packed: parsing, the status bits, the safety layer and ``controller.step``), its
+is ready: parsing, the status bits, the safety layer and ``controller.step``; in the C fast
+path also the packing and the tag of the command), its
 receive-to-send time (to the return of ``sendto``, which on loopback includes waking the
 bench), and the load average before and after (the machine is shared: the ratio, not the
 absolute numbers, is what carries over).
@@ -135,7 +142,24 @@ def _taskset(cpu_index: int, cpu: bool) -> list[str]:
     return ["taskset", "-c", str(cpu_index)] if cpu else []
 
 
-def real(rate: float, seconds: float, cpu: bool, tmp: Path, spin_us: float | None = None) -> dict:
+# ``servofunnel rt`` with the fast path off (the Python cycle): the loop's fast cycle replaced
+# by "none" before the command-line tool runs (the CLI has no option for it)
+_PYTHON_PATH = (
+    "import runpy, sys; import servofunnel.rt.loop as L; "
+    "L.make_fast_cycle = lambda run: (None, 'Python (fast path off)'); "
+    "sys.argv[0] = 'servofunnel.cli.rt'; "
+    "runpy.run_module('servofunnel.cli.rt', run_name='__main__')"
+)
+
+
+def real(
+    rate: float,
+    seconds: float,
+    cpu: bool,
+    tmp: Path,
+    spin_us: float | None = None,
+    python_path: bool = False,
+) -> dict:
     from servofunnel.rt.log import load_log
     from servofunnel.rt.timing import summarize
 
@@ -148,7 +172,7 @@ def real(rate: float, seconds: float, cpu: bool, tmp: Path, spin_us: float | Non
         f"duration={seconds}",
     ]
     exp = "combined_P6_2kHz"
-    d = tmp / f"real-{rate:g}-{spin_us}"
+    d = tmp / f"real-{rate:g}-{spin_us}-{python_path}"
     cli = [sys.executable, "-m", "servofunnel.cli.rt"]
     bench = subprocess.Popen(
         [
@@ -172,7 +196,7 @@ def real(rate: float, seconds: float, cpu: bool, tmp: Path, spin_us: float | Non
         raise SystemExit(f"bench did not start: {line}{bench.stdout.read()}")
     ctrl = subprocess.run(
         [
-            *cli,
+            *([sys.executable, "-c", _PYTHON_PATH] if python_path else cli),
             "rt",
             exp,
             *sets,
@@ -194,6 +218,7 @@ def real(rate: float, seconds: float, cpu: bool, tmp: Path, spin_us: float | Non
     c, b = load_log(d / "ctrl"), load_log(d / "bench")
     comp = summarize(c["rt.compute_us"])
     setup = next((x for x in ctrl.stdout.splitlines() if x.startswith("scheduler")), "?")
+    cycle = next((x for x in ctrl.stdout.splitlines() if x.startswith("cycle:")), "cycle: ?")
     return {
         "status": (c.status, b.status),
         "held": int(np.sum(b.held)),
@@ -204,6 +229,7 @@ def real(rate: float, seconds: float, cpu: bool, tmp: Path, spin_us: float | Non
         "latency": summarize(c["rt.latency_us"]),
         "spin": "default" if spin_us is None else f"{spin_us:g}",
         "setup": setup,
+        "cycle": cycle.split(":", 1)[1].split("(")[0].strip(),
         "rtt": summarize((b["rt.cmd_recv_ns"] - b["rt.send_ns"]) / 1e3),
         "out": ctrl.stdout + out_b,
     }
@@ -249,8 +275,8 @@ def _median_us(f, n: int) -> float:
 def tag_variants(n: int = 20_000) -> dict[str, float]:
     """Median time (us) of one 16-byte tag over ``nonces + 48-byte message``, per method.
 
-    All methods give the same tag (checked); ``servofunnel.rt.auth`` uses the precomputed
-    pads.
+    All methods give the same tag (checked); ``servofunnel.rt.auth`` tags in C (libcrypto's
+    SHA-256 from precomputed pads), or with the precomputed pads in hashlib as a fallback.
     """
     import hashlib
     import hmac
@@ -272,13 +298,19 @@ def tag_variants(n: int = 20_000) -> dict[str, float]:
     a.c_nonce, a.b_nonce = pre[:16], pre[16:]
     a._start_run()
 
+    mbuf = bytearray(msg)
+
     def pads():
-        return a.seal(msg)[48:]
+        return a._seal_py(msg)[48:]
+
+    def c_call():
+        return bytes(a.seal(mbuf)[48:])
 
     out = {
         "hmac.new().copy() per message": copy,
         "one-shot hmac.digest": oneshot,
-        "precomputed pads + .copy() (servofunnel.rt.auth)": pads,
+        "precomputed pads + .copy() (servofunnel.rt.auth's hashlib fallback)": pads,
+        f"servofunnel.rt.auth: {a.backend}, one call": c_call,
     }
     lib = _libcrypto()
     if lib is not None:
@@ -351,6 +383,69 @@ def auth_cost(cycles: int = 20_000) -> dict[str, float]:
     }
 
 
+def fast_cycle_cost(cycles: int = 20_000) -> dict[str, float]:
+    """The controller's cycle as the loop runs it (median us): the C fast path's one call
+    on a nominal measurement, with and without authentication, alternately.
+
+    The controller is the real run's (``combined_P6_2kHz``, online feedforward, 2 kHz); the
+    loop's run has no socket (its endpoint records what is sent). Includes the ctypes call,
+    the tag check, the parse, the fused step, the safety rules, the command and its tag,
+    and the log row.
+    """
+    from servofunnel.experiments.build import build_controller, load_experiment
+    from servofunnel.rt import protocol as P
+    from servofunnel.rt.auth import Auth
+    from servofunnel.rt.log import ChunkLog
+    from servofunnel.rt.loop import LoopOptions, _columns, _Run
+
+    class Recorder:
+        buf = bytearray(2048)
+        foreign = 0
+
+        def send(self, data) -> bool:
+            return True
+
+    rate, dt = 2000.0, 5e-4
+    sets = ["controller.feedforward.mode=online", f"rate={rate}", f"duration={cycles * dt + 1}"]
+    cfg = load_experiment("combined_P6_2kHz", sets).config
+    key = os.urandom(32)
+    runs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for auth in (False, True):
+            ctrl = build_controller(cfg)
+            ctrl.reset(0.0, dt)
+            ep = Recorder()
+            ep.buf = bytearray(2048)
+            log = ChunkLog(Path(tmp) / str(auth), _columns(ctrl)[0], chunk=1000)
+            run = _Run(ep, ctrl, dt, cycles + 10, LoopOptions(key=key if auth else None), log)
+            bench = None
+            if auth:
+                bench = Auth(key)
+                h = bytearray(run.auth.seal_hello(P.pack_hello(1, rate)))
+                bench.open_hello(h, len(h))
+                w = bytearray(bench.seal_welcome(P.pack_welcome(1, rate, 2)))
+                run.auth.open_reply(w, len(w), with_nonce=True)
+            runs.append((run, ep, bench))
+        assert all(r.fast is not None for r, _, _ in runs), "no fast path"
+        mp = P.MeasurementPacker(1)
+        clock = time.perf_counter_ns
+        t = np.empty((2, cycles))
+        for k in range(cycles):
+            for j, (run, ep, bench) in enumerate(runs):
+                y = float(run.ctrl.last["y_ref"][0])  # on the reference: inside the funnel
+                data = mp.pack(k, k * dt, [y], [0.0])
+                if bench is not None:
+                    data = bench.seal(data)
+                ep.buf[: len(data)] = data
+                t0 = clock()
+                run.handle(len(data), t0)
+                t[j, k] = clock() - t0
+        n_c = [r.fast.cycles for r, _, _ in runs]
+    assert min(n_c) >= cycles - 1, n_c  # (the first measurement goes through Python)
+    med = np.median(t[:, 1:], axis=1) / 1e3
+    return {"plain": float(med[0]), "auth": float(med[1])}
+
+
 def print_auth() -> None:
     """Print the tag methods' costs and the per-cycle cost on both sides."""
     print("\none 16-byte HMAC-SHA256 tag (median us):")
@@ -363,6 +458,12 @@ def print_auth() -> None:
             f"authentication per cycle, {side}: {a[side + '_auth']:.2f} us against "
             f"{a[side]:.2f} us unauthenticated: adds {added:.2f} us (median; target <= 2 us)"
         )
+    f = fast_cycle_cost()
+    print(
+        f"controller cycle in the C fast path (open, parse, step, safety, command, seal, log "
+        f"row, one call): {f['auth']:.2f} us authenticated against {f['plain']:.2f} us "
+        f"unauthenticated: adds {f['auth'] - f['plain']:.2f} us (median; target <= 2 us)"
+    )
 
 
 def main() -> None:
@@ -378,6 +479,11 @@ def main() -> None:
         help="controller spin windows to compare (rt --spin-us; default: rt's default)",
     )
     ap.add_argument("--verbose", action="store_true", help="print both sides' full reports")
+    ap.add_argument(
+        "--python-path",
+        action="store_true",
+        help="also run each rate with the controller's fast path off (the Python cycle)",
+    )
     ap.add_argument("--auth-only", action="store_true", help="only the authentication cost")
     ap.add_argument("--role", choices=("bench", "echo"), help=argparse.SUPPRESS)
     ap.add_argument("--rate", type=float, help=argparse.SUPPRESS)
@@ -400,26 +506,38 @@ def main() -> None:
             bm, bn, brep = baseline(rate, a.seconds, a.cpu)
             print(f"{rate:g} Hz baseline: {bm} of {bn} missed ({100 * bm / bn:.2f} %); {brep}")
             for spin in a.spin_us:
-                r = real(rate, a.seconds, a.cpu, Path(tmp), spin)
-                if a.verbose:
-                    print(r["out"])
-                rows.append((rate, bm, bn, r))
+                for py in (False, True) if a.python_path else (False,):
+                    r = real(rate, a.seconds, a.cpu, Path(tmp), spin, python_path=py)
+                    if a.verbose:
+                        print(r["out"])
+                    rows.append((rate, bm, bn, r))
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     print(
-        "\n| rate | rt --spin-us | baseline missed | real held (bench) | ratio | controller "
-        "missed | compute median / p99.9 (us) | receive-to-send median (us) | round trip "
-        "median (us) | statuses |"
+        "\n| rate | rt --spin-us | cycle | baseline missed | real held (bench) | ratio | "
+        "controller missed | compute median / p99.9 (us) | receive-to-send median (us) | "
+        "round trip median (us) | statuses |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for rate, bm, bn, r in rows:
         pb, pr = 100 * bm / bn, 100 * r["held"] / max(r["n"], 1)
         ratio = pr / pb if pb > 0 else float("inf") if pr > 0 else 1.0
         print(
-            f"| {rate:g} Hz | {r['spin']} | {pb:.2f} % | {pr:.2f} % | {ratio:.2f}x (target <= 2) | "
+            f"| {rate:g} Hz | {r['spin']} | {r['cycle']} | {pb:.2f} % | {pr:.2f} % | "
+            f"{ratio:.2f}x (target <= 2) | "
             f"{100 * r['missed'] / max(r['n_ctrl'], 1):.2f} % | {r['compute']['median']:.1f} / "
             f"{r['compute']['p999']:.1f} (target median <= 10) | {r['latency']['median']:.1f} | "
             f"{r['rtt']['median']:.0f} | {r['status'][0]}, {r['status'][1]} |"
         )
+    if a.python_path:
+        fast = {(x[0], x[3]["spin"]): x[3] for x in rows if x[3]["cycle"] == "C fast path"}
+        for rate, _, _, r in rows:
+            f = fast.get((rate, r["spin"]))
+            if r["cycle"] != "C fast path" and f is not None:
+                print(
+                    f"{rate:g} Hz: compute median Python path / C fast path = "
+                    f"{r['compute']['median']:.1f} / {f['compute']['median']:.1f} us = "
+                    f"{r['compute']['median'] / f['compute']['median']:.2f}x"
+                )
     print(f"\nscheduling: {rows[0][3]['setup']}")
     print_auth()
 
