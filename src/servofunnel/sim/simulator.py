@@ -40,7 +40,6 @@ Statuses and events are those of :mod:`servofunnel.sim.status`.
 
 from __future__ import annotations
 
-import ctypes
 import math
 import time
 from dataclasses import dataclass, replace
@@ -55,6 +54,12 @@ from servofunnel.core.kernels import backend, compile_functions
 from servofunnel.core.protocols import Controller, expand_names
 from servofunnel.sim.metrics import run_windows
 from servofunnel.sim.results import Event, Result, collect_versions
+from servofunnel.sim.sample_loop import (
+    SAMPLE_LOOP_C,
+    bind_sample_loop,
+    run_kernel_loop,
+    run_sample_loop,
+)
 from servofunnel.sim.status import STATUSES
 
 __all__ = ["BACKENDS", "SampleLayout", "Simulator", "describe_bench", "simulate"]
@@ -64,56 +69,6 @@ BACKENDS: tuple[str, ...] = ("auto", "compiled", "python")
 Python), ``"compiled"`` (required), ``"python"`` (its ``step`` method, even if it has a
 block)."""
 
-
-_DRIVER_C = r"""
-#include <math.h>
-#include <stdlib.h>
-#include <string.h>
-/* Run the generated sf_sample for up to N samples; stop early on an event.
-   Returns 0 (all samples), 1 (non-finite state), 2 + j (stop flag j set), -1 (kernel error).
-   *k_done is the number of samples logged. LOG is signal-major (nlog rows of N samples),
-   so every signal comes out as one contiguous array. Entry j of w_k is W[k * sk + j * sj]
-   (sj == 1: sample-major, w_k used in place; else gathered, e.g. signal-major W). */
-int sf_run(long long N, const double* t, double* x, long long nx, const double* W,
-           long long nw, long long sk, long long sj, const double* P, double* LOG,
-           long long nlog, const long long* stop_idx, long long n_stop, long long* k_done) {
-    long long sz_arg, sz_res, sz_iw, sz_w, k, j;
-    int status = 0;
-    sf_sample_work(&sz_arg, &sz_res, &sz_iw, &sz_w);
-    const double** arg = (const double**)malloc(sizeof(double*) * (sz_arg > 4 ? sz_arg : 4));
-    double** res = (double**)malloc(sizeof(double*) * (sz_res > 2 ? sz_res : 2));
-    long long* iw = (long long*)malloc(sizeof(long long) * (sz_iw > 1 ? sz_iw : 1));
-    double* w = (double*)malloc(sizeof(double) * (sz_w > 1 ? sz_w : 1));
-    double* xn = (double*)malloc(sizeof(double) * (nx > 1 ? nx : 1));
-    double* lk = (double*)malloc(sizeof(double) * (nlog > 1 ? nlog : 1));
-    double* wk = (double*)malloc(sizeof(double) * (nw > 1 ? nw : 1));
-    *k_done = 0;
-    for (k = 0; k < N; ++k) {
-        if (sj == 1) {
-            arg[2] = W + k * sk;
-        } else {
-            for (j = 0; j < nw; ++j) wk[j] = W[k * sk + j * sj];
-            arg[2] = wk;
-        }
-        arg[0] = t + k; arg[1] = x; arg[3] = P;
-        res[0] = xn; res[1] = lk;
-        if (sf_sample(arg, res, iw, w, 0)) { status = -1; break; }
-        for (j = 0; j < nlog; ++j) LOG[j * N + k] = lk[j];
-        *k_done = k + 1;
-        for (j = 0; j < n_stop; ++j) {
-            if (lk[stop_idx[j]] != 0.0) { status = 2 + (int)j; break; }
-        }
-        if (status) break;
-        for (j = 0; j < nx; ++j) {
-            if (!isfinite(xn[j])) { status = 1; break; }
-        }
-        if (status) break;
-        memcpy(x, xn, sizeof(double) * nx);
-    }
-    free(arg); free(res); free(iw); free(w); free(xn); free(lk); free(wk);
-    return status;
-}
-"""
 
 _STOP_FLAGS = ("outside", "diverged")
 
@@ -399,7 +354,7 @@ class Simulator:
             X_next, log = rest(u, xc_next, lc)
             names = (*yn, *ytn, *ctrl.log_names, *tail_names)
             fns = [ca.Function("sf_sample", [t, X, W, P], [X_next, log])]
-            extra = _DRIVER_C
+            extra = SAMPLE_LOOP_C
         else:
             X_next, log = rest(U, None, ca.MX(0, 1))
             names = (*yn, *ytn, *tail_names)
@@ -413,25 +368,7 @@ class Simulator:
         if ctrl is not None:
             self._kernel = self._lib.kernel("sf_sample")
             if self._lib.lib is not None:
-                run = self._lib.symbol("sf_run")
-                run.restype = ctypes.c_int
-                run.argtypes = [
-                    ctypes.c_longlong,
-                    ctypes.c_void_p,
-                    ctypes.c_void_p,
-                    ctypes.c_longlong,
-                    ctypes.c_void_p,
-                    ctypes.c_longlong,
-                    ctypes.c_longlong,
-                    ctypes.c_longlong,
-                    ctypes.c_void_p,
-                    ctypes.c_void_p,
-                    ctypes.c_longlong,
-                    ctypes.c_void_p,
-                    ctypes.c_longlong,
-                    ctypes.c_void_p,
-                ]
-                self._run_c = run
+                self._run_c = bind_sample_loop(self._lib)
             else:
                 self._run_c = None
         else:
@@ -854,41 +791,8 @@ class Simulator:
         log = np.empty((len(lay.names), N))  # signal-major; read only up to k_done
         stop, _ = self._stop_indices(lay.names)
         if self._run_c is not None:
-            k_done = ctypes.c_longlong(0)
-            if W.dtype != np.float64 or not W.flags.aligned or W.ndim != 2:
-                W = np.ascontiguousarray(W, dtype=float)
-            sk, sj = (s // 8 for s in W.strides)
-            code = self._run_c(
-                N,
-                t_grid.ctypes.data,
-                X.ctypes.data,
-                lay.n_x,
-                W.ctypes.data,
-                lay.n_w,
-                sk,
-                sj,
-                P.ctypes.data,
-                log.ctypes.data,
-                len(lay.names),
-                stop.ctypes.data,
-                len(stop),
-                ctypes.byref(k_done),
-            )
-            if code < 0:
-                raise RuntimeError("compiled sample map returned an error")
-            return log, code, k_done.value
-        K = self._kernel  # CasADi VM fallback: same loop in Python
-        for k in range(N):
-            xn, lg = K(t_grid[k], X, W[k], P)
-            log[:, k] = lg.reshape(-1)
-            for j, i in enumerate(stop):
-                if log[i, k] != 0.0:
-                    return log, 2 + j, k + 1
-            xn = xn.reshape(-1)
-            if not np.all(np.isfinite(xn)):
-                return log, 1, k + 1
-            X[:] = xn
-        return log, 0, N
+            return (log, *run_sample_loop(self._run_c, t_grid, X, W, P, log, stop))
+        return (log, *run_kernel_loop(self._kernel, t_grid, X, W, P, log, stop))
 
     def _run_python(self, t_grid, X, W, P):
         lay = self._layout
