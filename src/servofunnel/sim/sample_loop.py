@@ -17,7 +17,7 @@ import numpy as np
 
 from servofunnel.core.kernels import Kernel, KernelLibrary
 
-__all__ = ["SAMPLE_LOOP_C", "bind_sample_loop", "run_kernel_loop", "run_sample_loop"]
+__all__ = ["SAMPLE_LOOP_C", "bind_sample_loop", "run_sample_loop"]
 
 SAMPLE_LOOP_C = r"""
 #include <math.h>
@@ -123,8 +123,9 @@ def run_sample_loop(
 
     Parameters
     ----------
-    fn : ctypes function
-        From :func:`bind_sample_loop`.
+    fn : ctypes function or Kernel
+        From :func:`bind_sample_loop`; or, on the CasADi VM backend, the ``sf_sample``
+        kernel (the same loop in Python, one kernel call per sample).
     t_grid : numpy.ndarray, shape (N,)
         The sample instants (float64, contiguous).
     X : numpy.ndarray, shape (n_x,)
@@ -152,6 +153,8 @@ def run_sample_loop(
     RuntimeError
         If the generated code reports an error.
     """
+    if isinstance(fn, Kernel):
+        return _run_kernel_loop(fn, t_grid, X, W, P, log, stop)
     N = len(t_grid)
     if W.dtype != np.float64 or W.ndim != 2 or not W.flags.aligned or any(s % 8 for s in W.strides):
         W = np.ascontiguousarray(W, dtype=float)
@@ -178,31 +181,8 @@ def run_sample_loop(
     return code, k_done.value
 
 
-def run_kernel_loop(
-    kernel: Kernel,
-    t_grid: np.ndarray,
-    X: np.ndarray,
-    W: np.ndarray,
-    P: np.ndarray,
-    log: np.ndarray,
-    stop: np.ndarray,
-) -> tuple[int, int]:
-    """The loop of :func:`run_sample_loop` in Python, one kernel call per sample.
-
-    For the CasADi VM backend (no compiled library); same arguments, results and stops.
-
-    Parameters
-    ----------
-    kernel : Kernel
-        The ``sf_sample`` kernel.
-    t_grid, X, W, P, log, stop
-        As for :func:`run_sample_loop`.
-
-    Returns
-    -------
-    (int, int)
-        The status code and the number of samples logged.
-    """
+def _run_kernel_loop(kernel, t_grid, X, W, P, log, stop) -> tuple[int, int]:
+    """:func:`run_sample_loop` in Python, one kernel call per sample (CasADi VM backend)."""
     N = len(t_grid)
     for k in range(N):
         xn, lg = kernel(t_grid[k], X, W[k], P)

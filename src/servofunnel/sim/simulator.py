@@ -54,12 +54,7 @@ from servofunnel.core.kernels import backend, compile_functions
 from servofunnel.core.protocols import Controller, expand_names
 from servofunnel.sim.metrics import run_windows
 from servofunnel.sim.results import Event, Result, collect_versions
-from servofunnel.sim.sample_loop import (
-    SAMPLE_LOOP_C,
-    bind_sample_loop,
-    run_kernel_loop,
-    run_sample_loop,
-)
+from servofunnel.sim.sample_loop import SAMPLE_LOOP_C, bind_sample_loop, run_sample_loop
 from servofunnel.sim.status import STATUSES
 
 __all__ = ["BACKENDS", "SampleLayout", "Simulator", "describe_bench", "simulate"]
@@ -790,9 +785,8 @@ class Simulator:
         N = len(t_grid)
         log = np.empty((len(lay.names), N))  # signal-major; read only up to k_done
         stop, _ = self._stop_indices(lay.names)
-        if self._run_c is not None:
-            return (log, *run_sample_loop(self._run_c, t_grid, X, W, P, log, stop))
-        return (log, *run_kernel_loop(self._kernel, t_grid, X, W, P, log, stop))
+        loop = self._run_c if self._run_c is not None else self._kernel  # C, else the VM
+        return (log, *run_sample_loop(loop, t_grid, X, W, P, log, stop))
 
     def _run_python(self, t_grid, X, W, P):
         lay = self._layout
