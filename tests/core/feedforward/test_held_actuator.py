@@ -157,3 +157,42 @@ def test_bad_delay_and_lag_are_refused():
     HeldInputFeedforward(torsional("angle"), two, 1e-3)  # enough without a lag
     with pytest.raises(ValueError, match=r"derivatives up to order 3, the reference provides 2"):
         HeldInputFeedforward(torsional("angle"), two, 1e-3, lag=LAG)
+
+
+def _s3_closed(x: float) -> float:
+    """The module docstring's S_3(x) = 1/(12 x) - ((x/2) coth(x/2) - 1) / x^3."""
+    return 1.0 / (12.0 * x) - (0.5 * x / np.tanh(0.5 * x) - 1.0) / x**3
+
+
+def test_the_aliased_terms_closed_form_is_the_series():
+    n = np.arange(1, 200001)
+    for x in (0.3, 6.25, 40.0):
+        z = 2j * np.pi * n
+        series = 2 * np.sum((1 / (z**3 * (1 + z / x))).real)  # n and -n are conjugates
+        assert _s3_closed(x) == pytest.approx(series, rel=1e-8)
+    assert _s3_closed(6.25) == pytest.approx(0.00458, abs=1e-5)
+
+
+def test_behind_a_lag_the_midpoint_error_at_relative_degree_two_has_a_dt3_term():
+    """y - y_ref = dt^2/24 y_ref'' + dt^3 S_3(dt/T) D du_c/dt + O(dt^4) (module docstring):
+    the torsional angle behind 0.16 ms; du_c/dt from the lag-free midpoint values."""
+    model, t_end, dt = torsional("angle"), 1.2, 1e-3
+    A, B, C = lagged(model, LAG)
+    N = A.shape[0]
+    E = expm(np.block([[A, B], [np.zeros((1, N + 1))]]) * dt)
+    tr = HeldInputFeedforward(model, STEP, dt, lag=LAG).solve(t_end)
+    x, e = np.zeros(N), np.empty(round(t_end / dt))
+    for k in range(e.size):
+        x = E[:N, :N] @ x + E[:N, N:] @ tr.u[k]
+        e[k] = C[0] @ x - STEP(tr.t[k] + dt)[0]
+    t = tr.t[: e.size] + dt
+    plain = HeldInputFeedforward(model, STEP, dt).solve(t_end + dt)  # u_c at t_k + dt/2
+    du = np.interp(t, plain.t + dt / 2, np.gradient(plain.u[:, 0], dt))
+    lin = model.linearize()
+    decoupling = float(lin.C[0] @ lin.A @ lin.B[:, 0])  # 1 / I1
+    first = dt**2 / 24 * STEP(t, 2)[:, 0]
+    both = first + dt**3 * _s3_closed(dt / LAG) * decoupling * du
+    peak, off1, off2 = np.abs(e).max(), np.abs(e - first).max(), np.abs(e - both).max()
+    print(f"peak {peak:.3g}, off the dt^2 term {off1:.3g}, off both {off2:.3g}")
+    assert off2 < 1e-4 * peak  # measured 1.3e-11 of 6.3e-7
+    assert off1 > 1e-3 * peak  # measured 2.3e-9: the dt^3 term is real

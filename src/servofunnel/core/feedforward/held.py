@@ -101,13 +101,28 @@ The actuator: ``delay`` and ``lag`` (a bench's command path)
       above, applied to model and lag (relative degree ``r + 1``), gives ``O(dt^2)``.
       Measured with ``T = 0.16`` ms, ``d = 1`` (exact hold of the linear model and lag, 4,
       2, 1, 0.5 ms): torsional angle order 2.00 (6.3e-7 rad at 1 ms), three-mass load
-      velocity 2.00 (3.9e-7 rad/s). ``"midpoint4"``'s correction ``dt^2 / 24 y_ref''`` is
-      that of the lag-free hold; it also holds with a lag at ``dt << T`` and ``dt >> T``
-      (the chain ``1/(s^r (T s + 1))``, ``r >= 2``: the coefficient is 1/24 to 3e-3), but
-      not exactly between, so with ``dt ~ T`` the order falls below 4: measured 8.6e-8,
-      1.6e-8, 2.3e-9, 2.3e-10 rad (torsional angle, 4 .. 0.5 ms), 100 to 700 times below
-      ``"midpoint"``, order 2.4 to 3.4. (A ``"midpoint"`` hold at relative degree 1 with
-      a lag: order 2.8 over 4 .. 0.5 ms; ``"exact"`` is the default there.)
+      velocity 2.00 (3.9e-7 rad/s). The error in closed form, from the zero-order hold's
+      frequency response ``G_d(e^{s dt}) = sum_n (1 - e^{-s dt}) G(s_n) / (s_n dt)``,
+      ``s_n = s + 2 pi j n / dt``: the term ``n = 0`` times the midpoint's ``e^{s dt/2}``
+      is ``sinh(s dt/2) / (s dt/2) = 1 + (s dt)^2 / 24 + ...``, the ``dt^2 / 24 y_ref''``
+      above, whatever the lag; the aliased terms ``n != 0``, with ``G(s_n) ~ D / (s_n^r (T
+      s_n + 1))`` (``D`` the decoupling), add ``dt^{r+1} S_{r+1}(dt / T) D du_c/dt`` with
+      ``S_{r+1}(x) = sum_{n != 0} 1 / ((2 pi j n)^{r+1} (1 + 2 pi j n / x))``. Without a lag
+      ``S_3 = 0`` (odd), so at ``r = 2`` the next term is ``O(dt^4)``; with one, ``S_3(x) =
+      1 / (12 x) - ((x/2) coth(x/2) - 1) / x^3`` (0.0046 at ``x = 6.25``), a ``dt^3`` term
+      (checked on the torsional angle behind 0.16 ms: the two terms predict the error to
+      1.3e-11 of 6.3e-7 rad at 1 ms, ``dt^2 / 24 y_ref''`` alone to 2.3e-9). At ``r >= 3``
+      the aliased term is ``O(dt^4)``. So ``"midpoint4"``, which cancels the ``dt^2`` term
+      only, is fourth order behind a lag at ``r >= 3`` (the three-mass load velocity: at its
+      rounding floor, 6.7e-10 rad/s, from 4 ms on), but third order at ``r = 2``: measured
+      8.6e-8, 1.6e-8, 2.3e-9, 2.3e-10 rad (torsional angle, 4 .. 0.5 ms; ``"midpoint"``: 1e-5
+      .. 1.6e-7). Cancelling the ``dt^3`` term too would need ``D du_c/dt`` and its
+      derivatives in the corrected reference (a state-dependent target); not done, and
+      replacing it by ``y_ref'''`` (exact only without zero dynamics) gained 17 % on the
+      torsional angle. At ``r = 1`` the aliased term is of order ``dt^2`` itself,
+      ``S_2(x) = -x S_3(x)``: the error coefficient ``1/24 - x S_3(x)`` runs from ``-1/24``
+      (``dt >> T``) to ``+1/24`` (``dt << T``), so a ``"midpoint"`` hold there converges at
+      an apparent order of 2.8 over 4 .. 0.5 ms (0.16 ms lag); ``"exact"`` is the default.
 """
 
 from __future__ import annotations
