@@ -40,6 +40,9 @@ class Mutation:
 SAFETY = "src/servofunnel/rt/safety.py"
 SERVER = "src/servofunnel/rt/server.py"
 LOOP = "src/servofunnel/rt/loop.py"
+FAST = "src/servofunnel/rt/fastpath.py"
+AUTH = "src/servofunnel/rt/auth.py"
+FAST_TESTS = ("tests/rt/test_fastpath.py",)
 
 MUTATIONS: tuple[Mutation, ...] = (
     Mutation(
@@ -168,6 +171,70 @@ MUTATIONS: tuple[Mutation, ...] = (
         "if seq == self.k and seq == self.sent and not self.applied:",
         "if seq <= self.sent and not self.applied:",
         ("tests/rt/test_conformance.py", "-k", "serve and stop and bench-clocked"),
+    ),
+    Mutation(
+        "rt fast path (C): u_max clip removed (flag still set)",
+        FAST,
+        "      if (u[i] > s->u_max) u[i] = s->u_max;\n"
+        "      else if (u[i] < -s->u_max) u[i] = -s->u_max;\n",
+        "",
+        FAST_TESTS,
+    ),
+    Mutation(
+        "rt fast path (C): rate limit removed (flag still set)",
+        FAST,
+        "        u[i] = up[i] + du;\n",
+        "",
+        FAST_TESTS,
+    ),
+    Mutation(
+        "rt fast path (C): sequence check loosened (gaps and jumps taken as nominal)",
+        FAST,
+        "if (seq != s->last_seq + 1 || seq >= s->n_last) return -1;",
+        "if (seq <= s->last_seq || seq >= s->n_last) return -1;",
+        FAST_TESTS,
+    ),
+    Mutation(
+        "rt fast path (C): duplicates taken as nominal",
+        FAST,
+        "if (seq != s->last_seq + 1 || seq >= s->n_last) return -1;",
+        "if (seq > s->last_seq + 1 || seq >= s->n_last) return -1;",
+        FAST_TESTS,
+    ),
+    Mutation(
+        "rt fast path (C): tag check skipped",
+        FAST,
+        "n = ((sf_rt_open_fn)s->open)(s->hmac, b, nb);",
+        "n = nb - 16;",
+        FAST_TESTS,
+    ),
+    Mutation(
+        "rt fast path (C): outside flag ignored",
+        FAST,
+        "if (f != 0 || bad || (s->outside && s->outside[0] != 0.0)) {",
+        "if ((f & ~1) != 0 || bad) {",
+        FAST_TESTS,
+    ),
+    Mutation(
+        "rt fast path (C): status bits not checked",
+        FAST,
+        "if (status & $MEAS_BITS) return -1;",
+        "if (0) return -1;",
+        FAST_TESTS,
+    ),
+    Mutation(
+        "rt fast path: taken while a fault is latched",
+        FAST,
+        "            safety.fault is None\n            and not safety.stop",
+        "            True\n            and not safety.stop",
+        FAST_TESTS,
+    ),
+    Mutation(
+        "rt auth (C): tag compare always succeeds",
+        AUTH,
+        "return diff ? -1 : m;",
+        "return m;",
+        ("tests/rt/test_auth_c.py",),
     ),
     Mutation(
         "core: funnel law sign flipped",

@@ -36,20 +36,27 @@ pytestmark = pytest.mark.skipif(backend() != "c", reason="the fast path needs a 
 _CTRL: dict = {}
 
 
-def controllers(on_boundary: str) -> tuple[sf.TwoDOFController, sf.TwoDOFController]:
-    """Two identical fused controllers (built once, reset per run)."""
-    if on_boundary not in _CTRL:
+def controllers(
+    on_boundary: str, kind: str = "fused"
+) -> tuple[sf.TwoDOFController, sf.TwoDOFController]:
+    """Two identical controllers (built once, reset per run): ``"fused"`` (online
+    feedforward and funnel feedback in one C step, which refuses a time off the
+    feedforward's grid) or ``"feedback"`` (the funnel feedback alone: no such check)."""
+    if (on_boundary, kind) not in _CTRL:
         pair = []
         for _ in range(2):
             ref = sf.paper_reference()
-            ffw = sf.ServoConstraintFeedforward(sf.torsional_oscillator(), ref, DT)
             funnel = sf.ExponentialFunnel(5.0, 0.3, 0.3)
             fb = sf.FunnelController(ref, funnel, on_boundary=on_boundary)
-            pair.append(sf.TwoDOFController(ffw, fb, f_act=0.08, f_fric=0.16))
-        _CTRL[on_boundary] = tuple(pair)
-    for c in _CTRL[on_boundary]:
+            if kind == "fused":
+                ffw = sf.ServoConstraintFeedforward(sf.torsional_oscillator(), ref, DT)
+                pair.append(sf.TwoDOFController(ffw, fb, f_act=0.08, f_fric=0.16))
+            else:
+                pair.append(sf.TwoDOFController(None, fb, f_fric=0.16))
+        _CTRL[on_boundary, kind] = tuple(pair)
+    for c in _CTRL[on_boundary, kind]:
         c.reset(0.0, DT)
-    return _CTRL[on_boundary]
+    return _CTRL[on_boundary, kind]
 
 
 class Recorder:
@@ -82,10 +89,12 @@ def make_run(tmp, ctrl, opts, key):
 
 
 # one datagram of the stream: what to do with the sequence, the value, the status bits
+# (mostly nominal, then what the nominal cycle must hand on without a fault, then faults
+# and ends: after a fault the run is in Python for good)
 OPS = st.sampled_from(
-    ["next"] * 12
-    + ["dup", "gap", "jump", "nan", "end", "watchdog", "fault", "held"]
-    + ["big", "exit", "badtag", "old"]
+    ["next"] * 30
+    + ["dup", "gap", "held", "badtag", "old"] * 3
+    + ["jump", "nan", "end", "watchdog", "fault", "big", "exit"]
 )
 
 
@@ -151,13 +160,14 @@ def outcome(run, ep, log):
     if run.auth is not None:
         counts["bad_tag"] = run.auth.bad_tag
     ffw = run.ctrl.feedforward
-    state = (run.ctrl._x.tolist(), ffw.steps_done, ffw.t, run.ctrl._first)
+    ffw_state = (ffw.steps_done, ffw.t) if ffw is not None else None
+    state = (run.ctrl._x.tolist(), ffw_state, run.ctrl._first)
     return ep.sent, rows, events, counts, run.end, run.safety.fault, state, run.safety.last_seq
 
 
-def compare(tmp_path, ops, values, *, on_boundary="saturate", auth=False, **kw):
+def compare(tmp_path, ops, values, *, on_boundary="saturate", kind="fused", auth=False, **kw):
     key = os.urandom(32) if auth else None
-    a, b = controllers(on_boundary)
+    a, b = controllers(on_boundary, kind)
     res = []
     for ctrl, fast in ((a, True), (b, False)):
         opts = LoopOptions(fast_path=fast, key=key, **kw)
@@ -175,21 +185,25 @@ def compare(tmp_path, ops, values, *, on_boundary="saturate", auth=False, **kw):
     return cycles, fa
 
 
-@settings(max_examples=40, deadline=None, derandomize=True)
+@settings(max_examples=60, deadline=None, derandomize=True)
 @given(
-    ops=st.lists(OPS, min_size=5, max_size=60),
+    ops=st.lists(OPS, min_size=10, max_size=80),
+    kind=st.sampled_from(["fused", "feedback"]),
     data=st.data(),
     u_max=st.sampled_from([float("inf"), 0.2, 0.17, 1.0]),
     du_max=st.sampled_from([float("inf"), 20.0, 200.0]),
     on_fault=st.sampled_from(["hold", "zero", "stop"]),
     auth=st.booleans(),
 )
-def test_fast_path_equals_python_path(tmp_path_factory, ops, data, u_max, du_max, on_fault, auth):
+def test_fast_path_equals_python_path(
+    tmp_path_factory, ops, kind, data, u_max, du_max, on_fault, auth
+):
     values = data.draw(st.lists(st.floats(-1.0, 1.0), min_size=len(ops), max_size=len(ops)))
     compare(
         tmp_path_factory.mktemp("fp"),
         ops,
         values,
+        kind=kind,
         auth=auth,
         u_max=u_max,
         du_max=du_max,
@@ -198,18 +212,24 @@ def test_fast_path_equals_python_path(tmp_path_factory, ops, data, u_max, du_max
     )
 
 
+@pytest.mark.parametrize("kind", ["fused", "feedback"])
 @pytest.mark.parametrize("auth", [False, True])
 @pytest.mark.parametrize("on_boundary", ["saturate", "raise"])
-def test_a_run_mostly_in_c_with_clips_rate_limits_and_a_funnel_exit(tmp_path, auth, on_boundary):
+def test_a_run_mostly_in_c_with_clips_rate_limits_and_a_funnel_exit(
+    tmp_path, auth, on_boundary, kind
+):
     """A designed stream: nominal samples that saturate and hit the rate limit (flags in
-    the commands built in C), a duplicate, a gap, then a funnel exit (handed to Python)."""
-    vals = [0.0, 0.3, -0.3, 0.9, -0.9, 0.0] * 6
-    ops = ["next"] * 12 + ["dup", "gap"] + ["next"] * 20 + ["exit", "next"]
+    the commands built in C), a duplicate, an older one, a gap, a HELD bit and (with
+    authentication) a bad tag, all handed to Python, then a funnel exit."""
+    ops = ["next"] * 12 + ["dup", "old", "gap", "held", "badtag"] + ["next"] * 20
+    ops += ["exit", "next"]
+    vals = ([0.0, 0.3, -0.3, 0.9, -0.9, 0.0] * 7)[: len(ops)]
     cycles, (sent, _, events, counts, _, fault, *_) = compare(
         tmp_path,
         ops,
         vals,
         on_boundary=on_boundary,
+        kind=kind,
         auth=auth,
         u_max=0.2,
         du_max=60.0,
@@ -220,7 +240,11 @@ def test_a_run_mostly_in_c_with_clips_rate_limits_and_a_funnel_exit(tmp_path, au
     flags = [P.parse_command(s, 32, 1, np.zeros(1)) for s in sent]
     bits = [f for _, f in flags if f is not None]
     assert any(f & P.CMD_SATURATED for f in bits) and any(f & P.CMD_RATE_LIMITED for f in bits)
-    assert counts["saturated"] > 0 and counts["rate_limited"] > 0 and counts["stale"] == 1
+    assert (
+        counts["saturated"] > 0 and counts["rate_limited"] > 0 and counts["stale"] == 2 + (not auth)
+    )
+    assert counts["skipped"] == 2 and counts["bench_held"] == 1
+    assert counts.get("bad_tag", 1) == 1  # (unauthenticated: taken, its seq then repeated)
     assert fault == "left_funnel" and [e[1] for e in events][:1] == ["left_funnel"]
     assert bits[-1] & P.CMD_HOLD
 
