@@ -48,6 +48,9 @@ def test_end_to_end_matches_offline_simulation(tmp_path):
     wait = re.search(r"wait: select until 100 us .* (\d+) of (\d+) measurements arrived", out_c)
     assert wait and int(wait[1]) <= int(wait[2]), out_c
     assert "helper threads (log writer): SCHED_FIFO" in out_c or "not permitted" in out_c
+    # the controller's nominal cycles ran in its C fast path (the checks below hold for it)
+    fast = re.search(r"cycle: C fast path \((\d+) of (\d+) measurements handled in C", out_c)
+    assert fast and 0 < int(fast[1]) <= int(fast[2]), out_c
     b, c = load_log(tmp_path / "bench"), load_log(tmp_path / "ctrl")
     n = round(DUR * 1000) + 1
     assert len(b) == n and b.status == "ok"

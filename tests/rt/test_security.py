@@ -11,6 +11,7 @@ input the bench applied is one the controller sent for that sample.
 from __future__ import annotations
 
 import os
+import re
 import socket
 import threading
 import time
@@ -172,6 +173,9 @@ def test_an_intruder_never_drives_the_bench(tmp_path, keyfile, allow):
     intruder.join()
     assert ctrl.returncode == 0 and bench.returncode == 0, out_c + out_b
     assert "link: authenticated" in out_c and "link: authenticated" in out_b
+    # both sides tag in C, and the controller's nominal cycles ran in its C fast path
+    assert out_c.count("tags: C (libcrypto SHA256)") == out_b.count("tags: C (libcrypto") == 1
+    assert re.search(r"cycle: C fast path \((\d+) of", out_c)[1] != "0", out_c
     c, b = load_log(tmp_path / "c"), load_log(tmp_path / "b")
     assert c.status == "ok" and b.status == "controller_stop"
     cb = b.meta["counters"]

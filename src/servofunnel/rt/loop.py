@@ -627,9 +627,9 @@ def run_controller(
     if run.auth is not None:
         counts["bad_tag"] = run.auth.bad_tag
     link = (
-        "link: authenticated (HMAC-SHA256, 16-byte tags, per-run nonce)"
-        if opts.key
-        else ("link: not authenticated")
+        f"link: authenticated (HMAC-SHA256, 16-byte tags, per-run nonce; tags: {run.auth.backend})"
+        if run.auth is not None
+        else "link: not authenticated"
     )
     per = timing_report(run.timing, dt, self_clocked=opts.self_clocked)
     log.counters = dict(counts)

@@ -592,7 +592,7 @@ def serve(
         lines = [
             *report,
             f"protocol version {b.version}, controller udp://{b.client[0]}:{b.client[1]}",
-            "link: authenticated (HMAC-SHA256, 16-byte tags, per-run nonce)"
+            f"link: authenticated (HMAC-SHA256, 16-byte tags, per-run nonce; tags: {auth.backend})"
             if auth is not None
             else "link: not authenticated",
             "counters: " + ", ".join(f"{k} {v}" for k, v in counts.items()),
