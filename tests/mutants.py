@@ -202,6 +202,13 @@ MUTATIONS: tuple[Mutation, ...] = (
         FAST_TESTS,
     ),
     Mutation(
+        "rt fast path (C): self-clocked request not checked",
+        FAST,
+        "if (s->want >= 0 && seq != s->want) return -1;",
+        "",
+        FAST_TESTS,
+    ),
+    Mutation(
         "rt fast path (C): tag check skipped",
         FAST,
         "n = ((sf_rt_open_fn)s->open)(s->hmac, b, nb);",

@@ -93,7 +93,7 @@ def make_run(tmp, ctrl, opts, key):
 # and ends: after a fault the run is in Python for good)
 OPS = st.sampled_from(
     ["next"] * 30
-    + ["dup", "gap", "held", "badtag", "old"] * 3
+    + ["dup", "gap", "held", "badtag", "old", "late"] * 3
     + ["jump", "nan", "end", "watchdog", "fault", "big", "exit"]
 )
 
@@ -131,17 +131,25 @@ def datagrams(ops, values, bench_auth: Auth | None, nonce_auth: Auth | None):
             data = bytes(bench_auth.seal(bytearray(data)))
             if op == "badtag":
                 data = data[:-1] + bytes([data[-1] ^ 1])
-        if op not in ("dup", "old", "badtag", "jump") and s > seq:
+        if op not in ("dup", "old", "badtag", "jump", "late") and s > seq:
             seq = s
-        out.append(data)
+        # and the request it answers (self-clocked): "late" answers one the loop gave up
+        want = seq + 1 if op in ("dup", "old") else seq + 2 if op == "late" else s
+        out.append((data, want))
     return out
 
 
 def drive(run, ep, data) -> int:
-    """Feed the datagrams until the run ends; the number handled."""
-    for k, d in enumerate(data):
+    """Feed the datagrams until the run ends; the number handled. Self-clocked, each one
+    answers a request (of its own seq, or of the next one for a stale datagram)."""
+    for k, (d, want) in enumerate(data):
+        recv = 10**9 + k * 10**6
+        if run.opts.self_clocked:
+            run.want, run.start = want, recv - 700
+            if run.fast is not None:
+                run.fast.request(want, run.start)
         ep.buf[: len(d)] = d
-        run.handle(len(d), 10**9 + k * 10**6)
+        run.handle(len(d), recv)
         if run.end is not None:
             return k + 1
     return len(data)
@@ -189,6 +197,7 @@ def compare(tmp_path, ops, values, *, on_boundary="saturate", kind="fused", auth
 @given(
     ops=st.lists(OPS, min_size=10, max_size=80),
     kind=st.sampled_from(["fused", "feedback"]),
+    self_clocked=st.booleans(),
     data=st.data(),
     u_max=st.sampled_from([float("inf"), 0.2, 0.17, 1.0]),
     du_max=st.sampled_from([float("inf"), 20.0, 200.0]),
@@ -196,7 +205,7 @@ def compare(tmp_path, ops, values, *, on_boundary="saturate", kind="fused", auth
     auth=st.booleans(),
 )
 def test_fast_path_equals_python_path(
-    tmp_path_factory, ops, kind, data, u_max, du_max, on_fault, auth
+    tmp_path_factory, ops, kind, self_clocked, data, u_max, du_max, on_fault, auth
 ):
     values = data.draw(st.lists(st.floats(-1.0, 1.0), min_size=len(ops), max_size=len(ops)))
     compare(
@@ -205,6 +214,7 @@ def test_fast_path_equals_python_path(
         values,
         kind=kind,
         auth=auth,
+        self_clocked=self_clocked,
         u_max=u_max,
         du_max=du_max,
         on_fault=on_fault,
