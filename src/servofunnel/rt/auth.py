@@ -331,6 +331,20 @@ class Auth:
         """
         return ctypes.addressof(self._c) if self._c is not None else 0
 
+    @property
+    def c_calls(self) -> tuple[int, int, int] | None:
+        """For a caller in C: the run's state and the addresses of ``sf_hmac_open`` and
+        ``sf_hmac_tag`` (:data:`HMAC_C`), or None if the run's tags are not made in C.
+
+        Returns
+        -------
+        tuple of (int, int, int) or None
+        """
+        if self._c is None:
+            return None
+        vp = ctypes.c_void_p
+        return self.c_state, ctypes.cast(self._open_c, vp).value, ctypes.cast(self._tag_c, vp).value
+
     def _address(self, buf):
         """A ``void*`` argument for the data of a bytes or bytearray object, else None.
 

@@ -401,18 +401,15 @@ class FastCycle:
         s.last_seq = safety.last_seq
         s.t0 = run.t0
         s.row_base = run.log.buf.ctypes.data
-        hmac = auth.c_state if auth is not None else 0
-        if hmac:
-            lib = auth._open_c
-            s.hmac = hmac
-            s.open = ctypes.cast(lib, _P).value
-            s.tag = ctypes.cast(auth._tag_c, _P).value
+        calls = auth.c_calls if auth is not None else None
+        if calls is not None:
+            s.hmac, s.open, s.tag = calls
         s.enabled = int(
             safety.fault is None
             and not safety.stop
             and safety.counts["handled"] > 0
             and not run.ctrl._first
-            and (auth is None or bool(hmac))
+            and (auth is None or calls is not None)
             and run.end is None
         )
 
