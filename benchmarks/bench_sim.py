@@ -7,9 +7,9 @@ Run: ``python benchmarks/bench_sim.py [--rounds N] [--skip-baseline]``.
   with 4 substeps) with a prebuilt :class:`Simulator` (the compiled sample map and the
   feedforward table are reused; the first build and run are reported separately);
 * servofunnel, equal physics: the same loop with the physics python-control simulates
-  (frictionless, ideal sensor without noise, no delay, no saturation, no actuator lag, the
-  funnel law with the feedforward as an input), still the nonlinear 2-DOF model with RK4
-  substeps;
+  (frictionless, ideal sensor, no delay, no saturation, no actuator lag, the funnel law
+  with the feedforward as an input), still the nonlinear 2-DOF model with RK4
+  substeps (the bench's sensor noise kept); and the same without the noise;
 * the hand-written C loop of the same full bench (``c_baseline/bench_loop.c``, fed the
   simulator's feedforward table and noise; checked to equal the simulator in
   ``tests/sim/test_c_baseline.py``), compiled with the kernels' flags and, if those hold
@@ -19,7 +19,8 @@ Run: ``python benchmarks/bench_sim.py [--rounds N] [--skip-baseline]``.
 * the same full-bench run through the Python ``step()`` path (the real-time loop's path);
 * python-control 0.10: the *linear* loop (reduced torsional model, no friction, ideal
   sensor, no delay) sampled at 2 kHz: ``c2d`` plant + discrete ``nlsys`` funnel
-  controller with the feedforward as an input + ``input_output_response``.
+  controller with the feedforward as an input + ``input_output_response``; imported
+  before it is timed, the faster of two runs.
 * a sweep over 20 rates (250-2000 Hz, 2 s each, the full bench with the funnel
   controller): one simulator rebound to each rate (``Simulator.rebind(rate=...)``), in an
   empty kernel cache; the number of libraries compiled is counted
@@ -117,10 +118,15 @@ def python_control_baseline(ref) -> tuple[float, float]:
     return elapsed, float(np.max(np.abs(resp.outputs - yref)))
 
 
-def equal_physics_bench():
-    """The bench reduced to what the python-control baseline simulates (no noise either)."""
+def equal_physics_bench(noise: bool = True):
+    """The bench reduced to what the python-control baseline simulates.
+
+    ``noise=False``: without the sensor noise either (python-control's loop has none;
+    printed beside the target row for comparison).
+    """
+    extra = {} if noise else {"noise_std": 0.0}
     return torsional_bench(
-        Fc=0.0, Fs=0.0, sensor="ideal", noise_std=0.0, delay=0, saturation=None, lag=None
+        Fc=0.0, Fs=0.0, sensor="ideal", delay=0, saturation=None, lag=None, **extra
     )
 
 
@@ -185,6 +191,7 @@ def main() -> None:
     build2 = time.process_time() - t0
     eq = Simulator(equal_physics_bench(), controller(ref), RATE)
     eq.run(DURATION, seed=0)
+    eq_quiet = Simulator(equal_physics_bench(noise=False), controller(ref), RATE)
 
     # the hand-written C loop of the same physics, same flags, on the simulator's data;
     # also vectorized (faster for hand-written C, slower for generated code)
@@ -210,10 +217,10 @@ def main() -> None:
 
     sim._run_c = timed
 
-    rows = {"full": [], "equal": [], "c": [], "c_vec": [], "inner": []}
+    rows = {"full": [], "equal": [], "equal_quiet": [], "c": [], "c_vec": [], "inner": []}
     seed = 0
     for _ in range(a.rounds):
-        for key, s_ in (("full", sim), ("equal", eq)):
+        for key, s_ in (("full", sim), ("equal", eq), ("equal_quiet", eq_quiet)):
             ts = []
             for _ in range(a.per_round):
                 seed += 1
@@ -262,6 +269,11 @@ def main() -> None:
         f"  run, equal physics ({n_runs:3d} runs)       : {eqm * 1e3:9.2f} ms "
         f"(round medians {elo * 1e3:.2f}-{ehi * 1e3:.2f})"
     )
+    enm, enlo, enhi = stats["equal_quiet"]
+    print(
+        f"  run, equal physics without noise       : {enm * 1e3:9.2f} ms "
+        f"(round medians {enlo * 1e3:.2f}-{enhi * 1e3:.2f})"
+    )
     print(
         f"  run, Python step() path                : {py_run * 1e3:9.1f} ms "
         f"({py_run / full:.0f}x the compiled map; same u to 1e-9: {same})"
@@ -289,14 +301,20 @@ def main() -> None:
     print(f"  ratio simulator run / C loop           : {full / cm:9.2f}x (target <= 1.5x)")
     print(f"  ratio compiled loop / C loop           : {im / cm:9.2f}x")
     if not a.skip_baseline:
-        base = _cpu(lambda: python_control_baseline(ref))
-        _, err = python_control_baseline(ref)
+        # python-control imported first (about 1 s of CPU, which an earlier version of this
+        # benchmark counted in the baseline's time); then two runs, the faster one counts
+        import control  # noqa: F401
+
+        out: list = []
+        base = min(_cpu(lambda: out.append(python_control_baseline(ref))) for _ in range(2))
+        err = out[-1][1]
         print("python-control 0.10, linear loop only (c2d + nlsys + input_output_response)")
         print(
-            f"  run                                    : {base * 1e3:9.1f} ms (max |e| {err:.3g})"
+            f"  run (faster of 2)                      : {base * 1e3:9.1f} ms (max |e| {err:.3g})"
         )
         print(f"  ratio python-control / full bench      : {base / full:9.0f}x (target >= 250x)")
         print(f"  ratio python-control / equal physics   : {base / eqm:9.0f}x (target >= 500x)")
+        print(f"  ratio python-control / without noise   : {base / enm:9.0f}x")
     sw = rate_sweep(ref)
     n = len(SWEEP_RATES)
     print(f"rate sweep, {n} rates {SWEEP_RATES[0]:.0f}-{SWEEP_RATES[-1]:.0f} Hz, 2 s each, "
