@@ -539,6 +539,8 @@ class Plant:
         q, v, stuck = x[:n], x[n : 2 * n], x[2 * n :]
         J = ca.MX.zeros(nf)
         for k in range(ns):
+            # inlined (the substep's slip phase and branch called from here): no argument
+            # copies per substep; the same operations, bit-identical
             out = sub.call([q, v, inp[k * m : (k + 1) * m], pm, pf, h], True, False)[0]
             q, v = out[:n], out[n : 2 * n]
             stuck, J = out[2 * n : 2 * n + nf], J + out[2 * n + nf :]
