@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import os
 import pickle
+import threading
+import time
 from concurrent.futures import Future
 
 import numpy as np
@@ -10,8 +13,8 @@ import pytest
 
 from servofunnel.paper import figures as plots
 from servofunnel.paper.findings import PAPER_RUNS, evaluate_findings
-from servofunnel.paper.pool import _work, sensitivity_task
-from servofunnel.paper.reproduce import _draw_here_or_there, _paper_seed
+from servofunnel.paper.pool import JobQueue, RunPool, _work, sensitivity_task
+from servofunnel.paper.reproduce import _paper_seed
 from servofunnel.sim.results import Result
 
 
@@ -60,17 +63,83 @@ def test_figure_jobs_pickle_and_name_every_figure(tmp_path):
     assert not list(tmp_path.glob(".*.tmp"))
 
 
-def test_figures_still_queued_are_drawn_here_the_others_collected(tmp_path):
-    res = {"x": _chatter(2001)}
-    job = plots.figure_jobs(res)[0]
-    jobs = [(f"k{i}", job[1], job[2]) for i in range(3)]
-    queued, done, failed = Future(), Future(), Future()
-    done.set_result(tmp_path / "from_a_worker.png")
-    got = _draw_here_or_there(jobs[:2], [done, queued], tmp_path)
-    assert got == {"k0": tmp_path / "from_a_worker.png", "k1": tmp_path / "k1.png"}
-    assert list(got) == ["k0", "k1"] and queued.cancelled()
-    assert (tmp_path / "k1.png").is_file() and not (tmp_path / "k0.png").exists()
-    failed.set_running_or_notify_cancel()  # running on a worker: cannot be taken back
-    failed.set_exception(ValueError("boom"))
-    with pytest.raises(RuntimeError, match="figure k2 failed: ValueError: boom"):
-        _draw_here_or_there(jobs[2:], [failed], tmp_path)
+def _where(tag: str) -> tuple[str, int]:
+    return tag, os.getpid()
+
+
+def _wait_for(path: str) -> int:
+    while not os.path.exists(path):  # released by the test, not by a clock
+        time.sleep(0.01)
+    return os.getpid()
+
+
+def test_job_queue_without_workers_is_taken_from_the_back(tmp_path):
+    pool = RunPool(1)
+    queue = JobQueue(pool)
+    for k in ("a", "b", "c"):
+        queue.put(k, _where, k)
+    assert len(queue) == 3
+    assert queue.take()[0] == "c"
+    assert queue.take(keep=2) is None and len(queue) == 2  # the last two are left
+    assert queue.take(keep=1)[0] == "b"
+    got = queue.collect()  # what is left runs here
+    assert got == {"a": ("a", os.getpid())} and len(queue) == 0
+    queue.put("bad", _wait_for, None)
+    with pytest.raises(RuntimeError, match="bad failed: TypeError"):
+        queue.collect()
+
+
+def test_job_queue_feeds_the_workers_only_when_they_run_dry(tmp_path):
+    release = str(tmp_path / "go")
+    pool = RunPool(2)
+    queue = JobQueue(pool)
+    try:
+        busy = [pool.submit_call(_wait_for, release) for _ in range(3)]  # 2 running, 1 queued
+        queue.put("first", _where, "first")
+        assert queue.take()[0] == "first"  # never handed to a worker: none ran dry
+        for k in ("x", "y", "z"):
+            queue.put(k, _where, k)
+        assert len(queue) == 3
+        open(release, "w").close()
+        workers = {f.result() for f in busy}
+        with pool.changed:  # the idle workers take the queued jobs (no deadline: a state)
+            while len(queue):
+                pool.changed.wait()
+        got = queue.collect()
+    finally:
+        queue.close()
+        pool.shutdown()
+    assert sorted(got) == ["x", "y", "z"]
+    assert {pid for _, pid in got.values()} <= workers and os.getpid() not in workers
+
+
+def test_the_late_figures_leave_the_last_jobs_to_the_workers(tmp_path, monkeypatch):
+    """While a late figure is to come, this process takes all but ``reserve`` jobs."""
+    import servofunnel.paper.reproduce as rep
+
+    pool = RunPool(1)
+    queue = JobQueue(pool)
+    order: list[str] = []
+
+    def job(k: str) -> str:
+        order.append(k)
+        return k
+
+    monkeypatch.setattr(rep, "_side_task", lambda side, figdir: order.append("side") or {})
+    for k in ("k0", "k1", "k2", "k3"):
+        queue.put(k, job, k)
+    side: Future = Future()
+
+    def side_arrives() -> None:
+        with pool.changed:
+            while len(queue) > 2:
+                pool.changed.wait()
+        side.set_result("the side-by-side")
+
+    thread = threading.Thread(target=side_arrives)
+    thread.start()
+    got = rep._share_the_figures(queue, side, [], tmp_path, reserve=2)
+    thread.join()
+    assert order == ["k3", "k2", "side", "k1", "k0"]
+    assert got["side"] == "the side-by-side" and got["study"] is None
+    assert set(got["drawn"]) == {"k0", "k1", "k2", "k3", "side"}

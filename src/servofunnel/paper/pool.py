@@ -6,7 +6,9 @@ import multiprocessing as mp
 import os
 import signal
 import sys
+import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
 from typing import Any
@@ -16,7 +18,15 @@ from servofunnel.paper.progress import Progress
 from servofunnel.sim.results import Result
 from servofunnel.studies.backends import die_with_parent
 
-__all__ = ["RunPool", "gather", "preload", "resolve_jobs", "sensitivity_task", "with_progress"]
+__all__ = [
+    "JobQueue",
+    "RunPool",
+    "gather",
+    "preload",
+    "resolve_jobs",
+    "sensitivity_task",
+    "with_progress",
+]
 
 _KEEP_SIGNALS: tuple[str, ...] = ("y", "y_ref", "e", "psi", "u")
 """Signals returned from the workers: what the figures and findings read."""
@@ -114,6 +124,10 @@ class RunPool:
     def __init__(self, jobs: int):
         self.jobs = jobs
         self._ex: ProcessPoolExecutor | None = None
+        self.changed = threading.Condition(threading.RLock())
+        """Notified whenever a task is submitted or finishes, or a :class:`JobQueue` of
+        this pool changes."""
+        self._outstanding = 0
         if jobs > 1:
             # fork on Linux: the workers are children of this process, so they die with it
             # (PR_SET_PDEATHSIG) and no forkserver outlives a killed reproduction
@@ -142,7 +156,7 @@ class RunPool:
             ``y, y_ref, e, psi, u``. An exception of the run is set on the future.
         """
         if self._ex is not None:
-            return self._ex.submit(_work, task)
+            return self._track(self._ex.submit(_work, task))
         fut: Future = Future()
         try:
             fut.set_result(_work(task))
@@ -166,7 +180,7 @@ class RunPool:
             Resolves to ``fn(*args)``, or carries its exception.
         """
         if self._ex is not None:
-            return self._ex.submit(fn, *args)
+            return self._track(self._ex.submit(fn, *args))
         fut: Future = Future()
         try:
             fut.set_result(fn(*args))
@@ -174,9 +188,143 @@ class RunPool:
             fut.set_exception(exc)
         return fut
 
+    @property
+    def outstanding(self) -> int:
+        """Tasks submitted to the workers and not finished (queued or running)."""
+        return self._outstanding
+
+    def _track(self, fut: Future) -> Future:
+        with self.changed:
+            self._outstanding += 1
+            self.changed.notify_all()
+        fut.add_done_callback(self._finished)
+        return fut
+
+    def _finished(self, _fut: Future) -> None:
+        with self.changed:
+            self._outstanding -= 1
+            self.changed.notify_all()
+
     def shutdown(self) -> None:
+        """Cancel what is still queued and wait for the workers to end."""
         if self._ex is not None:
             self._ex.shutdown(wait=True, cancel_futures=True)
+
+
+class JobQueue:
+    """Jobs that the workers and this process share: figures, after the simulations.
+
+    The workers get a job (from the front) only when the pool is about to run dry (fewer
+    than ``jobs + 1`` tasks outstanding), so the simulations queued before always go
+    first; this process takes jobs from the back (:meth:`take`) and runs them itself
+    meanwhile. With one job (no workers) every job is this process's.
+
+    Parameters
+    ----------
+    pool : RunPool
+        The pool whose idle workers take jobs.
+    """
+
+    def __init__(self, pool: RunPool):
+        self._pool = pool
+        self._items: deque[tuple[str, Callable[..., Any], tuple[Any, ...]]] = deque()
+        self._sent: dict[str, Future] = {}
+        self._closed = False
+        self._thread: threading.Thread | None = None
+        if pool._ex is not None:
+            self._thread = threading.Thread(target=self._feed, name="job-feeder", daemon=True)
+            self._thread.start()
+
+    def __len__(self) -> int:
+        """Jobs queued and not yet taken (by a worker or :meth:`take`)."""
+        with self._pool.changed:
+            return len(self._items)
+
+    def put(self, key: str, fn: Callable[..., Any], *args: Any) -> None:
+        """Queue ``fn(*args)`` (module level, picklable) under ``key`` (unique).
+
+        Parameters
+        ----------
+        key : str
+            The job's name in :meth:`collect`.
+        fn : callable
+            A module-level function.
+        *args : object
+            Its positional arguments (picklable).
+        """
+        with self._pool.changed:
+            self._items.append((key, fn, args))
+            self._pool.changed.notify_all()
+
+    def take(self, keep: int = 0) -> tuple[str, Callable[..., Any], tuple[Any, ...]] | None:
+        """The last queued job not yet given to a worker, or ``None`` if there is none.
+
+        Parameters
+        ----------
+        keep : int
+            Take nothing while only ``keep`` jobs (or fewer) are queued: those are left
+            to the workers.
+
+        Returns
+        -------
+        tuple of (str, callable, tuple) or None
+            ``(key, fn, args)``: the caller runs it.
+        """
+        with self._pool.changed:
+            if len(self._items) <= keep:
+                return None
+            self._pool.changed.notify_all()
+            return self._items.pop()
+
+    def _feed(self) -> None:
+        pool = self._pool
+        while True:
+            with pool.changed:
+                while not self._closed and not (self._items and pool.outstanding < pool.jobs + 1):
+                    pool.changed.wait()
+                if self._closed:
+                    return
+                key, fn, args = self._items.popleft()
+            fut = pool.submit_call(fn, *args)  # outside the lock the pool's callbacks take
+            with pool.changed:
+                self._sent[key] = fut
+
+    def close(self) -> None:
+        """Stop giving jobs to the workers (the queued ones stay for :meth:`take`)."""
+        with self._pool.changed:
+            self._closed = True
+            self._pool.changed.notify_all()
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+
+    def collect(self) -> dict[str, Any]:
+        """Stop feeding, run what is still queued here, wait for the jobs the workers took.
+
+        Returns
+        -------
+        dict of str to object
+            Key -> the job's return value, for every job put.
+
+        Raises
+        ------
+        RuntimeError
+            If a job failed, naming it and the exception (chained).
+        """
+        self.close()
+        out = {}
+        while (job := self.take()) is not None:
+            key, fn, args = job
+            try:
+                out[key] = fn(*args)
+            except Exception as exc:
+                raise RuntimeError(f"{key} failed: {type(exc).__name__}: {exc}") from exc
+        for key, fut in self._sent.items():
+            try:
+                out[key] = fut.result()
+            except Exception as exc:
+                raise RuntimeError(f"{key} failed: {type(exc).__name__}: {exc}") from exc
+        return out
 
 
 def resolve_jobs(jobs: int) -> int:

@@ -28,27 +28,28 @@ import os
 import sys
 import time
 from collections.abc import Mapping, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from dataclasses import replace
 from functools import partial
 from pathlib import Path
 from typing import Any, TextIO
 
 from servofunnel.errors import UserError
 from servofunnel.paper.benches import (
+    SideBySide,
     draw_side_figures,
     load_shipped_bench,
     run_side_by_side,
     side_by_side_markdown,
 )
 from servofunnel.paper.figures import (
-    FigureJob,
     draw_job,
     figure_jobs,
-    save_figure,
     sensitivity_figure,
 )
 from servofunnel.paper.findings import PAPER_RUNS, Finding, compare_table, evaluate_findings
 from servofunnel.paper.pool import (
+    JobQueue,
     RunPool,
     gather,
     preload,
@@ -102,28 +103,62 @@ def _paper_seed() -> int:
     return int(next(iter(seeds.values())))
 
 
-def _draw_here_or_there(
-    jobs: Sequence[FigureJob], futures: Sequence[Future], figdir: Path
-) -> dict[str, Path]:
-    """Each figure's PNG: the workers draw from the front, this process from the back.
+def _side_task(side: SideBySide, figdir: Path) -> dict[str, Path]:
+    """The side-by-side's figures (a job: only the second bench's runs travel)."""
+    return draw_side_figures(replace(side, runs={side.label: side.runs[side.label]}), figdir)
 
-    A job still queued (its future can be cancelled) is drawn here instead of waiting for
-    a worker; the others are collected from the workers.
+
+def _share_the_figures(
+    queue: JobQueue,
+    side_fut: Future | None,
+    sfuts: Sequence[Future],
+    figdir: Path,
+    sensitivity: Any = None,
+    reserve: int = 0,
+) -> dict[str, Any]:
+    """Draw queued figures here while the workers simulate; queue the late figures.
+
+    The side-by-side's figures are queued as soon as its runs are in, the sensitivity
+    figure as soon as the study is. This process takes jobs from the back of the queue,
+    but while a late figure is still to come it leaves the last ``reserve`` jobs to the
+    workers, so that they draw those while the late figure is drawn here, instead of
+    waiting for it.
+
+    Returns
+    -------
+    dict
+        ``drawn``: key -> what the jobs run here returned; ``side``: the side-by-side (or
+        None); ``study``: the sensitivity study (or None).
     """
-    here: dict[str, Path] = {}
-    for job, fut in zip(reversed(jobs), reversed(futures)):
-        if fut.cancel():
-            here[job[0]] = draw_job(job, figdir)
-    out = {}
-    for job, fut in zip(jobs, futures):
-        if job[0] in here:
-            out[job[0]] = here[job[0]]
+    drawn: dict[str, Any] = {}
+    side = study = None
+    side_left = side_fut is not None
+    study_left = sensitivity is not None
+    while True:
+        if side_left and side_fut.done():
+            side, side_left = side_fut.result(), False
+            queue.put("side", _side_task, side, figdir)
+        if study_left and all(f.done() for f in sfuts):
+            study, study_left = sensitivity(), False
+            fig_job = (
+                "sensitivity",
+                sensitivity_figure,
+                (study.rows, study.finding_ids, study.verdicts),
+            )
+            queue.put("sensitivity", draw_job, fig_job, figdir)
+        job = queue.take(keep=reserve if side_left or study_left else 0)
+        if job is not None:
+            key, fn, args = job
+            try:
+                drawn[key] = fn(*args)
+            except Exception as exc:
+                raise RuntimeError(f"{key} failed: {type(exc).__name__}: {exc}") from exc
             continue
-        try:
-            out[job[0]] = fut.result()
-        except Exception as exc:
-            raise RuntimeError(f"figure {job[0]} failed: {type(exc).__name__}: {exc}") from exc
-    return out
+        if not (side_left or study_left):
+            return {"drawn": drawn, "side": side, "study": study}
+        waiting = [side_fut] if side_left else []
+        waiting += [f for f in sfuts if not f.done()] if study_left else []
+        wait(waiting, return_when=FIRST_COMPLETED)
 
 
 def _now(call: Any) -> Future:
@@ -239,43 +274,54 @@ def reproduce(
     preload()  # the workers are forked with the modules they use already imported
     pool = RunPool(min(jobs, max(1, len(names) + len(todo))))
     helper = ThreadPoolExecutor(1) if pool.jobs > 1 and record is not None else None
+    queue = JobQueue(pool)
     try:
-        # the main runs first, then one sensitivity task per worker so none waits for the
-        # main runs' last results; then the figures of the main runs (drawn by the workers
-        # and this process), the side-by-side's seeds, and the rest of the sensitivity study
+        # the main runs first, then the sensitivity study (it does not need them), then
+        # the side-by-side's seeds (they reuse the main runs); the figures go to a worker
+        # only when it would otherwise wait: this process draws them meanwhile, from the
+        # back of the queue, and the sensitivity figure while the seeds run
         t0 = time.perf_counter()
         bar = Progress(len(names), "runs       ", enabled=progress)
         futs = [pool.submit((n, (), str(out / "runs" / n))) for n in names]
         with_progress(futs, bar)
-        sfuts = [pool.submit_call(sensitivity_task, {p: v}, seed) for p, v in todo[: pool.jobs]]
+        sfuts = [pool.submit_call(sensitivity_task, {p: v}, seed) for p, v in todo]
         done = gather(futs, names, bar)
         wall_main = time.perf_counter() - t0
         results = {n: r for n, (r, _) in zip(names, done)}
         rows = [run_row(n, r, w) for n, (r, w) in zip(names, done)]
-
-        fjobs = figure_jobs(results)
-        ffuts = [pool.submit_call(draw_job, job, figdir) for job in fjobs]
-        side_fut: Any = None
-        if record is not None:
-            call = partial(run_side_by_side, record, documented=[results], pool=pool)
-            side_fut = helper.submit(call) if helper is not None else _now(call)
-        findings = evaluate_findings(results) if complete else []
-        cells = compare_table(results) if complete else []
-        pngs = _draw_here_or_there(fjobs, ffuts, figdir)
-        sfuts += [pool.submit_call(sensitivity_task, {p: v}, seed) for p, v in todo[pool.jobs :]]
         sbar = None
         if todo:
             sbar = Progress(len(todo) * len(PAPER_RUNS), "sensitivity", enabled=progress)
             with_progress(sfuts, sbar, step=len(PAPER_RUNS))
-        side = side_fut.result() if side_fut is not None else None
-        if side is not None:  # drawn while the workers run the sensitivity study
-            pngs.update(draw_side_figures(side, figdir))
-        study = None
-        if settings and complete:
-            study = _sensitivity(settings, todo, sfuts, findings, sbar)
-            fig = sensitivity_figure(study.rows, study.finding_ids, study.verdicts)
-            pngs["sensitivity"] = save_figure(fig, figdir / "sensitivity")[0]
+
+        fjobs = figure_jobs(results)
+        side_fut: Any = None
+        if record is not None:
+            call = partial(run_side_by_side, record, documented=[results], pool=pool)
+            side_fut = helper.submit(call) if helper is not None else _now(call)
+        for job in fjobs:
+            queue.put(job[0], draw_job, job, figdir)
+        findings = evaluate_findings(results) if complete else []
+        cells = compare_table(results) if complete else []
+        here = _share_the_figures(
+            queue,
+            side_fut,
+            sfuts,
+            figdir,
+            sensitivity=partial(_sensitivity, settings, todo, sfuts, findings, sbar)
+            if settings and complete
+            else None,
+            reserve=pool.jobs if pool.jobs > 1 else 0,
+        )
+        drawn = {**here.pop("drawn"), **queue.collect()}
+        side, study = here["side"], here["study"]
+        pngs = {job[0]: drawn[job[0]] for job in fjobs}
+        if side is not None:
+            pngs.update(drawn["side"])
+        if study is not None:
+            pngs["sensitivity"] = drawn["sensitivity"]
     finally:
+        queue.close()
         if helper is not None:
             helper.shutdown(wait=False, cancel_futures=True)
         pool.shutdown()
