@@ -275,3 +275,17 @@ def test_a_controller_without_a_compiled_step_runs_in_python(tmp_path):
     log = ChunkLog(tmp_path, names, chunk=7, background=False)
     run = _Run(ep, ctrl, DT, N, LoopOptions(), log)
     assert run.fast is None and run.cycle_path == "Python (the controller has no compiled step)"
+
+
+def test_the_cycle_is_a_builtin_function_that_checks_its_arguments(tmp_path):
+    """The C cycle is entered as a builtin function (no ctypes call per cycle); bad
+    arguments raise TypeError, never reach C."""
+    a, _ = controllers("saturate")
+    run, *_ = make_run(tmp_path, a, LoopOptions(), None)
+    call = run.fast.call
+    assert type(call) is type(len)  # builtin_function_or_method
+    with pytest.raises(TypeError):
+        call(1, 2, 3)
+    with pytest.raises(TypeError):
+        call("48", 0, 0, 0)
+    assert call(48, 0, 0, 0) == -1  # nothing handled yet: the Python path's turn
