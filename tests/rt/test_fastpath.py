@@ -24,7 +24,7 @@ import servofunnel as sf
 from servofunnel.core.kernels import backend
 from servofunnel.rt import protocol as P
 from servofunnel.rt.auth import Auth
-from servofunnel.rt.fastpath import make_fast_cycle
+from servofunnel.rt.fastpath import FastCycle, _library, make_fast_cycle
 from servofunnel.rt.log import ChunkLog
 from servofunnel.rt.loop import LoopOptions, _columns, _Run
 
@@ -173,7 +173,9 @@ def outcome(run, ep, log):
     return ep.sent, rows, events, counts, run.end, run.safety.fault, state, run.safety.last_seq
 
 
-def compare(tmp_path, ops, values, *, on_boundary="saturate", kind="fused", auth=False, **kw):
+def compare(
+    tmp_path, ops, values, *, on_boundary="saturate", kind="fused", auth=False, ctypes=False, **kw
+):
     key = os.urandom(32) if auth else None
     a, b = controllers(on_boundary, kind)
     res = []
@@ -181,6 +183,9 @@ def compare(tmp_path, ops, values, *, on_boundary="saturate", kind="fused", auth
         opts = LoopOptions(fast_path=fast, key=key, **kw)
         run, ep, log, bench = make_run(tmp_path / f"run{fast}", ctrl, opts, key)
         assert (run.fast is not None) == fast
+        if fast and ctypes:  # the C cycle called through ctypes (without the C API)
+            run.fast = FastCycle(run, (_library()[0], None), ctrl.c_step())
+            assert type(run.fast.call) is not type(len)
         data = datagrams(ops, values, bench, run.auth)
         drive(run, ep, data)
         res.append(outcome(run, ep, log))
@@ -222,7 +227,7 @@ def test_fast_path_equals_python_path(
     )
 
 
-@pytest.mark.parametrize("kind", ["fused", "feedback"])
+@pytest.mark.parametrize("kind", ["fused", "feedback", "fused, via ctypes"])
 @pytest.mark.parametrize("auth", [False, True])
 @pytest.mark.parametrize("on_boundary", ["saturate", "raise"])
 def test_a_run_mostly_in_c_with_clips_rate_limits_and_a_funnel_exit(
@@ -239,7 +244,8 @@ def test_a_run_mostly_in_c_with_clips_rate_limits_and_a_funnel_exit(
         ops,
         vals,
         on_boundary=on_boundary,
-        kind=kind,
+        kind=kind.split(",")[0],
+        ctypes="ctypes" in kind,
         auth=auth,
         u_max=0.2,
         du_max=60.0,

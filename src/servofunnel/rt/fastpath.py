@@ -454,7 +454,7 @@ class FastCycle:
         fn, builtin = cycle
         if builtin is not None:
             self.call = _builtin(builtin, ctypes.addressof(s), self._keep)
-        else:  # pragma: no cover - no CPython C API
+        else:  # no CPython C API: through ctypes
             self.call = functools.partial(fn, _P(ctypes.addressof(s)))
         self.push()
 
