@@ -101,7 +101,7 @@ def test_job_queue_feeds_the_workers_only_when_they_run_dry(tmp_path):
             queue.put(k, _where, k)
         assert len(queue) == 3
         open(release, "w").close()
-        workers = {f.result() for f in busy}
+        assert all(f.result() != os.getpid() for f in busy)
         with pool.changed:  # the idle workers take the queued jobs (no deadline: a state)
             while len(queue):
                 pool.changed.wait()
@@ -110,7 +110,7 @@ def test_job_queue_feeds_the_workers_only_when_they_run_dry(tmp_path):
         queue.close()
         pool.shutdown()
     assert sorted(got) == ["x", "y", "z"]
-    assert {pid for _, pid in got.values()} <= workers and os.getpid() not in workers
+    assert all(pid != os.getpid() for _, pid in got.values())  # drawn by the workers
 
 
 def test_the_late_figures_leave_the_last_jobs_to_the_workers(tmp_path, monkeypatch):
@@ -143,3 +143,63 @@ def test_the_late_figures_leave_the_last_jobs_to_the_workers(tmp_path, monkeypat
     assert order == ["k3", "k2", "side", "k1", "k0"]
     assert got["side"] == "the side-by-side" and got["study"] is None
     assert set(got["drawn"]) == {"k0", "k1", "k2", "k3", "side"}
+
+
+def _pixels(fig) -> np.ndarray:
+    import io
+
+    import matplotlib.image as mpimg
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110)
+    buf.seek(0)
+    return mpimg.imread(buf, format="png")
+
+
+def test_reused_paper_figures_have_the_pixels_of_new_ones():
+    """Each kind drawn twice on its reused figure, with other content in between."""
+    short = _chatter(3001)
+    t = short.t
+    u = np.sin(t)
+    u[-1] = 1e3  # an input spike: the input axis is clipped and says so
+    spike = Result(t, {"u": u, "y": -t, "e": 0.01 * t, "psi": 2.0 + 0 * t})
+    plain = Result(t, {"u": 5 * np.cos(t), "y": t, "e": 3 * np.sin(t)})  # autoscaled, no psi
+    metrics = {
+        n: {"u_sum_t": 1.0 + i, "e_sum_t": 10.0**-i, "sigma2_u_s": 0.0, "e_sum_s": i}
+        for i, n in enumerate(("a", "b", "c"))
+    }
+    kinds = {"a": "feedback", "b": "combined", "c": "feedforward"}
+    calls = [
+        (plots.group_figure, ({"a": short, "b": spike}, "two runs")),
+        (plots.group_figure, ({"only": spike},)),  # clipped input axis, no title
+        (plots.performance_scatter, (metrics, kinds, "stationary", ["c"])),
+        (plots.performance_scatter, ({"a": metrics["a"]}, kinds, "transient")),
+        (plots.group_figure, ({"plain": plain},)),
+    ]
+    for fn, args in calls:
+        want = fn(*args)
+        fresh = _pixels(want)
+        plots._plt().close(want)
+        got = _pixels(fn(*args, reuse=True))
+        assert got.shape == fresh.shape
+        assert np.array_equal(got, fresh), f"{fn.__name__}{args[1:]}: pixels differ"
+    assert fn(*args, reuse=True) is fn(*args, reuse=True)  # really the same figure
+
+
+def test_draw_job_reuses_and_a_failed_job_is_not_reused(tmp_path, monkeypatch):
+    from servofunnel.experiments import runs
+
+    job = plots.figure_jobs({"x": _chatter(2001)})[0]
+    plots.draw_job(job, tmp_path)
+    fig = plots.group_figure(*job[2], reuse=True)
+    assert fig in runs._figures.values()
+
+    def broken(*args, **kw):
+        plots.group_figure(*args, **kw)
+        raise ValueError("half drawn")
+
+    monkeypatch.setattr(plots, "_REUSABLE", (broken,))
+    with pytest.raises(ValueError, match="half drawn"):
+        plots.draw_job(("bad", broken, job[2]), tmp_path)
+    assert fig not in runs._figures.values()
+    assert not (tmp_path / "bad.png").exists()

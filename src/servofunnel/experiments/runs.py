@@ -49,7 +49,10 @@ __all__ = [
     "check_disk",
     "check_memory",
     "estimate_run_size",
+    "figure_lock",
+    "forget_figure",
     "prepare_out",
+    "reused_figure",
     "show_run",
     "write_run",
 ]
@@ -304,13 +307,14 @@ _PNG_OPTIONS: dict[str, Any] = {"pil_kwargs": {"compress_level": 1}}
 """zlib level 1: the same pixels as the default level 6, about 15 % larger files, half the
 encoding time."""
 
-_figure_lock = threading.Lock()
-_figures: dict[tuple[int, int], Any] = {}
-"""One run figure per (process, panel count), reused: see :func:`_run_figure`."""
+figure_lock = threading.Lock()
+"""Held while a reused figure is drawn and saved (one thread at a time per process)."""
+_figures: dict[tuple[Any, ...], Any] = {}
+"""This process's reused figures, by key: see :func:`reused_figure`."""
 
 
 def _clean_axes(fig: Any) -> None:
-    """Remove everything :meth:`Result.plot` adds, keeping the axes, their ticks and scales."""
+    """Remove every artist drawn on the axes, keeping the axes, their ticks and scales."""
     from matplotlib.transforms import Bbox
 
     if fig._suptitle is not None:
@@ -333,29 +337,58 @@ def _clean_axes(fig: Any) -> None:
         ax.set_ylabel("")
 
 
-def _run_figure(panels: int) -> Any:
-    """An empty figure of ``panels`` stacked axes sharing x, the one this process reuses.
+def reused_figure(key: str, figsize: tuple[float, float], nrows: int = 1) -> Any:
+    """This process's figure for ``key``, emptied; a new one on the first call.
 
-    A new figure costs about a third of drawing a run (axes, their ticks and text objects
-    are created, then laid out once more when drawn); emptying the previous one keeps all of
-    that. The figure is built like the one :meth:`Result.plot` makes without ``axes``
-    (same size, ``sharex``), outside pyplot so no ``plt.close("all")`` can take it away, and
-    it is drawn to the same pixels (``tests/experiments/test_run_figure.py``).
+    A new figure costs about a third of drawing one (axes, their ticks and text objects are
+    created, then laid out once more when drawn); emptying the previous one keeps all of
+    that, and draws to the same pixels as a new figure from ``plt.subplots(nrows, 1,
+    sharex=True, figsize=figsize)`` with the same content (tested for the run figure and
+    the paper's figures). Built outside pyplot, so no ``plt.close("all")`` takes it away.
+    The caller must be done with the figure the previous call returned: hold
+    :data:`figure_lock` from this call until the figure is saved.
+
+    Parameters
+    ----------
+    key : str
+        Which figure (one per kind of plot and layout).
+    figsize : tuple of float
+        Width and height in inches.
+    nrows : int
+        Stacked axes sharing the x axis.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    key = (os.getpid(), panels)
-    fig = _figures.get(key)
+    full = (os.getpid(), key, tuple(figsize), nrows)
+    fig = _figures.get(full)
     if fig is None:
-        _figures.clear()  # a forked child drops its parent's figures
-        fig = Figure(figsize=(8, 2.4 * panels))
+        if any(k[0] != os.getpid() for k in _figures):
+            _figures.clear()  # a forked child drops its parent's figures
+        fig = Figure(figsize=figsize)
         FigureCanvasAgg(fig)
-        fig.subplots(panels, 1, sharex=True, squeeze=False)
-        _figures[key] = fig
+        fig.subplots(nrows, 1, sharex=True, squeeze=False)
+        _figures[full] = fig
     else:
         _clean_axes(fig)
     return fig
+
+
+def forget_figure(fig: Any = None) -> None:
+    """Never reuse ``fig`` again (e.g. drawing on it failed half-way).
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure, optional
+        A figure from :func:`reused_figure`; default: every reused figure.
+    """
+    for k, f in list(_figures.items()):
+        if fig is None or f is fig:
+            del _figures[k]
 
 
 def _draw(res: Result, name: str, path: str | os.PathLike[str]) -> None:
@@ -375,15 +408,15 @@ def _draw(res: Result, name: str, path: str | os.PathLike[str]) -> None:
         The PNG file to write.
     """
     panels = len(Result._DEFAULT_PANELS)
-    with _figure_lock:
-        fig = _run_figure(panels)
+    with figure_lock:
+        fig = reused_figure("run", (8, 2.4 * panels), panels)
         try:
             res.plot(axes=fig.axes)
             fig.suptitle(f"{name}: {res.status}")
             with atomic_writer(path) as fh:
                 fig.savefig(fh, dpi=_FIGURE_DPI, format="png", **_PNG_OPTIONS)
         except BaseException:
-            _figures.pop((os.getpid(), panels), None)  # half drawn: never reused
+            forget_figure(fig)  # half drawn: never reused
             raise
 
 

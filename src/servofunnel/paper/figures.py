@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from servofunnel.experiments.runs import figure_lock, forget_figure, reused_figure
 from servofunnel.paper.findings import PAPER_RUNS, controller_type, exit_time
 from servofunnel.sim.files import atomic_writer
 from servofunnel.sim.results import Result, decimate
@@ -68,6 +69,15 @@ def _plt():
     return plt
 
 
+def _subplots(key: str, nrows: int, figsize: tuple[float, float], reuse: bool) -> tuple[Any, list]:
+    """A figure of ``nrows`` stacked axes sharing x: new, or this process's reused one."""
+    if reuse:
+        fig = reused_figure(key, figsize, nrows)
+        return fig, list(fig.axes)
+    fig, axes = _plt().subplots(nrows, 1, sharex=True, squeeze=False, figsize=figsize)
+    return fig, list(axes[:, 0])
+
+
 def _first(res: Result, name: str) -> np.ndarray | None:
     if name not in res.names:
         return None
@@ -83,7 +93,7 @@ def _label(name: str, res: Result) -> str:
     return name if t is None else f"{name} (left at {t:.2f} s)"
 
 
-def group_figure(results: Mapping[str, Result], title: str = "") -> Any:
+def group_figure(results: Mapping[str, Result], title: str = "", *, reuse: bool = False) -> Any:
     """Input, output and tracking error of a group of runs, one colour per run.
 
     Parameters
@@ -92,6 +102,9 @@ def group_figure(results: Mapping[str, Result], title: str = "") -> Any:
         The runs of the group, by name (drawn in this order).
     title : str
         Figure title.
+    reuse : bool
+        Draw on this process's reused figure (:func:`~servofunnel.experiments.runs.reused_figure`:
+        the same pixels, less time) instead of a new one; it is emptied by the next call.
 
     Returns
     -------
@@ -109,7 +122,7 @@ def group_figure(results: Mapping[str, Result], title: str = "") -> Any:
     if not results:
         raise ValueError("results: need at least one run to draw a group figure")
     plt = _plt()
-    fig, (ax_u, ax_y, ax_e) = plt.subplots(3, 1, sharex=True, figsize=(8.5, 8.0))
+    fig, (ax_u, ax_y, ax_e) = _subplots("group", 3, (8.5, 8.0), reuse)
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     refs_drawn: list[np.ndarray] = []
     u_all: list[np.ndarray] = []
@@ -204,7 +217,9 @@ def funnel_radius(res: Result) -> tuple[str, Any] | None:
     return f"s={f['s']:g}, q={f['q']:g}, c={f['c']:g}", ExponentialFunnel(f["s"], f["q"], f["c"])
 
 
-def funnel_overview(funnels: Mapping[str, Result], duration: float | None = None) -> Any:
+def funnel_overview(
+    funnels: Mapping[str, Result], duration: float | None = None, *, reuse: bool = False
+) -> Any:
     """The funnel radius ``psi(t)`` of each parameter set (the paper's funnel overview).
 
     Parameters
@@ -214,6 +229,8 @@ def funnel_overview(funnels: Mapping[str, Result], duration: float | None = None
         run's config over the whole run duration (also beyond an early exit).
     duration : float, optional
         Time span to draw; default the longest configured run duration.
+    reuse : bool
+        Draw on this process's reused figure (see :func:`group_figure`).
 
     Returns
     -------
@@ -224,7 +241,6 @@ def funnel_overview(funnels: Mapping[str, Result], duration: float | None = None
     ValueError
         If no run has a funnel.
     """
-    plt = _plt()
     items = [(lab, funnel_radius(r), r) for lab, r in funnels.items()]
     items = [(lab, f, r) for lab, f, r in items if f is not None]
     if not items:
@@ -234,7 +250,7 @@ def funnel_overview(funnels: Mapping[str, Result], duration: float | None = None
             float((r.meta.get("config") or {}).get("duration", r.t[-1])) for _, _, r in items
         )
     t = np.linspace(0.0, duration, 1501)
-    fig, ax = plt.subplots(figsize=(8.0, 4.2))
+    fig, (ax,) = _subplots("funnels", 1, (8.0, 4.2), reuse)
     for lab, (desc, fun), _ in items:
         ax.plot(t, np.asarray(fun(t), dtype=float), label=f"{lab}: {desc}")
     ax.set_xlabel("t [s]")
@@ -252,6 +268,8 @@ def performance_scatter(
     kinds: Mapping[str, str],
     regime: str = "transient",
     beyond: Collection[str] = (),
+    *,
+    reuse: bool = False,
 ) -> Any:
     """The paper's performance plot: one marker per run, coloured by controller, log axes.
 
@@ -266,6 +284,8 @@ def performance_scatter(
         ``sigma2_u_s``.
     beyond : collection of str
         Runs that are not the paper's, drawn as diamonds.
+    reuse : bool
+        Draw on this process's reused figure (see :func:`group_figure`).
 
     Returns
     -------
@@ -286,7 +306,6 @@ def performance_scatter(
     if regime not in ("transient", "stationary"):
         raise ValueError(f"regime: must be 'transient' or 'stationary', got {regime!r}")
     xk, yk = ("u_sum_t", "e_sum_t") if regime == "transient" else ("sigma2_u_s", "e_sum_s")
-    plt = _plt()
     names = list(metrics)
     x = np.array([metrics[n][xk] for n in names], dtype=float)
     y = np.array([metrics[n][yk] for n in names], dtype=float)
@@ -297,7 +316,7 @@ def performance_scatter(
         return float(np.min(big) * _ZERO_FLOOR_FACTOR) if big.size else 1e-12
 
     fx, fy = floor(x), floor(y)
-    fig, ax = plt.subplots(figsize=(7.5, 5.5))
+    fig, (ax,) = _subplots("performance", 1, (7.5, 5.5), reuse)
     seen: set[str] = set()
     floored_any = False
     for i, n in enumerate(names):
@@ -546,9 +565,25 @@ def draw_job(job: FigureJob, figdir: str | Path) -> Path:
     -------
     Path
         The PNG file.
+
+    Notes
+    -----
+    :func:`group_figure`, :func:`funnel_overview` and :func:`performance_scatter` are
+    drawn on this process's reused figure of their kind (the same pixels as a new one).
     """
     key, fn, args = job
-    return save_figure(fn(*args), Path(figdir) / key)[0]
+    if fn not in _REUSABLE:
+        return save_figure(fn(*args), Path(figdir) / key)[0]
+    with figure_lock:
+        try:
+            return save_figure(fn(*args, reuse=True), Path(figdir) / key)[0]
+        except BaseException:
+            forget_figure()  # one may be half drawn: none is reused
+            raise
+
+
+_REUSABLE = (group_figure, funnel_overview, performance_scatter)
+"""Figure functions :func:`draw_job` draws on a reused figure (``reuse=True``)."""
 
 
 def draw_figures(results: Mapping[str, Result], figdir: Path) -> dict[str, Path]:
