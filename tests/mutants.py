@@ -202,6 +202,13 @@ MUTATIONS: tuple[Mutation, ...] = (
         FAST_TESTS,
     ),
     Mutation(
+        "rt fast path (C): HELD bit not counted",
+        FAST,
+        "if (status & $MEAS_HELD) s->bench_held++;",
+        "",
+        FAST_TESTS,
+    ),
+    Mutation(
         "rt fast path (C): self-clocked request not checked",
         FAST,
         "if (s->want >= 0 && seq != s->want) return -1;",

@@ -8,8 +8,8 @@ nominal case, and tells the loop to take its Python path otherwise. The C functi
    :mod:`servofunnel.rt.auth`, constant-time compare);
 2. parses the measurement (``docs/rt-protocol.md``) and checks that it is **nominal**: the
    next ``seq`` after the last one handled (not the run's last sample), no ``END``,
-   ``WATCHDOG``, ``FAULT`` or ``HELD`` status bit, finite ``t`` and ``y``, the sample
-   requested (self-clocked), no fault latched, not stopping;
+   ``WATCHDOG`` or ``FAULT`` status bit (``HELD`` is counted), finite ``t`` and ``y``, the
+   sample requested (self-clocked), no fault latched, not stopping;
 3. copies ``y`` into the controller's input buffer and calls its compiled step
    (:meth:`servofunnel.core.controller.SampledController.c_step`);
 4. applies the rules of :meth:`servofunnel.rt.safety.SafetyLayer.step` for that case
@@ -80,7 +80,7 @@ typedef struct {
   long long* ta_seq; long long* ta_start; long long* ta_recv; long long* ta_cend;
   long long ta_n; long long t0;
   long long enabled, last_seq, want, start;
-  long long handled, saturated, rate_limited, cycles;
+  long long handled, saturated, rate_limited, cycles, bench_held;
   long long p_seq, p_status, p_flags; double p_tb;
 } sf_rt_fast;
 
@@ -117,7 +117,7 @@ long long sf_rt_cycle(sf_rt_fast* s, long long nb, long long recv, long long row
   seq = (long long)useq;
   if (seq != s->last_seq + 1 || seq >= s->n_last) return -1;
   if (s->want >= 0 && seq != s->want) return -1;
-  if (status & $MEAS_BITS) return -1;
+  if (status & $MEAS_BITS) return -1;  /* END, WATCHDOG, FAULT: the Python path ends */
   memcpy(&tb, b + 24, 8);
   if (!isfinite(tb)) return -1;
   for (i = 0; i < m; ++i) {
@@ -171,6 +171,7 @@ long long sf_rt_cycle(sf_rt_fast* s, long long nb, long long recv, long long row
   }
   s->handled++;
   s->cycles++;
+  if (status & $MEAS_HELD) s->bench_held++; /* the bench held its last input: counted */
   s->last_seq = seq;
   /* the command, sealed */
   unsigned char* o = s->tx;
@@ -292,7 +293,7 @@ class FastState(ctypes.Structure):
         ),
         *((f, _P) for f in ("ta_seq", "ta_start", "ta_recv", "ta_cend")),
         *((f, _L) for f in ("ta_n", "t0", "enabled", "last_seq", "want", "start")),
-        *((f, _L) for f in ("handled", "saturated", "rate_limited", "cycles")),
+        *((f, _L) for f in ("handled", "saturated", "rate_limited", "cycles", "bench_held")),
         *((f, _L) for f in ("p_seq", "p_status", "p_flags")),
         ("p_tb", _D),
     ]
@@ -303,7 +304,8 @@ def _source() -> str:
         VERSION=P.VERSION,
         KIND_MEAS=P.KIND_MEASUREMENT,
         KIND_CMD=P.KIND_COMMAND,
-        MEAS_BITS=P.MEAS_END | P.MEAS_WATCHDOG | P.MEAS_FAULT | P.MEAS_HELD,
+        MEAS_BITS=P.MEAS_END | P.MEAS_WATCHDOG | P.MEAS_FAULT,
+        MEAS_HELD=P.MEAS_HELD,
         CMD_SATURATED=P.CMD_SATURATED,
         CMD_RATE_LIMITED=P.CMD_RATE_LIMITED,
     )
@@ -482,6 +484,9 @@ class FastCycle:
     def pull(self) -> None:
         """Move the C path's counts into the safety layer (before a Python-path cycle)."""
         s = self.state
+        if s.bench_held:
+            self.run.counts["bench_held"] += s.bench_held
+            s.bench_held = 0
         if s.handled:
             c = self.run.safety.counts
             c["handled"] += s.handled
