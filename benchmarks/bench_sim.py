@@ -9,7 +9,7 @@ Run: ``python benchmarks/bench_sim.py [--rounds N] [--skip-baseline]``.
 * servofunnel, equal physics: the same loop with the physics python-control simulates
   (frictionless, ideal sensor, no delay, no saturation, no actuator lag, the funnel law
   with the feedforward as an input), still the nonlinear 2-DOF model with RK4
-  substeps (the bench's sensor noise kept); and the same without the noise;
+  substeps (the bench's sensor noise kept);
 * the hand-written C loop of the same full bench (``c_baseline/bench_loop.c``, fed the
   simulator's feedforward table and noise; checked to equal the simulator in
   ``tests/sim/test_c_baseline.py``), compiled with the kernels' flags and, if those hold
@@ -118,16 +118,9 @@ def python_control_baseline(ref) -> tuple[float, float]:
     return elapsed, float(np.max(np.abs(resp.outputs - yref)))
 
 
-def equal_physics_bench(noise: bool = True):
-    """The bench reduced to what the python-control baseline simulates.
-
-    ``noise=False``: without the sensor noise either (python-control's loop has none;
-    printed beside the target row for comparison).
-    """
-    extra = {} if noise else {"noise_std": 0.0}
-    return torsional_bench(
-        Fc=0.0, Fs=0.0, sensor="ideal", delay=0, saturation=None, lag=None, **extra
-    )
+def equal_physics_bench():
+    """The bench reduced to what the python-control baseline simulates."""
+    return torsional_bench(Fc=0.0, Fs=0.0, sensor="ideal", delay=0, saturation=None, lag=None)
 
 
 SWEEP_RATES = np.linspace(250.0, 2000.0, 20)  # the bench's 100 Hz filter needs > 200 Hz
@@ -191,7 +184,6 @@ def main() -> None:
     build2 = time.process_time() - t0
     eq = Simulator(equal_physics_bench(), controller(ref), RATE)
     eq.run(DURATION, seed=0)
-    eq_quiet = Simulator(equal_physics_bench(noise=False), controller(ref), RATE)
 
     # the hand-written C loop of the same physics, same flags, on the simulator's data;
     # also vectorized (faster for hand-written C, slower for generated code)
@@ -217,10 +209,10 @@ def main() -> None:
 
     sim._run_c = timed
 
-    rows = {"full": [], "equal": [], "equal_quiet": [], "c": [], "c_vec": [], "inner": []}
+    rows = {"full": [], "equal": [], "c": [], "c_vec": [], "inner": []}
     seed = 0
     for _ in range(a.rounds):
-        for key, s_ in (("full", sim), ("equal", eq), ("equal_quiet", eq_quiet)):
+        for key, s_ in (("full", sim), ("equal", eq)):
             ts = []
             for _ in range(a.per_round):
                 seed += 1
@@ -269,11 +261,6 @@ def main() -> None:
         f"  run, equal physics ({n_runs:3d} runs)       : {eqm * 1e3:9.2f} ms "
         f"(round medians {elo * 1e3:.2f}-{ehi * 1e3:.2f})"
     )
-    enm, enlo, enhi = stats["equal_quiet"]
-    print(
-        f"  run, equal physics without noise       : {enm * 1e3:9.2f} ms "
-        f"(round medians {enlo * 1e3:.2f}-{enhi * 1e3:.2f})"
-    )
     print(
         f"  run, Python step() path                : {py_run * 1e3:9.1f} ms "
         f"({py_run / full:.0f}x the compiled map; same u to 1e-9: {same})"
@@ -314,7 +301,6 @@ def main() -> None:
         )
         print(f"  ratio python-control / full bench      : {base / full:9.0f}x (target >= 250x)")
         print(f"  ratio python-control / equal physics   : {base / eqm:9.0f}x (target >= 500x)")
-        print(f"  ratio python-control / without noise   : {base / enm:9.0f}x")
     sw = rate_sweep(ref)
     n = len(SWEEP_RATES)
     print(f"rate sweep, {n} rates {SWEEP_RATES[0]:.0f}-{SWEEP_RATES[-1]:.0f} Hz, 2 s each, "
