@@ -137,7 +137,8 @@ def test_a_cache_hit_counts_as_use(cache):
 
 @needs_cc
 def test_default_flags_are_bit_identical_to_plain_O2(cache, monkeypatch):
-    """-fno-semantic-interposition only lets gcc inline CasADi's helpers: same bits."""
+    """The default flags (-fno-semantic-interposition: gcc may inline CasADi's helpers;
+    -fno-tree-vectorize: no vectorized work-vector copies) change speed only: same bits."""
     from servofunnel.sim.bench import torsional_bench
     from servofunnel.sim.simulator import Simulator
 
