@@ -103,3 +103,16 @@ def test_a_failed_self_test_falls_back_to_hashlib(monkeypatch):
     ref = hmac.new(key, c.c_nonce + c.b_nonce + msg, hashlib.sha256).digest()[:TAG]
     s = c.seal(msg)
     assert bytes(s)[-TAG:] == ref and b.open(bytearray(s), len(s)) == len(msg)
+
+
+@needs_c
+def test_the_per_message_calls_are_builtins_that_check_their_arguments():
+    c, b = pair(os.urandom(32))
+    msg = bytearray(P.CommandPacker(1).pack(3, [0.5]))
+    s = bytearray(c.seal(msg))
+    assert type(c._tag_b) is type(len) and type(b._open_b) is type(len)
+    with pytest.raises(TypeError):
+        c._tag_b(1)
+    with pytest.raises(TypeError):
+        b._open_b(1.5, 2)
+    assert b.open(s, len(s)) == len(msg) and bytes(c.seal(msg)) == bytes(s)

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import hashlib
 import hmac
 import os
@@ -40,6 +41,7 @@ import stat
 from pathlib import Path
 
 from servofunnel.core.kernels import compile_functions
+from servofunnel.rt import capi
 from servofunnel.rt.transport import RTRunError
 
 __all__ = ["BACKENDS", "HMAC_C", "NONCE", "TAG", "Auth", "load_key"]
@@ -109,8 +111,24 @@ long long sf_hmac_open(const sf_hmac* h, const unsigned char* buf, long long n) 
   for (i = 0; i < 16; ++i) diff |= (unsigned int)(t[i] ^ buf[m + i]);
   return diff ? -1 : m;
 }
+/* The same as builtin functions (rt/capi.py), self the state's address: open(address,
+   nbytes) -> int and tag(address, nbytes) -> the 16-byte tag. */
+PyObject* sf_hmac_open_py(PyObject* self, PyObject* const* args, long long nargs) {
+  long long a[2];
+  if (!sf_py_ints(args, nargs, 2, a, "open(address, nbytes)")) return 0;
+  return sf_py_fromll(sf_hmac_open((const sf_hmac*)sf_py_asptr(self),
+                                   (const unsigned char*)(size_t)a[0], a[1]));
+}
+PyObject* sf_hmac_tag_py(PyObject* self, PyObject* const* args, long long nargs) {
+  long long a[2];
+  unsigned char t[16];
+  if (!sf_py_ints(args, nargs, 2, a, "tag(address, nbytes)")) return 0;
+  sf_hmac_tag((const sf_hmac*)sf_py_asptr(self), (const unsigned char*)(size_t)a[0], a[1], t);
+  return sf_py_bytes((const char*)t, 16);
+}
 """
-"""The C of the run's tags (compiled once, :func:`servofunnel.core.kernels.compile_functions`)."""
+"""The C of the run's tags (after :data:`servofunnel.rt.capi.PY_C`; compiled once through
+:func:`servofunnel.core.kernels.compile_functions`)."""
 
 
 class HmacState(ctypes.Structure):
@@ -148,8 +166,9 @@ def c_functions():
     Returns
     -------
     tuple or None
-        ``(lib, (init, update, final))`` (a ctypes library, three function addresses), or
-        None without libcrypto or a C compiler.
+        ``(lib, (init, update, final), crypto, builtins)``: the ctypes library, three
+        function addresses, libcrypto, whether its builtin-function entries can be used
+        (:mod:`servofunnel.rt.capi`); None without libcrypto or a C compiler.
     """
     if "c" in _C:
         return _C["c"]
@@ -157,7 +176,7 @@ def c_functions():
     try:
         path = _libcrypto_path()
         crypto = ctypes.CDLL(path) if path else None
-        kl = compile_functions([], HMAC_C) if crypto is not None else None
+        kl = compile_functions([], capi.PY_C + HMAC_C) if crypto is not None else None
         # PyDLL: called with the GIL held (no release and re-acquire per tag, no switch
         # to the log writer thread in between)
         lib = ctypes.PyDLL(str(kl.path)) if kl is not None and kl.lib is not None else None
@@ -173,7 +192,7 @@ def c_functions():
             lib.sf_hmac_tag.argtypes = [vp, vp, ctypes.c_longlong, vp]
             lib.sf_hmac_open.restype = ctypes.c_longlong
             lib.sf_hmac_open.argtypes = [vp, vp, ctypes.c_longlong]
-            out = (lib, ptrs, crypto)
+            out = (lib, ptrs, crypto, capi.init(lib))
     except (OSError, AttributeError):
         out = None
     _C["c"] = out
@@ -270,7 +289,7 @@ class Auth:
         self._c = None  # the C state (HmacState) of the run once it checked out
         self._pins: dict[int, tuple] = {}
         self._hot_seal = self._hot_open = None  # the last bytearrays sealed and opened in C
-        self._hot_seal_a = self._hot_open_a = None
+        self._hot_seal_i = self._hot_open_i = 0
         self._hot_open_n = 0
         self.backend = BACKENDS[1]
 
@@ -305,7 +324,7 @@ class Auth:
         c = c_functions()
         if c is None:
             return None
-        lib, (init, update, final), _ = c
+        lib, (init, update, final), _, builtins = c
         st = HmacState(init, update, final)
         ipad, opad = _key_blocks(self._key)
         nonces = self.c_nonce + self.b_nonce
@@ -319,7 +338,18 @@ class Auth:
             return None
         self._tag_c, self._open_c = lib.sf_hmac_tag, lib.sf_hmac_open
         self._st = ctypes.c_void_p(ctypes.addressof(st))  # a ctypes object: no conversion per call
+        self._keep: list = []
+        if builtins:  # the per-message calls as builtin functions (no ctypes call)
+            self._open_b = capi.builtin(lib, "sf_hmac_open_py", ctypes.addressof(st), self._keep)
+            self._tag_b = capi.builtin(lib, "sf_hmac_tag_py", ctypes.addressof(st), self._keep)
+        else:  # pragma: no cover - no CPython C API
+            self._open_b = functools.partial(self._open_c, self._st)
+            self._tag_b = self._tag_ctypes
         return st
+
+    def _tag_ctypes(self, a: int, n: int) -> bytes:
+        self._tag_c(self._st, a, n, self._tag_at)
+        return self._tag_buf.raw
 
     @property
     def c_state(self) -> int:
@@ -504,13 +534,12 @@ class Auth:
             ``msg`` followed by its tag (a new object, of the type of ``msg``).
         """
         if msg is self._hot_seal:  # the buffer sealed last time (a packer's): known address
-            self._tag_c(self._st, self._hot_seal_a, len(msg), self._tag_at)
-            return msg + self._tag_buf.raw  # one allocation (bytes or bytearray, as msg)
+            return msg + self._tag_b(self._hot_seal_i, len(msg))  # (bytes or bytearray)
         if self._c is not None:
             a = self._address(msg)
             if a is not None:
                 if type(msg) is bytearray:
-                    self._hot_seal, self._hot_seal_a = msg, a
+                    self._hot_seal, self._hot_seal_i = msg, a.value
                 self._tag_c(self._st, a, len(msg), self._tag_at)
                 return msg + self._tag_buf.raw
         return self._seal_py(msg)
@@ -539,7 +568,7 @@ class Auth:
         """
         m = n - TAG
         if buf is self._hot_open and TAG < n <= self._hot_open_n:  # the receive buffer
-            if self._open_c(self._st, self._hot_open_a, n) < 0:
+            if self._open_b(self._hot_open_i, n) < 0:
                 self.bad_tag += 1
                 return -1
             return m
@@ -550,7 +579,7 @@ class Auth:
             a = self._address(buf)
             if a is not None:
                 if type(buf) is bytearray:
-                    self._hot_open, self._hot_open_a, self._hot_open_n = buf, a, len(buf)
+                    self._hot_open, self._hot_open_i, self._hot_open_n = buf, a.value, len(buf)
                 if self._open_c(self._st, a, n) < 0:
                     self.bad_tag += 1
                     return -1

@@ -29,11 +29,9 @@ before any Python-path cycle and at the end; the Python path's state is given ba
 after it (:meth:`FastCycle.push`). ``tests/rt/test_fastpath.py`` checks, property-based,
 that both paths send the same bytes and log the same rows, counters and events.
 
-The loop calls the C function as a Python builtin function (``METH_FASTCALL``, made with
-CPython's stable C API through :mod:`ctypes`, no ``Python.h`` needed): a ctypes call
-converts its arguments and goes through libffi, which on a machine cold after each wait
-cost 5-6 us from the Python call to the C function's first line (measured in the loop at
-1 kHz), against 1-1.5 us this way. Without the C API it falls back to the ctypes call.
+The loop calls the C function as a Python builtin function (:mod:`servofunnel.rt.capi`):
+a ctypes call cost 5-6 us from the Python call to the C function's first line in the loop
+at 1 kHz, against 1-1.5 us this way. Without the C API it falls back to the ctypes call.
 """
 
 from __future__ import annotations
@@ -48,6 +46,7 @@ from typing import Any
 import numpy as np
 
 from servofunnel.core.kernels import compile_functions
+from servofunnel.rt import capi
 from servofunnel.rt import protocol as P
 from servofunnel.rt.auth import TAG
 
@@ -211,44 +210,12 @@ long long sf_rt_cycle(sf_rt_fast* s, long long nb, long long recv, long long row
   return seq;
 }
 
-/* The same as a Python builtin function (METH_FASTCALL, through the stable C API whose
-   entry points sf_rt_py_init receives; no Python.h): cycle(nb, recv, row, ti) -> int, its
-   state the address held by the function's self (a Python int). A plain ctypes call
-   costs several us on a machine cold after each wait (argument conversion, libffi). */
-typedef struct _object PyObject;
-typedef long long (*sf_py_asll_fn)(PyObject*);
-typedef PyObject* (*sf_py_fromll_fn)(long long);
-typedef PyObject* (*sf_py_occurred_fn)(void);
-typedef void* (*sf_py_asptr_fn)(PyObject*);
-typedef void (*sf_py_seterr_fn)(PyObject*, const char*);
-static sf_py_asll_fn sf_py_asll;
-static sf_py_fromll_fn sf_py_fromll;
-static sf_py_occurred_fn sf_py_occurred;
-static sf_py_asptr_fn sf_py_asptr;
-static sf_py_seterr_fn sf_py_seterr;
-static PyObject* sf_py_typeerror;
-
-void sf_rt_py_init(void* asll, void* fromll, void* occurred, void* asptr, void* seterr,
-                   void* typeerror) {
-  sf_py_asll = (sf_py_asll_fn)asll;
-  sf_py_fromll = (sf_py_fromll_fn)fromll;
-  sf_py_occurred = (sf_py_occurred_fn)occurred;
-  sf_py_asptr = (sf_py_asptr_fn)asptr;
-  sf_py_seterr = (sf_py_seterr_fn)seterr;
-  sf_py_typeerror = (PyObject*)typeerror;
-}
-
+/* The same as a Python builtin function (rt/capi.py): cycle(nb, recv, row, ti) -> int,
+   its state the address held by the function's self. */
 PyObject* sf_rt_cycle_py(PyObject* self, PyObject* const* args, long long nargs) {
   long long a[4];
-  int i;
-  if (nargs != 4) {
-    sf_py_seterr(sf_py_typeerror, "cycle(nbytes, t_recv_ns, log_row, timing_index)");
+  if (!sf_py_ints(args, nargs, 4, a, "cycle(nbytes, t_recv_ns, log_row, timing_index)"))
     return 0;
-  }
-  for (i = 0; i < 4; ++i) {
-    a[i] = sf_py_asll(args[i]);
-    if (a[i] == -1 && sf_py_occurred()) return 0;
-  }
   return sf_py_fromll(sf_rt_cycle((sf_rt_fast*)sf_py_asptr(self), a[0], a[1], a[2], a[3]));
 }
 """
@@ -300,7 +267,7 @@ class FastState(ctypes.Structure):
 
 
 def _source() -> str:
-    return CYCLE_C.substitute(
+    return capi.PY_C + CYCLE_C.substitute(
         VERSION=P.VERSION,
         KIND_MEAS=P.KIND_MEASUREMENT,
         KIND_CMD=P.KIND_COMMAND,
@@ -323,51 +290,8 @@ def _library():
     fn = lib.sf_rt_cycle
     fn.restype = _L
     fn.argtypes = [_P, _L, _L, _L, _L]
-    try:
-        api = ctypes.pythonapi
-        entry = [
-            ctypes.cast(getattr(api, f), _P).value
-            for f in (
-                "PyLong_AsLongLong",
-                "PyLong_FromLongLong",
-                "PyErr_Occurred",
-                "PyLong_AsVoidPtr",
-                "PyErr_SetString",
-            )
-        ]
-        entry.append(_P.in_dll(api, "PyExc_TypeError").value)
-        lib.sf_rt_py_init.restype = None
-        lib.sf_rt_py_init.argtypes = [_P] * 6
-        lib.sf_rt_py_init(*entry)
-        builtin = ctypes.cast(lib.sf_rt_cycle_py, _P).value
-    except (AttributeError, ValueError):  # pragma: no cover - no CPython C API: ctypes
-        builtin = None
+    builtin = lib if capi.init(lib) else None
     return fn, builtin
-
-
-class _MethodDef(ctypes.Structure):
-    """CPython's ``PyMethodDef`` (stable ABI)."""
-
-    _fields_ = [
-        ("ml_name", ctypes.c_char_p),
-        ("ml_meth", _P),
-        ("ml_flags", ctypes.c_int),
-        ("ml_doc", ctypes.c_char_p),
-    ]
-
-
-_METH_FASTCALL = 0x0080
-
-
-def _builtin(entry: int, state: int, keep: list):
-    """A builtin function object calling ``entry`` with ``state`` as its self (or None)."""
-    api = ctypes.pythonapi
-    new = api.PyCFunction_NewEx
-    new.restype = ctypes.py_object
-    new.argtypes = [_P, ctypes.py_object, ctypes.py_object]
-    md = _MethodDef(b"sf_rt_cycle", entry, _METH_FASTCALL, None)
-    keep.append(md)  # the function object points to it: kept as long as the cycle
-    return new(ctypes.addressof(md), int(state), None)
 
 
 def _address(buf: bytearray):
@@ -388,8 +312,8 @@ class FastCycle:
         The loop's run: its endpoint, controller, safety layer, log, timing arrays,
         columns, buffers ``y`` and ``u_bench``, authentication and options.
     cycle : tuple
-        ``sf_rt_cycle`` of :data:`CYCLE_C` as a ctypes function, and the address of its
-        builtin-function entry ``sf_rt_cycle_py`` (None: called through ctypes).
+        ``sf_rt_cycle`` of :data:`CYCLE_C` as a ctypes function, and the library to take
+        its builtin-function entry ``sf_rt_cycle_py`` from (None: called through ctypes).
     step : tuple of (int, int, int, int)
         The controller's compiled step (``c_step()``).
 
@@ -455,7 +379,7 @@ class FastCycle:
         s.last_seq = -1
         fn, builtin = cycle
         if builtin is not None:
-            self.call = _builtin(builtin, ctypes.addressof(s), self._keep)
+            self.call = capi.builtin(builtin, "sf_rt_cycle_py", ctypes.addressof(s), self._keep)
         else:  # no CPython C API: through ctypes
             self.call = functools.partial(fn, _P(ctypes.addressof(s)))
         self.push()
