@@ -73,6 +73,16 @@ def _wait_for(path: str) -> int:
     return os.getpid()
 
 
+def _until_taken(pool: RunPool, queue: JobQueue) -> None:
+    """Wait until no job is queued (a state, not a time: the limit only ends a hang)."""
+    with pool.changed:
+        for _ in range(600):
+            if not len(queue):
+                return
+            pool.changed.wait(0.1)
+    raise AssertionError(f"{len(queue)} job(s) never taken")
+
+
 def test_job_queue_without_workers_is_taken_from_the_back(tmp_path):
     pool = RunPool(1)
     queue = JobQueue(pool)
@@ -102,9 +112,7 @@ def test_job_queue_feeds_the_workers_only_when_they_run_dry(tmp_path):
         assert len(queue) == 3
         open(release, "w").close()
         assert all(f.result() != os.getpid() for f in busy)
-        with pool.changed:  # the idle workers take the queued jobs (no deadline: a state)
-            while len(queue):
-                pool.changed.wait()
+        _until_taken(pool, queue)  # the idle workers take the queued jobs
         got = queue.collect()
     finally:
         queue.close()
@@ -203,3 +211,25 @@ def test_draw_job_reuses_and_a_failed_job_is_not_reused(tmp_path, monkeypatch):
         plots.draw_job(("bad", broken, job[2]), tmp_path)
     assert fig not in runs._figures.values()
     assert not (tmp_path / "bad.png").exists()
+
+
+def _die() -> None:
+    os._exit(3)  # a worker that dies (as on a crash in compiled code)
+
+
+def test_job_queue_after_a_worker_died_names_the_job(tmp_path, capfd):
+    from concurrent.futures.process import BrokenProcessPool
+
+    pool = RunPool(2)
+    queue = JobQueue(pool)
+    try:
+        with pytest.raises(BrokenProcessPool):
+            pool.submit_call(_die).result()
+        queue.put("a figure", _where, "x")
+        _until_taken(pool, queue)  # the feeder has tried to hand it to a worker
+        with pytest.raises(RuntimeError, match="a figure failed: BrokenProcessPool"):
+            queue.collect()
+    finally:
+        queue.close()
+        pool.shutdown()
+    assert "Exception in thread" not in capfd.readouterr().err

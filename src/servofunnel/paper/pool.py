@@ -230,10 +230,8 @@ class JobQueue:
         self._items: deque[tuple[str, Callable[..., Any], tuple[Any, ...]]] = deque()
         self._sent: dict[str, Future] = {}
         self._closed = False
+        self._error: tuple[str, BaseException] | None = None
         self._thread: threading.Thread | None = None
-        if pool._ex is not None:
-            self._thread = threading.Thread(target=self._feed, name="job-feeder", daemon=True)
-            self._thread.start()
 
     def __len__(self) -> int:
         """Jobs queued and not yet taken (by a worker or :meth:`take`)."""
@@ -255,6 +253,10 @@ class JobQueue:
         with self._pool.changed:
             self._items.append((key, fn, args))
             self._pool.changed.notify_all()
+            # started with the first job, so no thread runs while the pool forks its workers
+            if self._thread is None and self._pool._ex is not None and not self._closed:
+                self._thread = threading.Thread(target=self._feed, name="job-feeder", daemon=True)
+                self._thread.start()
 
     def take(self, keep: int = 0) -> tuple[str, Callable[..., Any], tuple[Any, ...]] | None:
         """The last queued job not yet given to a worker, or ``None`` if there is none.
@@ -285,7 +287,15 @@ class JobQueue:
                 if self._closed:
                     return
                 key, fn, args = self._items.popleft()
-            fut = pool.submit_call(fn, *args)  # outside the lock the pool's callbacks take
+                pool.changed.notify_all()
+            try:
+                fut = pool.submit_call(fn, *args)  # outside the lock the pool's callbacks take
+            except BaseException as exc:  # e.g. a worker died: the pool takes no more tasks
+                with pool.changed:
+                    self._error = (key, exc)
+                    self._closed = True
+                    pool.changed.notify_all()
+                return
             with pool.changed:
                 self._sent[key] = fut
 
@@ -312,6 +322,9 @@ class JobQueue:
             If a job failed, naming it and the exception (chained).
         """
         self.close()
+        if self._error is not None:
+            key, exc = self._error
+            raise RuntimeError(f"{key} failed: {type(exc).__name__}: {exc}") from exc
         out = {}
         while (job := self.take()) is not None:
             key, fn, args = job

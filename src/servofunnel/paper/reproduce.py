@@ -136,7 +136,11 @@ def _share_the_figures(
     study_left = sensitivity is not None
     while True:
         if side_left and side_fut.done():
-            side, side_left = side_fut.result(), False
+            try:
+                side, side_left = side_fut.result(), False
+            except Exception as exc:
+                msg = f"the paper's runs on the second bench failed: {type(exc).__name__}: {exc}"
+                raise RuntimeError(msg) from exc
             queue.put("side", _side_task, side, figdir)
         if study_left and all(f.done() for f in sfuts):
             study, study_left = sensitivity(), False
