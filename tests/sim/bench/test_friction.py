@@ -217,7 +217,8 @@ def test_torsional_friction_properties(twist, v1, v2, Fc, extra, viscous, torque
     I1, I2, k, _ = TORS.p_default
     Fs = Fc + extra
     block, plant = _torsional_block()  # one kernel for every example: friction enters via p
-    p = np.concatenate([TORS.p_default, [Fc, Fs, 0.05, viscous], [1.0 / rate]])  # ..., dt
+    p = block.p.copy()  # model parameters, friction, derived entries (M^-1, 1/G), dt
+    p[4:8] = [Fc, Fs, 0.05, viscous]
     xs, logs = run(block, plant.x0([0.0, twist], [v1, v2]), np.full((400, 4), torque), p=p)
     F = logs[:, 0]
     dp = I1 * np.diff(xs[:, 2]) + I2 * np.diff(xs[:, 3])

@@ -110,7 +110,9 @@ def test_true_parameters_enter_through_p():
     p_true = MODEL.params(I1=0.15, k=30.0, d=0.05)
     plant = Plant(MODEL, p=p_true)
     block = plant.sample_block(dt)
-    assert np.array_equal(block.p, [*p_true, dt])  # the period is a parameter too
+    I1, I2 = p_true[:2]
+    # then the derived M^-1 = diag(1/I1, 1/I2) (constant mass matrix), the period last
+    assert np.array_equal(block.p, [*p_true, 1.0 / I1, 1.0 / I2, dt])
     u = _random_inputs(2000.0, 0.5, 3)
     xs, _ = simulate(block, plant.x0(X0[:2], X0[2:]), np.repeat(u[:, None], 4, 1))
     ref = exact_zoh(p_true, X0, u, dt)
@@ -194,7 +196,9 @@ def test_plant_validation_and_x0():
     assert plant.param_names[4:] == tuple(
         f"friction[phi2].{k}" for k in ("Fc", "Fs", "vs", "viscous")
     )
-    assert np.array_equal(block.p, [*MODEL.p_default, 1.0, 1.0, 0.01, 0.0, 1e-3])  # ..., dt
+    I1, I2 = MODEL.p_default[:2]
+    derived = [1.0 / I1, 1.0 / I2, 1.0 / (1.0 / I2)]  # M^-1, then 1/G of phi2; then dt
+    assert np.array_equal(block.p, [*MODEL.p_default, 1.0, 1.0, 0.01, 0.0, *derived, 1e-3])
 
 
 def test_torsional_bench_preset_documents_every_value():

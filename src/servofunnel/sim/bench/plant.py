@@ -13,9 +13,12 @@ sampling period ``[t_k, t_k + dt)``:
 * output: empty; log: the mean friction force of each friction element over the period
   (the friction impulse divided by ``dt``, names ``friction`` or ``friction[i]``);
 * parameters ``p = [true model parameters; Fc, Fs, vs, viscous of each friction
-  element; dt]``, so one compiled kernel serves every parameter value and every rate
-  (the substep ``h = dt / substeps`` is computed in the compiled code; the substep
-  count is structure).
+  element; derived entries; dt]``, so one compiled kernel serves every parameter value
+  and every rate (the substep ``h = dt / substeps`` is computed in the compiled code; the
+  substep count is structure). The derived entries are never given by the user: they
+  are computed from the model parameters by :meth:`Plant.block_parameters` (see
+  *Parameter-only quantities*); change the parameters through a new :class:`Plant`,
+  not by editing the model entries of ``p``.
 
 Integration
 -----------
@@ -88,6 +91,31 @@ never moves: there is no chattering around zero velocity. The cost is three stag
 sequences per substep (the full substep and the two parts of a split one, selected by
 ``casadi.if_else``); everything is one SX expression, generated and compiled like any
 other block.
+
+Parameter-only quantities
+-------------------------
+Where the mass matrix does not depend on ``q`` (checked symbolically,
+``casadi.depends_on(M, q)``; the torsional oscillator, mass-spring chains), everything the
+map needs that depends on the parameters alone is computed once per run instead of in
+every Runge-Kutta stage of every substep: ``M^{-1}`` (``casadi.solve`` of the model's own
+symbolic ``M``, its structural nonzeros) and, with one friction element on coordinate
+``i``, the masked solves' ``1 / G`` (``G = (M^{-1})_ii = E^T M^{-1} E``). They are the
+*derived entries* of ``p``, evaluated by a CasADi function of the model parameters in
+:meth:`Plant.block_parameters` (so at every build and rebind of a simulator); the stages
+then multiply where they solved (divided). With several friction elements ``G`` is
+hoisted, the small masked solve with the stuck set (known only in the loop) stays. For a
+``q``-dependent mass matrix nothing changes.
+
+Rounding: a product with a rounded reciprocal is not the quotient, so results are
+deterministic and reproducible but not bit-identical to the versions that solved in the
+loop (``Plant(..., hoist=False)`` keeps that arithmetic, bit for bit). Measured on
+15 s runs, seeds 0, 3, 17 (the torsional bench at 2 kHz with the README's combined
+controller; its equal-physics variant; a funnel-only run at 1 kHz with ``I1 = 0.15``,
+``Fc = 1.5``), maximum differences from the division arithmetic: full bench ``u``, ``y``
+bit-identical (encoder quantisation), ``q`` 1.1e-12 rad, ``v`` 4.2e-12 rad/s; equal
+physics ``u`` 2.6e-13 N m, ``y`` 1.8e-13, ``q`` 2.3e-13 rad; 1 kHz funnel run ``u``, ``y``
+bit-identical, ``q`` 2.0e-12 rad. The cost: the warm 15 s 2 kHz equal-physics run went
+from about 7.0 ms to 5.4 ms CPU, the full bench from about 9.3 ms to 8.0 ms.
 """
 
 from __future__ import annotations
@@ -144,6 +172,12 @@ class Plant:
         Fixed substeps per sampling period (>= 1). Default 4: with rk4 the error at
         1-2 kHz is at rounding level, and the friction stop/breakaway instants are
         resolved to a quarter of a sampling period.
+    hoist : bool
+        Where the mass matrix does not depend on ``q``, compute ``M^{-1}`` (and the
+        friction solves' ``1 / G``) once per run as derived parameters, so the loop
+        multiplies instead of solving (default). ``False`` keeps the solves in every
+        stage: the arithmetic of earlier versions, bit for bit (see the module
+        docstring, *Parameter-only quantities*).
 
     Raises
     ------
@@ -160,6 +194,7 @@ class Plant:
         friction: Sequence[CoulombFriction] = (),
         method: str | ButcherTable = "rk4",
         substeps: int = 4,
+        hoist: bool = True,
     ):
         if not isinstance(model, MultibodyModel):
             raise BenchError(f"Plant.model must be a MultibodyModel, got {type(model).__name__}")
@@ -192,6 +227,13 @@ class Plant:
         self.friction_index = idx
         self.table = butcher_table(method)
         self.substeps = _substeps(substeps)
+        q = ca.SX.sym("q", model.n)
+        pm = ca.SX.sym("pm", model.p_default.size)
+        self.constant_mass = not ca.depends_on(model.functions["M"](q, pm), q)
+        """Whether the mass matrix is independent of ``q`` (checked symbolically)."""
+        self.hoisted = bool(hoist) and self.constant_mass
+        """Whether ``M^{-1}`` is a derived entry of the block's parameters (see
+        :meth:`derived`): ``hoist`` and :attr:`constant_mass`."""
 
     # ------------------------------------------------------------------ helpers
     @property
@@ -213,6 +255,84 @@ class Plant:
             cname = self.model.coordinate_names[i]
             names += [f"friction[{cname}].{k}" for k in CoulombFriction.param_names]
         return tuple(names)
+
+    def _derived_expressions(self, pm) -> tuple[ca.Sparsity, ca.SX]:
+        """The parameter-only quantities of a constant mass matrix, as SX of ``pm``.
+
+        Returns the sparsity of ``M^{-1}`` and the derived vector: the nonzeros of
+        ``M^{-1}`` (``casadi.solve`` of the model's own symbolic ``M``, so there is one
+        source of truth), then, for a single friction element on coordinate ``i``,
+        ``1 / G`` with ``G = (M^{-1})_ii`` (the masked solves' divisor). Empty for a
+        ``q``-dependent mass matrix.
+        """
+        n = self.model.n
+        if not self.hoisted:
+            return ca.Sparsity(n, n), ca.SX(0, 1)
+        M = self.model.functions["M"](ca.SX.sym("q", n), pm)
+        Minv = ca.solve(M, ca.SX.eye(n))
+        parts = [Minv.nz[:]] if Minv.nnz() else []
+        if len(self.friction_index) == 1:
+            i = self.friction_index[0]
+            parts.append(1.0 / Minv[i, i])
+        d = ca.vertcat(*parts) if parts else ca.SX(0, 1)
+        return Minv.sparsity(), d
+
+    def _hoisted(self, pd) -> tuple[ca.SX, ca.SX | None] | None:
+        """``(M^{-1}, 1 / G or None)`` as SX of the derived entries ``pd``; ``None`` if
+        the mass matrix depends on ``q``."""
+        if not self.hoisted:
+            return None
+        sp, _ = self._derived_expressions(ca.SX.sym("pm", self.model.p_default.size))
+        nnz = sp.nnz()
+        Minv = ca.SX(sp, pd[:nnz]) if nnz else ca.SX(sp)
+        inv_g = pd[nnz] if len(self.friction_index) == 1 else None
+        return Minv, inv_g
+
+    @property
+    def n_derived(self) -> int:
+        """Number of derived parameter entries (0 unless :attr:`hoisted`)."""
+        return int(self._derived_function().size1_out(0))
+
+    def _derived_function(self) -> ca.Function:
+        fns = self.model.functions
+        key = (
+            "plant_derived",
+            self.hoisted,
+            fns["M"].serialize(),
+            self.model.p_default.size,
+            tuple(self.friction_index),
+        )
+
+        def build() -> ca.Function:
+            pm = ca.SX.sym("pm", self.model.p_default.size)
+            return ca.Function("plant_derived", [pm], [self._derived_expressions(pm)[1]])
+
+        return cached_function(key, build)
+
+    def derived(self) -> np.ndarray:
+        """The derived entries of the block's parameters, computed from :attr:`p`.
+
+        Where the mass matrix does not depend on ``q``, everything the sample map needs
+        that depends only on the parameters is computed here once per run (per
+        :meth:`block_parameters`) instead of in every Runge-Kutta stage: the nonzeros of
+        ``M^{-1}`` and, with one friction element, the masked solve's ``1 / G``. The
+        loop then multiplies where it divided.
+
+        Returns
+        -------
+        numpy.ndarray
+            The derived vector (empty unless :attr:`hoisted`: a ``q``-dependent mass
+            matrix, or ``hoist=False``).
+
+        Raises
+        ------
+        BenchError
+            If an entry is not finite (a singular mass matrix).
+        """
+        d = np.asarray(self._derived_function()(self.p), dtype=float).reshape(-1)
+        if not np.all(np.isfinite(d)):
+            raise BenchError(f"Plant: M^-1 of the parameters {self.p.tolist()} is not finite")
+        return d
 
     def x0(self, q0=None, v0=None) -> np.ndarray:
         """Return the full plant state for coordinates ``q0`` and velocities ``v0``.
@@ -252,18 +372,22 @@ class Plant:
         F0 = fns["f"](q, v, pm) + ca.mtimes(fns["B"](q, pm), tau)
         return M, F0
 
-    def _masked_solve(self, G, d, rhs):
-        """Solve ``(D G D + I - D) z = D rhs``; entries outside the mask are exactly 0."""
+    def _masked_solve(self, G, d, rhs, inv_g=None):
+        """Solve ``(D G D + I - D) z = D rhs``; entries outside the mask are exactly 0.
+
+        With one element and ``inv_g = 1 / G`` given (a derived parameter), multiplies.
+        """
         nf = len(d)
         if nf == 1:
-            z = [ca.if_else(d[0], rhs[0] / G[0, 0], 0.0)]
+            z_0 = rhs[0] / G[0, 0] if inv_g is None else rhs[0] * inv_g
+            z = [ca.if_else(d[0], z_0, 0.0)]
             return ca.vertcat(*z)
         D = ca.diag(ca.vertcat(*d))
         K = ca.mtimes([D, G, D]) + ca.SX.eye(nf) - D
         z = ca.solve(K, ca.mtimes(D, rhs))
         return ca.vertcat(*[ca.if_else(d[i], z[i], 0.0) for i in range(nf)])
 
-    def _phase(self, q, v, tau, pm, pf, h, force_stop=None, frac=None):
+    def _phase(self, q, v, tau, pm, pf, h, force_stop=None, frac=None, hoist=None):
         """Integrate over ``h`` with the mode decided at the start (steps 1-3 of the scheme).
 
         Returns ``(q, v, stuck, friction impulse, stopped, theta)``: ``stopped[j]`` marks
@@ -273,6 +397,8 @@ class Plant:
         change (used to end the first part of a split substep exactly at the crossing).
         With ``frac`` the phase is ``frac * h`` long (a part of a split substep; see
         :meth:`ButcherTable.step <servofunnel.sim.bench.integrators.ButcherTable.step>`).
+        ``hoist = (M^{-1}, 1 / G)`` (see :meth:`_hoisted`) replaces the solves with ``M``
+        by products (constant mass matrix).
         """
         model = self.model
         n = model.n
@@ -297,14 +423,23 @@ class Plant:
                 ]
             )
 
+        inv_g = None
+        if hoist is not None:
+            Minv, inv_g = hoist
+            MinvE_c = ca.mtimes(Minv, E)
+            G_c = ca.mtimes(E.T, MinvE_c)
+
         def constraint(qq, vv, d, s):
             M, F0 = self._dynamics(qq, vv, tau, pm)
-            X = ca.solve(M, ca.horzcat(F0, E))
-            a0, MinvE = X[:, 0], X[:, 1:]
-            G = ca.mtimes(E.T, MinvE)
+            if hoist is None:
+                X = ca.solve(M, ca.horzcat(F0, E))
+                a0, MinvE = X[:, 0], X[:, 1:]
+                G = ca.mtimes(E.T, MinvE)
+            else:
+                a0, MinvE, G = ca.mtimes(Minv, F0), MinvE_c, G_c
             Fs_ = slip_forces(vv, d, s)
             bf = ca.mtimes(E.T, a0) + ca.mtimes(G, Fs_)
-            lam = self._masked_solve(G, d, -bf)
+            lam = self._masked_solve(G, d, -bf, inv_g)
             return a0, MinvE, Fs_, lam
 
         # 1. mode at the start of the phase
@@ -359,11 +494,14 @@ class Plant:
         any_stop = stop[0]
         for j in range(1, nf):
             any_stop = ca.logic_or(any_stop, stop[j])
-        M1 = self.model.functions["M"](q1, pm)
-        MinvE1 = ca.solve(M1, E)
-        G1 = ca.mtimes(E.T, MinvE1)
+        if hoist is None:
+            M1 = self.model.functions["M"](q1, pm)
+            MinvE1 = ca.solve(M1, E)
+            G1 = ca.mtimes(E.T, MinvE1)
+        else:
+            MinvE1, G1 = MinvE_c, G_c
         vf = ca.vertcat(*[v1[i] for i in idx])
-        P = self._masked_solve(G1, d2, -vf)
+        P = self._masked_solve(G1, d2, -vf, inv_g)
         v1 = ca.if_else(any_stop, v1 + ca.mtimes(MinvE1, P), v1)
         v1 = ca.vertcat(*[v1[k] for k in range(n)])
         for j, i in enumerate(idx):
@@ -375,8 +513,9 @@ class Plant:
     def _substep_function(self) -> ca.Function:
         """One substep with stick-slip friction as a function with a real branch.
 
-        ``substep(q, v, tau, pm, pf, h) -> (q, v, stuck, friction impulse)`` (the substep
-        length ``h`` is an input, so one function serves every rate). If a
+        ``substep(q, v, tau, pm, pf, pd, h) -> (q, v, stuck, friction impulse)`` (the
+        substep length ``h`` and the derived entries ``pd`` are inputs, so one function
+        serves every rate and parameter value). If a
         coordinate stops inside the substep, the substep is split at the (first)
         crossing instant: slip up to the crossing, stuck there, then the remainder with
         a fresh mode decision (stay stuck, or break away in the other direction).
@@ -393,44 +532,50 @@ class Plant:
         tau, pm = ca.SX.sym("tau", m), ca.SX.sym("pm", model.p_default.size)
         pfs = ca.SX.sym("pf", 4 * nf)
         pf = [pfs[4 * j : 4 * j + 4] for j in range(nf)]
+        nd = self.n_derived
+        pd = ca.SX.sym("pd", nd)
+        hoist = self._hoisted(pd)
         h = ca.SX.sym("h")
-        qA, vA, stA, JA, stopA, thA, anyA = self._phase(q, v, tau, pm, pf, h)
+        qA, vA, stA, JA, stopA, thA, anyA = self._phase(q, v, tau, pm, pf, h, hoist=hoist)
         th = thA[0]
         for j in range(1, nf):
             th = ca.fmin(th, thA[j])
         first = ca.vertcat(*[ca.logic_and(stopA[j], thA[j] <= th) for j in range(nf)])
         # common subexpressions (e.g. the first stage and the crossing's start slope) once
         outA = ca.cse([ca.vertcat(qA, vA, stA, JA), th, first, anyA])
-        fA = ca.Function("plant_slip", [q, v, tau, pm, pfs, h], outA)
+        fA = ca.Function("plant_slip", [q, v, tau, pm, pfs, pd, h], outA)
         ths, firsts = ca.SX.sym("th"), ca.SX.sym("first", nf)
         fstop = [firsts[j] for j in range(nf)]
         # the parts ths h and (1 - ths) h, as fractions of h (see ButcherTable.step)
-        qB, vB, _, JB, _, _, _ = self._phase(q, v, tau, pm, pf, h, force_stop=fstop, frac=ths)
-        qC, vC, stC, JC, _, _, _ = self._phase(qB, vB, tau, pm, pf, h, frac=1.0 - ths)
+        qB, vB, _, JB, _, _, _ = self._phase(
+            q, v, tau, pm, pf, h, force_stop=fstop, frac=ths, hoist=hoist
+        )
+        qC, vC, stC, JC, _, _, _ = self._phase(qB, vB, tau, pm, pf, h, frac=1.0 - ths, hoist=hoist)
         # both branches are SX functions of the same arguments (the slip phase's output
         # ``A`` unused by the split): no MX wrapper copying inputs and outputs
         A = ca.SX.sym("slip", outA[0].numel())
-        args = [q, v, tau, pm, pfs, h, A, ths, firsts]
+        args = [q, v, tau, pm, pfs, pd, h, A, ths, firsts]
         keep = ca.Function("plant_keep", args, [A])
         split = ca.Function("plant_split", args, [ca.cse(ca.vertcat(qC, vC, stC, JB + JC))])
         Q, V = ca.MX.sym("q", n), ca.MX.sym("v", n)
         T, PM, PF = ca.MX.sym("tau", m), ca.MX.sym("pm", pm.numel()), ca.MX.sym("pf", 4 * nf)
-        H = ca.MX.sym("h")
-        outA, thM, firstM, anyM = fA(Q, V, T, PM, PF, H)
+        PD, H = ca.MX.sym("pd", nd), ca.MX.sym("h")
+        outA, thM, firstM, anyM = fA(Q, V, T, PM, PF, PD, H)
         # the branch is a conditional *function* of the slip phase's outputs, so the slip
         # phase is evaluated once (a short-circuit ``if_else`` of expressions would
         # re-evaluate it inside the chosen branch)
         branch = ca.Function.conditional("plant_branch", [keep], split)
-        out = branch(anyM, Q, V, T, PM, PF, H, outA, thM, firstM)
-        return ca.Function("plant_substep", [Q, V, T, PM, PF, H], [out])
+        out = branch(anyM, Q, V, T, PM, PF, PD, H, outA, thM, firstM)
+        return ca.Function("plant_substep", [Q, V, T, PM, PF, PD, H], [out])
 
-    def _substep_smooth(self, q, v, tau, pm, h):
+    def _substep_smooth(self, q, v, tau, pm, h, hoist=None):
         n = self.model.n
 
         def rhs(_t, y):
             qq, vv = y[:n], y[n:]
             M, F0 = self._dynamics(qq, vv, tau, pm)
-            return ca.vertcat(vv, ca.solve(M, F0))
+            a = ca.solve(M, F0) if hoist is None else ca.mtimes(hoist[0], F0)
+            return ca.vertcat(vv, a)
 
         y = self.table.step(rhs, 0.0, ca.vertcat(q, v), h)
         return y[:n], y[n:]
@@ -450,10 +595,11 @@ class Plant:
         -------
         SampleBlock
             ``fn(t, x, inp, w, p) -> (x_next, [], friction mean)``, with
-            ``x0 = self.x0()`` and ``p = self.block_parameters(dt)`` (``block_p``, then
-            ``dt``). The function depends only on the structure (model functions,
-            friction coordinates, method, substeps), not on ``dt`` or any parameter value:
-            it is built once per structure and shared.
+            ``x0 = self.x0()`` and ``p = self.block_parameters(dt)`` (``block_p``, the
+            derived entries, then ``dt``). The function depends only on the structure
+            (model functions, friction coordinates, method, substeps, :attr:`hoisted`),
+            not on ``dt`` or any parameter value: it is built once per structure and
+            shared.
         """
         dt = _positive_dt(dt)
         ns = self.substeps if substeps is None else _substeps(substeps)
@@ -474,16 +620,19 @@ class Plant:
         Returns
         -------
         numpy.ndarray
-            ``[block_p; dt]``: the true model parameters, the friction parameters, and the
-            period (the substep is ``dt / substeps``, computed in the compiled code).
+            ``[block_p; derived(); dt]``: the true model parameters, the friction
+            parameters, the derived entries computed from them (:meth:`derived`; empty for
+            a ``q``-dependent mass matrix), and the period (the substep is
+            ``dt / substeps``, computed in the compiled code).
         """
-        return np.concatenate([self.block_p, [_positive_dt(dt)]])
+        return np.concatenate([self.block_p, self.derived(), [_positive_dt(dt)]])
 
     def _structure_key(self, ns: int) -> tuple:
         """Everything the symbolic sample map depends on (parameter *values* and ``dt`` do not).
 
-        The model's functions (serialised), which coordinates have friction and whether
-        each has a Stribeck term, the Butcher table and the substeps.
+        The model's functions (serialised), whether ``M^{-1}`` is hoisted into the
+        derived parameters (:attr:`hoisted`), which coordinates have friction and
+        whether each has a Stribeck term, the Butcher table and the substeps.
         """
         fns = self.model.functions
         tab = self.table
@@ -491,6 +640,7 @@ class Plant:
             "plant",
             tuple(fns[k].serialize() for k in ("M", "f", "B")),
             self.model.p_default.size,
+            self.hoisted,
             tuple(self.friction_index),
             tuple(bool(f.Fs != f.Fc) for f in self.friction),
             tab.name,
@@ -501,25 +651,26 @@ class Plant:
         )
 
     def _sample_function(self, ns: int) -> ca.Function:
-        """The sample map of this structure; ``dt`` is the last entry of ``p``."""
+        """The sample map of this structure; ``dt`` is the last entry of ``p``, the
+        derived entries (if :attr:`hoisted`) just before it."""
         if self.friction:
             return self._friction_sample_function(ns)
         model = self.model
         n, m = model.n, model.m
         npm = model.p_default.size
-        n_p = self.block_p.size + 1
+        nd = self.n_derived
+        n_p = self.block_p.size + nd + 1
 
         def body(t, x, inp, w, p):
             pm = p[:npm]
+            hoist = self._hoisted(p[n_p - 1 - nd : n_p - 1])
             h = p[n_p - 1] / ns
             q, v = x[:n], x[n : 2 * n]
             for k in range(ns):
-                q, v = self._substep_smooth(q, v, inp[k * m : (k + 1) * m], pm, h)
+                q, v = self._substep_smooth(q, v, inp[k * m : (k + 1) * m], pm, h, hoist)
             return ca.vertcat(q, v), ca.SX(0, 1), ca.SX(0, 1)
 
-        return make_block(
-            "plant", n_x=self.n_x, n_in=ns * m, n_w=0, n_p=n_p, body=body
-        ).fn
+        return make_block("plant", n_x=self.n_x, n_in=ns * m, n_w=0, n_p=n_p, body=body).fn
 
     def _friction_sample_function(self, ns: int) -> ca.Function:
         """The sample map with stick-slip friction, built symbolically (cached by structure)."""
@@ -527,21 +678,23 @@ class Plant:
         n, m = model.n, model.m
         npm = model.p_default.size
         nf = len(self.friction)
-        n_p = self.block_p.size + 1
+        nd = self.n_derived
+        n_p = self.block_p.size + nd + 1
         sub = self._substep_function()
         t = ca.MX.sym("t")
         x = ca.MX.sym("x", self.n_x)
         inp = ca.MX.sym("inp", ns * m)
         w = ca.MX.sym("w", 0)
         p = ca.MX.sym("p", n_p)
-        pm, pf, dt = p[:npm], p[npm : n_p - 1], p[n_p - 1]
+        pm, pf, dt = p[:npm], p[npm : npm + 4 * nf], p[n_p - 1]
+        pd = p[npm + 4 * nf : n_p - 1]
         h = dt / ns
         q, v, stuck = x[:n], x[n : 2 * n], x[2 * n :]
         J = ca.MX.zeros(nf)
         for k in range(ns):
             # inlined (the substep's slip phase and branch called from here): no argument
             # copies per substep; the same operations, bit-identical
-            out = sub.call([q, v, inp[k * m : (k + 1) * m], pm, pf, h], True, False)[0]
+            out = sub.call([q, v, inp[k * m : (k + 1) * m], pm, pf, pd, h], True, False)[0]
             q, v = out[:n], out[n : 2 * n]
             stuck, J = out[2 * n : 2 * n + nf], J + out[2 * n + nf :]
         return ca.Function(
