@@ -13,6 +13,10 @@
  * The exogenous data come from Python as arrays: y_ref, psi, u_ffw (the feedforward table)
  * and the sensor noise (the simulator's own random numbers). Only the torsional bench
  * without a Stribeck term (Fs == Fc, the documented twin) is written out.
+ *
+ * The parameter-only divisions are hoisted out of the loop, as the simulator does for a
+ * constant mass matrix (and as a C programmer would): 1/I1, 1/I2 and the masked solve's
+ * 1/G (G = 1/I1) are computed once per run in bl_run, the stages multiply.
  */
 #include <math.h>
 #include <string.h>
@@ -27,29 +31,32 @@ typedef struct {
     long long ns;                   /* substeps per sample */
 } bl_par;
 
+/* computed once per run from bl_par: M^-1 = diag(iI1, iI2) and 1/G with G = iI1 */
+typedef struct { double iI1, iI2, iG; } bl_inv;
+
 /* state of one substep phase: q, v (2 each), friction impulse J */
 typedef struct { double q[2], v[2], J; int stuck, stop; double theta; } bl_phase;
 
 static double sgn(double x) { return (x > 0) - (x < 0); }
 
 /* constraint: accelerations a0 = M^-1 F0, MinvE0 = 1/I1, slip force and multiplier */
-static void bl_constraint(const bl_par* p, const double* q, const double* v, double tau,
-                          int d, double s, double* a, double* fl)
+static void bl_constraint(const bl_par* p, const bl_inv* r, const double* q, const double* v,
+                          double tau, int d, double s, double* a, double* fl)
 {
     double shaft = p->k * (q[0] - q[1]) + p->d * (v[0] - v[1]);
-    double a00 = (-shaft + tau) / p->I1, a01 = shaft / p->I2;
-    double G = 1.0 / p->I1;
+    double a00 = r->iI1 * (-shaft + tau), a01 = r->iI2 * shaft;
+    double G = r->iI1;
     double Fs_ = d ? 0.0 : -s * p->Fc - p->viscous * v[0];
     double bf = a00 + G * Fs_;
-    double lam = d ? -bf / G : 0.0;
+    double lam = d ? -bf * r->iG : 0.0;
     a[0] = a00 + G * (Fs_ + lam);
     a[1] = a01;
     if (d) a[0] = 0.0;
     *fl = Fs_ + lam;
 }
 
-static void bl_phase_run(const bl_par* p, const double* q, const double* v, double tau,
-                         double h, int force_stop, bl_phase* out)
+static void bl_phase_run(const bl_par* p, const bl_inv* r, const double* q, const double* v,
+                         double tau, double h, int force_stop, bl_phase* out)
 {
     static const double A21 = 0.5, A32 = 0.5, A43 = 1.0;
     static const double b1 = 1.0 / 6.0, b2 = 1.0 / 3.0, b3 = 1.0 / 3.0, b4 = 1.0 / 6.0;
@@ -58,15 +65,14 @@ static void bl_phase_run(const bl_par* p, const double* q, const double* v, doub
     double a[2], fl, y[5], k1[5], k2[5], k3[5], k4[5], yi[5];
     int i;
     /* 1. mode at the start */
-    bl_constraint(p, q, v, tau, d, s, a, &fl);
+    bl_constraint(p, r, q, v, tau, d, s, a, &fl);
     {
-        double G = 1.0 / p->I1;
-        double bf = (-(p->k * (q[0] - q[1]) + p->d * (v[0] - v[1])) + tau) / p->I1;
-        double lam = d ? -bf / G : 0.0;
+        double bf = r->iI1 * (-(p->k * (q[0] - q[1]) + p->d * (v[0] - v[1])) + tau);
+        double lam = d ? -bf * r->iG : 0.0;
         if (d && fabs(lam) > p->Fs) { s = sgn(-lam); d = 0; }
     }
     /* 2. RK4 with the mode held; y = [q; v; J] */
-#define RHS(Y, K) do { bl_constraint(p, (Y), (Y) + 2, tau, d, s, a, &fl); \
+#define RHS(Y, K) do { bl_constraint(p, r, (Y), (Y) + 2, tau, d, s, a, &fl); \
         (K)[0] = (Y)[2]; (K)[1] = (Y)[3]; (K)[2] = a[0]; (K)[3] = a[1]; (K)[4] = fl; } while (0)
     y[0] = q[0]; y[1] = q[1]; y[2] = v[0]; y[3] = v[1]; y[4] = 0.0;
     RHS(y, k1);
@@ -92,8 +98,8 @@ static void bl_phase_run(const bl_par* p, const double* q, const double* v, doub
     out->theta = stop ? fmin(1.0, fmax(0.0, th)) : 1.0;
     if (force_stop && !d) stop = 1;
     int d2 = d || stop;
-    double G1 = 1.0 / p->I1;
-    double P = d2 ? -v1[0] / G1 : 0.0;
+    double G1 = r->iI1;
+    double P = d2 ? -v1[0] * r->iG : 0.0;
     if (stop) { v1[0] = v1[0] + G1 * P; }
     if (d2) v1[0] = 0.0;
     if (stop) J = J + P;
@@ -102,18 +108,18 @@ static void bl_phase_run(const bl_par* p, const double* q, const double* v, doub
 }
 
 /* one plant substep with the split at the stop instant */
-static void bl_substep(const bl_par* p, double* q, double* v, double tau, double h,
-                       double* stuck)
+static void bl_substep(const bl_par* p, const bl_inv* r, double* q, double* v, double tau,
+                       double h, double* stuck)
 {
     bl_phase A, B, C;
-    bl_phase_run(p, q, v, tau, h, 0, &A);
+    bl_phase_run(p, r, q, v, tau, h, 0, &A);
     if (!A.stop) {
         memcpy(q, A.q, sizeof A.q); memcpy(v, A.v, sizeof A.v); *stuck = A.stuck;
         return;
     }
     double th = A.theta;
-    bl_phase_run(p, q, v, tau, th * h, 1, &B);
-    bl_phase_run(p, B.q, B.v, tau, (1.0 - th) * h, 0, &C);
+    bl_phase_run(p, r, q, v, tau, th * h, 1, &B);
+    bl_phase_run(p, r, B.q, B.v, tau, (1.0 - th) * h, 0, &C);
     memcpy(q, C.q, sizeof C.q); memcpy(v, C.v, sizeof C.v); *stuck = C.stuck;
 }
 
@@ -131,6 +137,10 @@ long long bl_run(const bl_par* p, long long N, const double* y_ref, const double
     const double h = p->dt / (double)p->ns;
     const double a_l = exp(-h / p->T);
     const double mean_factor = p->T / h * (1.0 - a_l);
+    bl_inv r;
+    r.iI1 = 1.0 / p->I1;
+    r.iI2 = 1.0 / p->I2;
+    r.iG = 1.0 / r.iI1;
     long long k, j;
     (void)mean_factor;
     for (k = 0; k < N; ++k) {
@@ -152,7 +162,7 @@ long long bl_run(const bl_par* p, long long N, const double* y_ref, const double
         buf = u;
         /* plant */
         for (j = 0; j < p->ns; ++j) {
-            bl_substep(p, q, v, tc + (tau - tc) * mean_factor, h, &stuck);
+            bl_substep(p, &r, q, v, tc + (tau - tc) * mean_factor, h, &stuck);
             tau = tc + (tau - tc) * a_l;
         }
         if (e2 >= psi2) return k + 1;
