@@ -14,12 +14,15 @@ sensitivity study over the bench values the paper does not give, and writes
     sensitivity.csv         finding verdicts per varied bench value
     report.html             everything above on one page (figures embedded)
 
-Scheduling: every simulation and most figures run on the worker processes, queued so that
-no worker waits: the main runs, one sensitivity setting per worker, the figures of the main
-runs (this process draws those still queued, from the back of the queue), the
-side-by-side's seeds, then the rest of the sensitivity study. A sensitivity setting is one
-task over the paper's runs (:func:`~servofunnel.paper.pool.sensitivity_task`) that sends
-back only the findings.
+Scheduling: the job is CPU-bound, so the point is that no process waits. The simulations
+are queued on the workers first: the main runs, the sensitivity study (one task per
+setting over the paper's runs, :func:`~servofunnel.paper.pool.sensitivity_task`, sending
+back only the findings), then the side-by-side's seeds. The figures wait in a
+:class:`~servofunnel.paper.pool.JobQueue`: a worker takes one (from the front) only when
+it would otherwise run dry, this process draws them from the back meanwhile. The
+sensitivity figure and the side-by-side's figures are queued as soon as their results are
+in; until then this process leaves the last jobs to the workers, so that those are drawn
+alongside the late figures instead of before them.
 """
 
 from __future__ import annotations
