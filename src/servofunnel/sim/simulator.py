@@ -35,6 +35,20 @@ compiled halves of the same map, :meth:`Simulator.measure` and :meth:`Simulator.
 slower, same semantics. Those two halves are also the public seam of the bench stepped
 alone (:class:`~servofunnel.sim.twin.BenchTwin`).
 
+Parameters and reproducibility
+------------------------------
+Every number of a run is an entry of ``p`` (the blocks' parameter vectors, the sampling
+period among them), taken from the bench and controller at build and :meth:`rebind
+<Simulator.rebind>`. Some entries are *derived*: computed from the others when the
+blocks are made, never given by the user, e.g. the plant's ``M^{-1}`` for a constant mass
+matrix (:meth:`Plant.block_parameters
+<servofunnel.sim.bench.plant.Plant.block_parameters>`), so the loop multiplies where it
+divided. Equal inputs and seeds give bit-equal runs; since that hoisting, results differ
+from the earlier versions' at rounding level (on 15 s runs of the torsional bench:
+``u``, ``y`` bit-identical on the full bench, up to 2.6e-13 on the frictionless
+equal-physics loop; the plant state up to 4.9e-12; quoted in :mod:`the plant's docstring
+<servofunnel.sim.bench.plant>`).
+
 Statuses and events are those of :mod:`servofunnel.sim.status`.
 """
 
