@@ -12,10 +12,12 @@ Run: ``python benchmarks/bench_sim.py [--rounds N] [--skip-baseline]``.
   substeps (the bench's sensor noise kept);
 * the hand-written C loop of the same full bench (``c_baseline/bench_loop.c``, fed the
   simulator's feedforward table and noise; checked to equal the simulator in
-  ``tests/sim/test_c_baseline.py``), compiled with the kernels' flags and, if those hold
-  ``-fno-tree-vectorize`` (the default), also without it (the hand-written loop is faster
-  vectorized): the ratio is taken against the faster of the two; and the simulator's
-  compiled loop alone (its one ctypes call inside ``run``);
+  ``tests/sim/test_c_baseline.py``; like the simulator, it computes ``1/I1``, ``1/I2``
+  and the friction solve's ``1/G`` once per run and multiplies in the loop), compiled
+  with the kernels' flags and, if those hold ``-fno-tree-vectorize`` (the default), also
+  without it (the hand-written loop is faster vectorized): the ratio is taken against
+  the faster of the two; and the simulator's compiled loop alone (its one ctypes call
+  inside ``run``);
 * the same full-bench run through the Python ``step()`` path (the real-time loop's path);
 * python-control 0.10: the *linear* loop (reduced torsional model, no friction, ideal
   sensor, no delay) sampled at 2 kHz: ``c2d`` plant + discrete ``nlsys`` funnel
