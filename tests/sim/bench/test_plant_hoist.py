@@ -59,6 +59,10 @@ def test_derived_entries_are_the_closed_form_inverse():
     np.testing.assert_allclose(fr.derived(), [*Minv.ravel(order="F"), det / b], rtol=1e-15)
     blk = fr.sample_block(1e-3)
     assert np.array_equal(blk.p, [*p, *fr.friction[0].params(), *fr.derived(), 1e-3])
+    # two elements: G = M^-1; stuck sets {0}, {1}, {0, 1}: 1/G_00, 1/G_11, G^-1 = M
+    two = Plant(model, p=p, friction=[CoulombFriction(0, Fc=1.0), CoulombFriction(1, Fc=1.0)])
+    expect = [*Minv.ravel(order="F"), 1 / Minv[0, 0], 1 / Minv[1, 1], a, c, c, b]
+    np.testing.assert_allclose(two.derived(), expect, rtol=1e-14)
     # without hoisting, and for a q-dependent mass matrix, there are no derived entries
     assert Plant(model, p=p, hoist=False).sample_block(1e-3).p.size == 4 + 1
     crane = Plant(cart_pendulum_crane())
@@ -77,7 +81,14 @@ def test_hoisted_map_has_no_parameter_divisions():
     assert _divisions(Plant(cart_pendulum_crane()).sample_block(1e-3).fn) >= 16
 
 
-@pytest.mark.parametrize("friction", [(), (CoulombFriction(0, Fc=0.8, Fs=1.1),)])
+@pytest.mark.parametrize(
+    "friction",
+    [
+        (),
+        (CoulombFriction(0, Fc=0.8, Fs=1.1),),
+        (CoulombFriction(0, Fc=0.8, Fs=1.1), CoulombFriction(1, Fc=0.3, viscous=0.01)),
+    ],
+)
 def test_hoisted_map_equals_the_solves_to_rounding(friction):
     """Same trajectory (stick-slip included) as the solves in the loop, to rounding."""
     model = coupled()
@@ -93,9 +104,9 @@ def test_hoisted_map_equals_the_solves_to_rounding(friction):
     (xa, la), (xb, lb) = runs
     assert np.max(np.abs(xa[:, :4] - xb[:, :4])) < 1e-11 * (1.0 + np.max(np.abs(xb[:, :4])))
     np.testing.assert_allclose(la, lb, rtol=0, atol=1e-9)
-    if friction:  # the run exercises sticking and slipping
-        assert np.array_equal(xa[:, 4], xb[:, 4])
-        assert 0.05 < np.mean(xa[:, 4]) < 0.95
+    for j in range(len(friction)):  # the run exercises sticking and slipping
+        assert np.array_equal(xa[:, 4 + j], xb[:, 4 + j])
+        assert 0.05 < np.mean(xa[:, 4 + j]) < 0.95
 
 
 def test_derived_entries_follow_the_true_parameters():

@@ -98,13 +98,15 @@ Where the mass matrix does not depend on ``q`` (checked symbolically,
 ``casadi.depends_on(M, q)``; the torsional oscillator, mass-spring chains), everything the
 map needs that depends on the parameters alone is computed once per run instead of in
 every Runge-Kutta stage of every substep: ``M^{-1}`` (``casadi.solve`` of the model's own
-symbolic ``M``, its structural nonzeros) and, with one friction element on coordinate
-``i``, the masked solves' ``1 / G`` (``G = (M^{-1})_ii = E^T M^{-1} E``). They are the
-*derived entries* of ``p``, evaluated by a CasADi function of the model parameters in
+symbolic ``M``, its structural nonzeros) and the masked solves' inverses: with
+``G = E^T M^{-1} E``, ``G_SS^{-1}`` for every non-empty stuck set ``S`` (``1 / G`` for
+one friction element; ``2**n_f - 1`` sets, up to four elements; the stuck set itself is
+known only in the loop, which selects the product for it). They are the *derived
+entries* of ``p``, evaluated by a CasADi function of the model parameters in
 :meth:`Plant.block_parameters` (so at every build and rebind of a simulator); the stages
-then multiply where they solved (divided). With several friction elements ``G`` is
-hoisted, the small masked solve with the stuck set (known only in the loop) stays. For a
-``q``-dependent mass matrix nothing changes.
+then multiply where they solved (divided). Beyond four friction elements only ``M^{-1}``
+is hoisted and the small masked solve stays. For a ``q``-dependent mass matrix nothing
+changes.
 
 Rounding: a product with a rounded reciprocal is not the quotient, so results are
 deterministic and reproducible but not bit-identical to the versions that solved in the
@@ -132,6 +134,10 @@ from servofunnel.sim.bench.friction import CoulombFriction
 from servofunnel.sim.bench.integrators import BenchError, ButcherTable, butcher_table
 
 __all__ = ["Plant"]
+
+_MAX_HOISTED_MASKS = 4
+"""Up to this many friction elements the masked solves' inverses are derived parameters
+(``2**n_f - 1`` stuck sets); beyond, ``G`` is hoisted and the masked solve stays."""
 
 
 def _positive_dt(dt: float) -> float:
@@ -174,7 +180,7 @@ class Plant:
         resolved to a quarter of a sampling period.
     hoist : bool
         Where the mass matrix does not depend on ``q``, compute ``M^{-1}`` (and the
-        friction solves' ``1 / G``) once per run as derived parameters, so the loop
+        friction solves' inverses) once per run as derived parameters, so the loop
         multiplies instead of solving (default). ``False`` keeps the solves in every
         stage: the arithmetic of earlier versions, bit for bit (see the module
         docstring, *Parameter-only quantities*).
@@ -261,9 +267,11 @@ class Plant:
 
         Returns the sparsity of ``M^{-1}`` and the derived vector: the nonzeros of
         ``M^{-1}`` (``casadi.solve`` of the model's own symbolic ``M``, so there is one
-        source of truth), then, for a single friction element on coordinate ``i``,
-        ``1 / G`` with ``G = (M^{-1})_ii`` (the masked solves' divisor). Empty for a
-        ``q``-dependent mass matrix.
+        source of truth), then, with up to :data:`_MAX_HOISTED_MASKS` friction elements,
+        for every non-empty stuck set ``S`` (bit ``j`` of ``mask`` set for element ``j``,
+        masks in increasing order) the entries of ``G_SS^{-1}`` (column-major), with
+        ``G = E^T M^{-1} E``: the masked solves' inverses (``1 / G_jj`` for one element).
+        Empty for a ``q``-dependent mass matrix.
         """
         n = self.model.n
         if not self.hoisted:
@@ -271,22 +279,38 @@ class Plant:
         M = self.model.functions["M"](ca.SX.sym("q", n), pm)
         Minv = ca.solve(M, ca.SX.eye(n))
         parts = [Minv.nz[:]] if Minv.nnz() else []
-        if len(self.friction_index) == 1:
-            i = self.friction_index[0]
-            parts.append(1.0 / Minv[i, i])
+        for S in self._stuck_sets():
+            cs = [self.friction_index[j] for j in S]
+            G_SS = ca.densify(Minv[cs, cs])
+            inv = 1.0 / G_SS if len(S) == 1 else ca.solve(G_SS, ca.SX.eye(len(S)))
+            parts.append(ca.vec(ca.densify(inv)))
         d = ca.vertcat(*parts) if parts else ca.SX(0, 1)
         return Minv.sparsity(), d
 
-    def _hoisted(self, pd) -> tuple[ca.SX, ca.SX | None] | None:
-        """``(M^{-1}, 1 / G or None)`` as SX of the derived entries ``pd``; ``None`` if
-        the mass matrix depends on ``q``."""
+    def _stuck_sets(self) -> list[tuple[int, ...]]:
+        """The non-empty stuck sets whose masked-solve inverse is hoisted (by mask)."""
+        nf = len(self.friction_index)
+        if nf > _MAX_HOISTED_MASKS:
+            return []
+        return [tuple(j for j in range(nf) if mask >> j & 1) for mask in range(1, 2**nf)]
+
+    def _hoisted(self, pd) -> tuple[ca.SX, dict | None] | None:
+        """``(M^{-1}, {stuck set: G_SS^{-1}} or None)`` as SX of the derived entries
+        ``pd``; ``None`` unless :attr:`hoisted`."""
         if not self.hoisted:
             return None
         sp, _ = self._derived_expressions(ca.SX.sym("pm", self.model.p_default.size))
-        nnz = sp.nnz()
-        Minv = ca.SX(sp, pd[:nnz]) if nnz else ca.SX(sp)
-        inv_g = pd[nnz] if len(self.friction_index) == 1 else None
-        return Minv, inv_g
+        k = sp.nnz()
+        Minv = ca.SX(sp, pd[:k]) if k else ca.SX(sp)
+        sets = self._stuck_sets()
+        if not sets:
+            return Minv, None
+        ginv = {}
+        for S in sets:
+            m = len(S)
+            ginv[S] = ca.reshape(pd[k : k + m * m], m, m)
+            k += m * m
+        return Minv, ginv
 
     @property
     def n_derived(self) -> int:
@@ -315,8 +339,8 @@ class Plant:
         Where the mass matrix does not depend on ``q``, everything the sample map needs
         that depends only on the parameters is computed here once per run (per
         :meth:`block_parameters`) instead of in every Runge-Kutta stage: the nonzeros of
-        ``M^{-1}`` and, with one friction element, the masked solve's ``1 / G``. The
-        loop then multiplies where it divided.
+        ``M^{-1}`` and the masked solves' inverses ``G_SS^{-1}`` (``1 / G`` for one
+        friction element). The loop then multiplies where it divided.
 
         Returns
         -------
@@ -372,15 +396,26 @@ class Plant:
         F0 = fns["f"](q, v, pm) + ca.mtimes(fns["B"](q, pm), tau)
         return M, F0
 
-    def _masked_solve(self, G, d, rhs, inv_g=None):
+    def _masked_solve(self, G, d, rhs, ginv=None):
         """Solve ``(D G D + I - D) z = D rhs``; entries outside the mask are exactly 0.
 
-        With one element and ``inv_g = 1 / G`` given (a derived parameter), multiplies.
+        With ``ginv`` (``{stuck set S: G_SS^{-1}}``, derived parameters) it multiplies:
+        ``z_S = G_SS^{-1} rhs_S`` for the stuck set the mask ``d`` selects.
         """
         nf = len(d)
+        if ginv is not None:
+            z = [ca.SX(0.0) for _ in range(nf)]
+            for S, inv in ginv.items():
+                on = [d[j] if j in S else ca.logic_not(d[j]) for j in range(nf)]
+                cond = on[0]
+                for c in on[1:]:
+                    cond = ca.logic_and(cond, c)
+                zs = ca.mtimes(inv, ca.vertcat(*[rhs[j] for j in S]))
+                for r, j in enumerate(S):
+                    z[j] = ca.if_else(cond, zs[r], z[j]) if nf > 1 else ca.if_else(d[j], zs[r], 0.0)
+            return ca.vertcat(*z)
         if nf == 1:
-            z_0 = rhs[0] / G[0, 0] if inv_g is None else rhs[0] * inv_g
-            z = [ca.if_else(d[0], z_0, 0.0)]
+            z = [ca.if_else(d[0], rhs[0] / G[0, 0], 0.0)]
             return ca.vertcat(*z)
         D = ca.diag(ca.vertcat(*d))
         K = ca.mtimes([D, G, D]) + ca.SX.eye(nf) - D
@@ -397,8 +432,8 @@ class Plant:
         change (used to end the first part of a split substep exactly at the crossing).
         With ``frac`` the phase is ``frac * h`` long (a part of a split substep; see
         :meth:`ButcherTable.step <servofunnel.sim.bench.integrators.ButcherTable.step>`).
-        ``hoist = (M^{-1}, 1 / G)`` (see :meth:`_hoisted`) replaces the solves with ``M``
-        by products (constant mass matrix).
+        ``hoist = (M^{-1}, {S: G_SS^{-1}})`` (see :meth:`_hoisted`) replaces the solves
+        with ``M`` and the masked solves by products (constant mass matrix).
         """
         model = self.model
         n = model.n
@@ -423,9 +458,9 @@ class Plant:
                 ]
             )
 
-        inv_g = None
+        ginv = None
         if hoist is not None:
-            Minv, inv_g = hoist
+            Minv, ginv = hoist
             MinvE_c = ca.mtimes(Minv, E)
             G_c = ca.mtimes(E.T, MinvE_c)
 
@@ -439,7 +474,7 @@ class Plant:
                 a0, MinvE, G = ca.mtimes(Minv, F0), MinvE_c, G_c
             Fs_ = slip_forces(vv, d, s)
             bf = ca.mtimes(E.T, a0) + ca.mtimes(G, Fs_)
-            lam = self._masked_solve(G, d, -bf, inv_g)
+            lam = self._masked_solve(G, d, -bf, ginv)
             return a0, MinvE, Fs_, lam
 
         # 1. mode at the start of the phase
@@ -501,7 +536,7 @@ class Plant:
         else:
             MinvE1, G1 = MinvE_c, G_c
         vf = ca.vertcat(*[v1[i] for i in idx])
-        P = self._masked_solve(G1, d2, -vf, inv_g)
+        P = self._masked_solve(G1, d2, -vf, ginv)
         v1 = ca.if_else(any_stop, v1 + ca.mtimes(MinvE1, P), v1)
         v1 = ca.vertcat(*[v1[k] for k in range(n)])
         for j, i in enumerate(idx):
