@@ -144,14 +144,6 @@ def _taskset(cpu_index: int, cpu: bool) -> list[str]:
 
 # ``servofunnel rt`` with the fast path off (the Python cycle): the loop's fast cycle replaced
 # by "none" before the command-line tool runs (the CLI has no option for it)
-_PYTHON_PATH = (
-    "import runpy, sys; import servofunnel.rt.loop as L; "
-    "L.make_fast_cycle = lambda run: (None, 'Python (fast path off)'); "
-    "sys.argv[0] = 'servofunnel.cli.rt'; "
-    "runpy.run_module('servofunnel.cli.rt', run_name='__main__')"
-)
-
-
 def real(
     rate: float,
     seconds: float,
@@ -196,8 +188,9 @@ def real(
         raise SystemExit(f"bench did not start: {line}{bench.stdout.read()}")
     ctrl = subprocess.run(
         [
-            *([sys.executable, "-c", _PYTHON_PATH] if python_path else cli),
+            *cli,
             "rt",
+            *(["--no-fast-path"] if python_path else []),
             exp,
             *sets,
             "--bench",

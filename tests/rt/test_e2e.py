@@ -19,6 +19,7 @@ Compared with the offline simulation of the same experiment (same bench, seed, r
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from servofunnel.experiments.build import build_bench, load_experiment, simulate_experiment
 from servofunnel.rt.log import load_log
@@ -33,9 +34,11 @@ def finish(p, timeout=60):
     return p.returncode, out
 
 
-def test_end_to_end_matches_offline_simulation(tmp_path):
+@pytest.mark.parametrize("cycle", ["fast", "python"])
+def test_end_to_end_matches_offline_simulation(tmp_path, cycle):
     bench, port = start_bench(tmp_path / "bench", "--duration", str(DUR))
-    ctrl = start_rt(tmp_path / "ctrl", port, "--duration", str(DUR))
+    extra = ["--no-fast-path"] if cycle == "python" else []
+    ctrl = start_rt(tmp_path / "ctrl", port, "--duration", str(DUR), *extra)
     rc_c, out_c = finish(ctrl)
     rc_b, out_b = finish(bench)
     assert rc_c == 0, out_c
@@ -49,8 +52,11 @@ def test_end_to_end_matches_offline_simulation(tmp_path):
     assert wait and int(wait[1]) <= int(wait[2]), out_c
     assert "helper threads (log writer): SCHED_FIFO" in out_c or "not permitted" in out_c
     # the controller's nominal cycles ran in its C fast path (the checks below hold for it)
-    fast = re.search(r"cycle: C fast path \((\d+) of (\d+) measurements handled in C", out_c)
-    assert fast and 0 < int(fast[1]) <= int(fast[2]), out_c
+    if cycle == "fast":
+        fast = re.search(r"cycle: C fast path \((\d+) of (\d+) measurements handled in C", out_c)
+        assert fast and 0 < int(fast[1]) <= int(fast[2]), out_c
+    else:  # rt --no-fast-path: every measurement through the Python path, same results
+        assert "cycle: Python (fast path off)" in out_c, out_c
     b, c = load_log(tmp_path / "bench"), load_log(tmp_path / "ctrl")
     n = round(DUR * 1000) + 1
     assert len(b) == n and b.status == "ok"

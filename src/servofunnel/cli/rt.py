@@ -139,6 +139,12 @@ def add_rt_commands(subparsers: Any) -> None:
         help="busy-wait before each deadline (self-clocked) or before each expected "
         "measurement (bench-clocked), us (< half the period)",
     )
+    r.add_argument(
+        "--no-fast-path",
+        action="store_true",
+        help="handle every measurement in Python (by default a nominal cycle is one C call; "
+        "the summary's cycle line says which path ran)",
+    )
 
     b = subparsers.add_parser("bench", help="simulated bench")
     bs = b.add_subparsers(dest="bench_command", required=True, parser_class=type(b))
@@ -294,6 +300,7 @@ def cmd_rt(a: argparse.Namespace) -> int:
         duration=a.duration,
         bind=bind,
         key=_key(a),
+        fast_path=not a.no_fast_path,
     )
     ctrl = _exported(a.exported, exp.rate) if a.exported else build_controller(cfg)
     meta = {
