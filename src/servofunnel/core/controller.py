@@ -70,6 +70,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from servofunnel.core import capi
 from servofunnel.core.blocks import SampleBlock, make_block
 from servofunnel.core.kernels import compile_functions
 from servofunnel.core.protocols import Controller, expand_names
@@ -699,7 +700,23 @@ class SampledController(Controller):
             if k > 1:
                 a, c = where[b]
                 self._last[b] = self._log[a:c]
-        self._fast = kernel.bind(f"{name}_fast", ctypes.c_double) if kernel.compiled else None
+        self._set_fast(kernel.bind(f"{name}_fast", ctypes.c_double) if kernel.compiled else None)
+
+    def _set_fast(self, fast: Any) -> None:
+        """Make ``fast`` the compiled step :meth:`step` calls.
+
+        ``fast`` is ``functools.partial(f, ctx)`` of a ctypes ``int f(void* ctx, double t)``
+        (or None): kept as :attr:`_fast_c` (its addresses, for C callers and fused steps),
+        called as a builtin function where the interpreter allows
+        (:func:`servofunnel.core.capi.bound_step`: a third of the ctypes call's cost).
+        """
+        self._fast_c = fast
+        self._fast = fast
+        self._fast_keep = None
+        if fast is not None:
+            bound = capi.bound_step(ctypes.cast(fast.func, ctypes.c_void_p).value, fast.args[0])
+            if bound is not None:
+                self._fast, self._fast_keep = bound
 
     def reset(self, t0: float = 0.0, dt: float | None = None) -> None:
         """Prepare a run starting at ``t0`` with sampling period ``dt``.
@@ -774,11 +791,11 @@ class SampledController(Controller):
             ybuf[...] = ya
             for fill, view in self._rt:
                 fill(t, view)
-        if self._fast is not None:
-            flags = self._fast(t)
-        else:
-            flags = self._run_vm(t)
-        return self._finish(t, flags)
+        flags = self._fast(t) if self._fast is not None else self._run_vm(t)
+        if flags:
+            self._flags(t, flags)
+        self._first = False  # (as _finish, inline: one call less on the common path)
+        return self._u
 
     def _finish(self, t: float, flags: int) -> np.ndarray:
         """The end of :meth:`step` after the kernel call that returned ``flags``.
@@ -818,7 +835,7 @@ class SampledController(Controller):
             the ``u`` output buffers' addresses; None without a compiled step (or before
             :meth:`reset`).
         """
-        fast = self._fast
+        fast = self._fast_c
         if not self._ready or self._runtime or fast is None or not hasattr(fast, "func"):
             return None
         fn = ctypes.cast(fast.func, ctypes.c_void_p).value

@@ -439,7 +439,7 @@ class TwoDOFController(SampledController):
     def _build_fused(self):
         """The fused online step (module docstring), or ``None`` where it does not apply."""
         ffw = self.feedforward
-        fast = self._fast
+        fast = self._fast_c  # the law's compiled step (its addresses go into the table)
         if fast is None or [s.name for s in self._runtime] != ["twodof_ffw"]:
             return None
         if type(ffw) is FeedforwardTable:
@@ -483,7 +483,7 @@ class TwoDOFController(SampledController):
         feedforward through the signal's fill, and leaves the finiteness checks of ``t``
         and ``y`` before the feedforward advances to the C call (bit 4).
         """
-        self._fast = fused
+        self._set_fast(fused)
         self._rt = ()
         self._fused_runtime = self._runtime
         self._runtime = ()

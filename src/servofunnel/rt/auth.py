@@ -41,7 +41,7 @@ import stat
 from pathlib import Path
 
 from servofunnel.core.kernels import compile_functions
-from servofunnel.rt import capi
+from servofunnel.core import capi
 from servofunnel.rt.transport import RTRunError
 
 __all__ = ["BACKENDS", "HMAC_C", "NONCE", "TAG", "Auth", "load_key"]
@@ -111,7 +111,7 @@ long long sf_hmac_open(const sf_hmac* h, const unsigned char* buf, long long n) 
   for (i = 0; i < 16; ++i) diff |= (unsigned int)(t[i] ^ buf[m + i]);
   return diff ? -1 : m;
 }
-/* The same as builtin functions (rt/capi.py), self the state's address: open(address,
+/* The same as builtin functions (core/capi.py), self the state's address: open(address,
    nbytes) -> int and tag(address, nbytes) -> the 16-byte tag. */
 PyObject* sf_hmac_open_py(PyObject* self, PyObject* const* args, long long nargs) {
   long long a[2];
@@ -127,7 +127,7 @@ PyObject* sf_hmac_tag_py(PyObject* self, PyObject* const* args, long long nargs)
   return sf_py_bytes((const char*)t, 16);
 }
 """
-"""The C of the run's tags (after :data:`servofunnel.rt.capi.PY_C`; compiled once through
+"""The C of the run's tags (after :data:`servofunnel.core.capi.PY_C`; compiled once through
 :func:`servofunnel.core.kernels.compile_functions`)."""
 
 
@@ -168,7 +168,7 @@ def c_functions():
     tuple or None
         ``(lib, (init, update, final), crypto, builtins)``: the ctypes library, three
         function addresses, libcrypto, whether its builtin-function entries can be used
-        (:mod:`servofunnel.rt.capi`); None without libcrypto or a C compiler.
+        (:mod:`servofunnel.core.capi`); None without libcrypto or a C compiler.
     """
     if "c" in _C:
         return _C["c"]

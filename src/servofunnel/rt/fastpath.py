@@ -29,7 +29,7 @@ before any Python-path cycle and at the end; the Python path's state is given ba
 after it (:meth:`FastCycle.push`). ``tests/rt/test_fastpath.py`` checks, property-based,
 that both paths send the same bytes and log the same rows, counters and events.
 
-The loop calls the C function as a Python builtin function (:mod:`servofunnel.rt.capi`):
+The loop calls the C function as a Python builtin function (:mod:`servofunnel.core.capi`):
 a ctypes call cost 5-6 us from the Python call to the C function's first line in the loop
 at 1 kHz, against 1-1.5 us this way. Without the C API it falls back to the ctypes call.
 """
@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 
 from servofunnel.core.kernels import compile_functions
-from servofunnel.rt import capi
+from servofunnel.core import capi
 from servofunnel.rt import protocol as P
 from servofunnel.rt.auth import TAG
 
@@ -210,7 +210,7 @@ long long sf_rt_cycle(sf_rt_fast* s, long long nb, long long recv, long long row
   return seq;
 }
 
-/* The same as a Python builtin function (rt/capi.py): cycle(nb, recv, row, ti) -> int,
+/* The same as a Python builtin function (core/capi.py): cycle(nb, recv, row, ti) -> int,
    its state the address held by the function's self. */
 PyObject* sf_rt_cycle_py(PyObject* self, PyObject* const* args, long long nargs) {
   long long a[4];

@@ -13,9 +13,10 @@ through :func:`servofunnel.core.kernels.compile_functions` like any kernel.
 from __future__ import annotations
 
 import ctypes
+import functools
 from typing import Any
 
-__all__ = ["PY_C", "builtin", "init"]
+__all__ = ["PY_C", "BoundStep", "bound_step", "builtin", "init"]
 
 PY_C = """
 /* The stable C API the builtins use (set by sf_py_init; no Python.h). */
@@ -26,6 +27,7 @@ typedef PyObject* (*sf_py_occurred_fn)(void);
 typedef void* (*sf_py_asptr_fn)(PyObject*);
 typedef void (*sf_py_seterr_fn)(PyObject*, const char*);
 typedef PyObject* (*sf_py_bytes_fn)(const char*, long long);
+typedef double (*sf_py_asdouble_fn)(PyObject*);
 static sf_py_asll_fn sf_py_asll;
 static sf_py_fromll_fn sf_py_fromll;
 static sf_py_occurred_fn sf_py_occurred;
@@ -33,6 +35,7 @@ static sf_py_asptr_fn sf_py_asptr;
 static sf_py_seterr_fn sf_py_seterr;
 static sf_py_bytes_fn sf_py_bytes;
 static PyObject* sf_py_typeerror;
+static sf_py_asdouble_fn sf_py_asdouble;
 
 void sf_py_init(void** f) {
   sf_py_asll = (sf_py_asll_fn)f[0];
@@ -42,6 +45,7 @@ void sf_py_init(void** f) {
   sf_py_seterr = (sf_py_seterr_fn)f[4];
   sf_py_bytes = (sf_py_bytes_fn)f[5];
   sf_py_typeerror = (PyObject*)f[6];
+  sf_py_asdouble = (sf_py_asdouble_fn)f[7];
 }
 
 /* The n integer arguments into a; 0 (a TypeError or OverflowError set) if they are not. */
@@ -61,7 +65,24 @@ static int sf_py_ints(PyObject* const* args, long long nargs, int n, long long* 
 """
 """C to put before the builtins' code: ``sf_py_init``, ``sf_py_ints`` and the entry points
 ``sf_py_fromll`` (a new int), ``sf_py_bytes`` (new bytes), ``sf_py_asptr`` (an int's
-address)."""
+address), ``sf_py_asdouble`` (a float's value)."""
+
+_BOUND_C = """
+/* step(t) -> int for a C step int f(void* ctx, double t): self is the address of the pair. */
+typedef int (*sf_ctx_double_fn)(void*, double);
+typedef struct { sf_ctx_double_fn fn; void* ctx; } sf_bound_step;
+PyObject* sf_bound_step_py(PyObject* self, PyObject* const* args, long long nargs) {
+  sf_bound_step* b = (sf_bound_step*)sf_py_asptr(self);
+  double t;
+  if (nargs != 1) {
+    sf_py_seterr(sf_py_typeerror, "step(t) takes exactly one argument, the time");
+    return 0;
+  }
+  t = sf_py_asdouble(args[0]);
+  if (t == -1.0 && sf_py_occurred()) return 0;
+  return sf_py_fromll((long long)b->fn(b->ctx, t));
+}
+"""
 
 _ENTRY = (
     "PyLong_AsLongLong",
@@ -105,6 +126,7 @@ def init(lib: Any) -> bool:
         vp = ctypes.c_void_p
         f = [ctypes.cast(getattr(api, name), vp).value for name in _ENTRY]
         f.append(vp.in_dll(api, "PyExc_TypeError").value)
+        f.append(ctypes.cast(api.PyFloat_AsDouble, vp).value)
         table = (vp * len(f))(*f)
         lib.sf_py_init.restype = None
         lib.sf_py_init.argtypes = [vp]
@@ -141,3 +163,48 @@ def builtin(lib: Any, symbol: str, state: int, keep: list) -> Any:
     md = _MethodDef(symbol.encode(), entry, _METH_FASTCALL, None)
     keep.append(md)
     return new(ctypes.addressof(md), int(state), None)
+
+
+class BoundStep(ctypes.Structure):
+    """The pair a :func:`bound_step` builtin calls: a C step and its context."""
+
+    _fields_ = [("fn", ctypes.c_void_p), ("ctx", ctypes.c_void_p)]
+
+
+@functools.cache
+def _bound_library() -> Any:
+    """The compiled trampoline (:data:`_BOUND_C`), or None (no compiler or no C API)."""
+    from servofunnel.core.kernels import backend, compile_functions
+
+    if backend() != "c":
+        return None
+    lib = compile_functions([], PY_C + _BOUND_C).lib
+    return lib if lib is not None and init(lib) else None
+
+
+def bound_step(fn: int, ctx: int) -> tuple[Any, list] | None:
+    """``fn(ctx, t)`` as a builtin function of ``t`` (a compiled step called from Python).
+
+    A ctypes call converts its arguments and goes through libffi (about 0.6 us for a
+    controller's step on the development VM); the builtin costs about 0.26 us.
+
+    Parameters
+    ----------
+    fn : int
+        Address of ``int fn(void* ctx, double t)``.
+    ctx : int
+        Its first argument.
+
+    Returns
+    -------
+    tuple of (builtin_function_or_method, list) or None
+        The function of ``t`` returning ``fn``'s int, and the objects it points to (keep
+        them as long as the function); None where it cannot be made (then call ``fn``
+        through ctypes).
+    """
+    lib = _bound_library()
+    if lib is None:
+        return None
+    pair = BoundStep(fn, ctx)
+    keep: list = [pair]
+    return builtin(lib, "sf_bound_step_py", ctypes.addressof(pair), keep), keep
