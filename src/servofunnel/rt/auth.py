@@ -40,8 +40,8 @@ import os
 import stat
 from pathlib import Path
 
-from servofunnel.core.kernels import compile_functions
 from servofunnel.core import capi
+from servofunnel.core.kernels import compile_functions
 from servofunnel.rt.transport import RTRunError
 
 __all__ = ["BACKENDS", "HMAC_C", "NONCE", "TAG", "Auth", "load_key"]

@@ -45,8 +45,8 @@ from typing import Any
 
 import numpy as np
 
-from servofunnel.core.kernels import compile_functions
 from servofunnel.core import capi
+from servofunnel.core.kernels import compile_functions
 from servofunnel.rt import protocol as P
 from servofunnel.rt.auth import TAG
 
