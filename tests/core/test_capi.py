@@ -52,3 +52,35 @@ def test_without_the_builtin_the_ctypes_step_is_used(monkeypatch):
     a, _ = _controller()
     assert a._fast is a._fast_c
     assert a.step(0.0, np.zeros(1)).shape == (1,)
+
+
+UAF = """
+import ctypes
+from servofunnel.core import capi
+from servofunnel.core.kernels import compile_functions
+lib = compile_functions([], capi.PY_C + '''
+PyObject* sf_test_py(PyObject* self, PyObject* const* args, long long nargs) {
+  return sf_py_fromll(nargs);
+}
+''').lib
+assert capi.init(lib)
+for i in range(2000):
+    keep = []
+    f = capi.builtin(lib, "sf_test_py", 0, keep)
+    assert f(1, 2) == 2
+    keep.clear()  # the caller's list goes first (as when a new run replaced it)
+    junk = [(ctypes.c_int * 8)(*([0x0200] * 8)) for _ in range(4)]  # reuse freed memory
+    del f, junk
+print("ok")
+"""
+
+
+def test_a_builtin_outliving_its_callers_list_is_freed_safely(tmp_path):
+    """A function object reads its method definition when it is freed: the definition
+    must outlive it (before the fix this crashed with SIGSEGV, in the conformance kit's
+    second welcome of a run)."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-c", UAF], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", (proc.returncode, proc.stderr)

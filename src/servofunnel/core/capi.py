@@ -106,6 +106,9 @@ class _MethodDef(ctypes.Structure):
     ]
 
 
+_DEFS: dict[tuple[str, int], _MethodDef] = {}
+
+
 def init(lib: Any) -> bool:
     """Give a compiled library (built with :data:`PY_C`) the C-API entry points it uses.
 
@@ -149,8 +152,9 @@ def builtin(lib: Any, symbol: str, state: int, keep: list) -> Any:
     state : int
         An address, e.g. of the C state the function works on.
     keep : list
-        Gets the method definition the function object points to (keep it as long as the
-        function).
+        Gets the method definition the function object points to (the module also keeps
+        every definition for the process: a function object reads its definition until it
+        is freed, also when ``keep`` is gone first).
 
     Returns
     -------
@@ -160,7 +164,12 @@ def builtin(lib: Any, symbol: str, state: int, keep: list) -> Any:
     new.restype = ctypes.py_object
     new.argtypes = [ctypes.c_void_p, ctypes.py_object, ctypes.py_object]
     entry = ctypes.cast(getattr(lib, symbol), ctypes.c_void_p).value
-    md = _MethodDef(symbol.encode(), entry, _METH_FASTCALL, None)
+    # A function object reads its method definition until it is freed (its dealloc reads
+    # the flags), so a definition must outlive every function made from it: one per C
+    # entry point, kept for the process (a definition holds no state; ``self`` does).
+    md = _DEFS.get((symbol, entry))
+    if md is None:
+        md = _DEFS[(symbol, entry)] = _MethodDef(symbol.encode(), entry, _METH_FASTCALL, None)
     keep.append(md)
     return new(ctypes.addressof(md), int(state), None)
 
