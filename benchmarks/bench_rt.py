@@ -229,30 +229,28 @@ def real(
 
 
 def _libcrypto():
-    """The libcrypto that CPython's ``_hashlib`` links (from this process's maps), or None."""
-    import _hashlib  # noqa: F401  (loads libcrypto)
+    """The libcrypto that CPython's ``_hashlib`` links (the one the link's C tags use), with
+    its one-shot ``HMAC()`` declared, or None."""
     import ctypes
 
-    try:
-        maps = Path("/proc/self/maps").read_text().split("\n")
-    except OSError:
+    from servofunnel.rt.auth import _libcrypto_path
+
+    path = _libcrypto_path()
+    if path is None:
         return None
-    for line in maps:
-        if "libcrypto" in line:
-            lib = ctypes.CDLL(line.split()[-1])
-            lib.EVP_sha256.restype = ctypes.c_void_p
-            lib.HMAC.restype = ctypes.c_void_p
-            lib.HMAC.argtypes = [
-                ctypes.c_void_p,
-                ctypes.c_char_p,
-                ctypes.c_int,
-                ctypes.c_char_p,
-                ctypes.c_size_t,
-                ctypes.c_char_p,
-                ctypes.c_void_p,
-            ]
-            return lib
-    return None
+    lib = ctypes.CDLL(path)
+    lib.EVP_sha256.restype = ctypes.c_void_p
+    lib.HMAC.restype = ctypes.c_void_p
+    lib.HMAC.argtypes = [
+        ctypes.c_void_p,
+        ctypes.c_char_p,
+        ctypes.c_int,
+        ctypes.c_char_p,
+        ctypes.c_size_t,
+        ctypes.c_char_p,
+        ctypes.c_void_p,
+    ]
+    return lib
 
 
 def _median_us(f, n: int) -> float:

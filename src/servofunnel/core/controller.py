@@ -713,8 +713,10 @@ class SampledController(Controller):
         self._fast_c = fast
         self._fast = fast
         self._fast_keep = None
+        self._fast_addr = None  # (function, context) addresses, for c_step
         if fast is not None:
-            bound = capi.bound_step(ctypes.cast(fast.func, ctypes.c_void_p).value, fast.args[0])
+            self._fast_addr = (ctypes.cast(fast.func, ctypes.c_void_p).value, int(fast.args[0]))
+            bound = capi.bound_step(*self._fast_addr)
             if bound is not None:
                 self._fast, self._fast_keep = bound
 
@@ -835,11 +837,9 @@ class SampledController(Controller):
             the ``u`` output buffers' addresses; None without a compiled step (or before
             :meth:`reset`).
         """
-        fast = self._fast_c
-        if not self._ready or self._runtime or fast is None or not hasattr(fast, "func"):
+        if not self._ready or self._runtime or self._fast_addr is None:
             return None
-        fn = ctypes.cast(fast.func, ctypes.c_void_p).value
-        return fn, int(fast.args[0]), self._y.ctypes.data, self._u.ctypes.data
+        return (*self._fast_addr, self._y.ctypes.data, self._u.ctypes.data)
 
     def _run_vm(self, t: float) -> int:
         if not (math.isfinite(t) and np.isfinite(self._y).all()):

@@ -44,7 +44,7 @@ from servofunnel.core import capi
 from servofunnel.core.kernels import compile_functions
 from servofunnel.rt.transport import RTRunError
 
-__all__ = ["BACKENDS", "HMAC_C", "NONCE", "TAG", "Auth", "load_key"]
+__all__ = ["BACKENDS", "HMAC_C", "NONCE", "TAG", "Auth", "link_line", "load_key"]
 
 TAG = 16
 """Bytes of the truncated tag."""
@@ -211,6 +211,23 @@ def _pads(key: bytes):
     """The SHA-256 states after the key's inner and outer pads (RFC 2104)."""
     ipad, opad = _key_blocks(key)
     return hashlib.sha256(ipad), hashlib.sha256(opad)
+
+
+def link_line(auth: Auth | None) -> str:
+    """The summary's ``link:`` line of a run (controller and bench alike).
+
+    Parameters
+    ----------
+    auth : Auth or None
+        The run's authentication, None if the link is not authenticated.
+
+    Returns
+    -------
+    str
+    """
+    if auth is None:
+        return "link: not authenticated"
+    return f"link: authenticated (HMAC-SHA256, 16-byte tags, per-run nonce; tags: {auth.backend})"
 
 
 _PINS = 8  # bytearrays whose address is kept (pinned: they cannot be resized meanwhile)

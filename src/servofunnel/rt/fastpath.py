@@ -232,7 +232,7 @@ class FastState(ctypes.Structure):
     the safety layer."""
 
     _fields_ = [
-        *((f, _P) for f in ("rx",)),
+        ("rx", _P),
         ("rx_len", _L),
         *((f, _P) for f in ("tx", "hmac", "open", "tag", "step", "ctx")),
         *((f, _P) for f in ("y_in", "u_out", "outside", "u", "u_prev", "u_good", "y", "u_bench")),
@@ -278,8 +278,10 @@ def _source() -> str:
     )
 
 
+@functools.cache
 def _library():
-    """The compiled cycle (called with the GIL held), or None without a C compiler."""
+    """The compiled cycle (called with the GIL held), or None without a C compiler; built
+    and bound once per process."""
     kl = compile_functions([], _source())
     if kl.lib is None:
         return None

@@ -38,7 +38,7 @@ import numpy as np
 
 from servofunnel.core.protocols import expand_names
 from servofunnel.rt import protocol as P
-from servofunnel.rt.auth import Auth
+from servofunnel.rt.auth import Auth, link_line
 from servofunnel.rt.fastpath import STEPPED, make_fast_cycle
 from servofunnel.rt.log import ChunkLog
 from servofunnel.rt.safety import FAULT_POLICIES, SafetyLayer, SafetyOptions
@@ -626,11 +626,7 @@ def run_controller(
     counts = {**run.safety.counts, **run.counts, "foreign": ep.foreign}
     if run.auth is not None:
         counts["bad_tag"] = run.auth.bad_tag
-    link = (
-        f"link: authenticated (HMAC-SHA256, 16-byte tags, per-run nonce; tags: {run.auth.backend})"
-        if run.auth is not None
-        else "link: not authenticated"
-    )
+    link = link_line(run.auth)
     per = timing_report(run.timing, dt, self_clocked=opts.self_clocked)
     log.counters = dict(counts)
     cycle = _cycle_line(run)

@@ -215,6 +215,16 @@ class SafetyLayer:
                 message += f" for at most --hold-max {self.opts.hold_max:g} s"
         self._event(kind, t, message, values)
 
+    def _advance_ffw(self, n: int, t: float, why: str) -> None:
+        """Step the online feedforward over ``n`` samples without a measurement (if any)."""
+        if self._ffw is None:
+            return
+        try:
+            for _ in range(n):
+                self._ffw.step()
+        except NewtonFailure as exc:
+            self._fault("newton_failed", t, f"feedforward {why}: {exc}")
+
     def _finite(self, v: np.ndarray) -> bool:
         return math.isfinite(v[0]) if self._scalar else bool(np.all(np.isfinite(v)))
 
@@ -223,11 +233,7 @@ class SafetyLayer:
         whether its output is a good command (in :attr:`u`)."""
         if not (math.isfinite(y[0]) if self._scalar else self._finite(y)):
             self._fault("nonfinite", t, f"non-finite measurement y = {y.tolist()} at seq {seq}")
-            if self._ffw is not None:  # as for a skipped sample: the next one is on time
-                try:
-                    self._ffw.step()
-                except NewtonFailure as exc:
-                    self._fault("newton_failed", t, f"feedforward over a bad sample: {exc}")
+            self._advance_ffw(1, t, "over a bad sample")  # as a skipped one: the next is on time
             return False
         try:
             u = self.ctrl.step(t, y) if stepped is None else self.ctrl._finish(t, stepped)
@@ -317,12 +323,7 @@ class SafetyLayer:
             self.last_seq = seq
             if gap > 0:
                 self.counts["skipped"] += gap
-                if self._ffw is not None:
-                    try:
-                        for _ in range(gap):
-                            self._ffw.step()
-                    except NewtonFailure as exc:
-                        self._fault("newton_failed", t, f"feedforward while catching up: {exc}")
+                self._advance_ffw(gap, t, "while catching up")
             ok = self._control(seq, t, y, stepped)
         flags = 0
         if (

@@ -50,7 +50,7 @@ import numpy as np
 
 from servofunnel.core.protocols import expand_names
 from servofunnel.rt import protocol as P
-from servofunnel.rt.auth import Auth
+from servofunnel.rt.auth import Auth, link_line
 from servofunnel.rt.log import ChunkLog
 from servofunnel.rt.loop import Terminate, raise_terminate
 from servofunnel.rt.setup import RealtimeSetup
@@ -592,9 +592,7 @@ def serve(
         lines = [
             *report,
             f"protocol version {b.version}, controller udp://{b.client[0]}:{b.client[1]}",
-            f"link: authenticated (HMAC-SHA256, 16-byte tags, per-run nonce; tags: {auth.backend})"
-            if auth is not None
-            else "link: not authenticated",
+            link_line(auth),
             "counters: " + ", ".join(f"{k} {v}" for k, v in counts.items()),
             f"samples: {b.k} of {n} planned; held {int(np.sum(held))}",
             f"round trip median {s['median']:.1f} us",

@@ -283,11 +283,12 @@ class HeldInputFeedforward:
         if isinstance(delay, bool) or not isinstance(delay, int | np.integer) or delay < 0:
             raise ValueError(f"delay must be an integer >= 0 (whole samples), got {delay!r}")
         self.delay = int(delay)
-        if lag is not None:
-            if isinstance(lag, bool) or not isinstance(lag, int | float | np.floating):
-                raise ValueError(f"lag must be a time constant >= 0 s or None, got {lag!r}")
-            if not (math.isfinite(lag) and lag >= 0):
-                raise ValueError(f"lag must be a time constant >= 0 s or None, got {lag!r}")
+        if lag is not None and (
+            isinstance(lag, bool)
+            or not isinstance(lag, int | float | np.floating)
+            or not (math.isfinite(lag) and lag >= 0)
+        ):
+            raise ValueError(f"lag must be a time constant >= 0 s or None, got {lag!r}")
         self.lag = float(lag) if lag else None
         self.t0 = float(t0)
         if not math.isfinite(self.t0):

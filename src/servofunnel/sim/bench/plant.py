@@ -412,7 +412,7 @@ class Plant:
                     cond = ca.logic_and(cond, c)
                 zs = ca.mtimes(inv, ca.vertcat(*[rhs[j] for j in S]))
                 for r, j in enumerate(S):
-                    z[j] = ca.if_else(cond, zs[r], z[j]) if nf > 1 else ca.if_else(d[j], zs[r], 0.0)
+                    z[j] = ca.if_else(cond, zs[r], z[j])
             return ca.vertcat(*z)
         if nf == 1:
             z = [ca.if_else(d[0], rhs[0] / G[0, 0], 0.0)]
