@@ -146,9 +146,16 @@ MUTATIONS: tuple[Mutation, ...] = (
     Mutation(
         "rt bench: watchdog never trips",
         SERVER,
-        "if not self.tripped and now - self.last_valid > wd_ns:",
-        "if False:",
+        "        if now - since > wd_ns:",
+        "        if False:",
         ("tests/rt/test_conformance.py", "-k", "serve and watchdog and bench-clocked"),
+    ),
+    Mutation(
+        "rt bench: the bench's own stall counted as the controller's silence",
+        SERVER,
+        "since = self.unanswered  #",
+        "since = self.last_valid  #",
+        ("tests/rt/test_faults.py", "-k", "stalled_bench"),
     ),
     Mutation(
         "rt bench: watchdog judged before the socket is drained",

@@ -31,7 +31,10 @@ def test_rt_identify_run_round_trip(tmp_path):
     env = dict(os.environ, PATH=f"{Path(sys.executable).parent}:{os.environ['PATH']}")
     serve = subprocess.Popen(
         ["servofunnel", "bench", "serve", EXP, *SETS, "--out", str(tmp_path / "twin"),
-         "--port-file", str(port_file), *duration],
+         "--port-file", str(port_file), *duration,
+         # the product's 0.1 s watchdog is not under test here: a shared machine can
+         # stall the controller for longer (CI did, 143 ms) and the run would end early
+         "--watchdog", "1.0"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env,
     )  # fmt: skip
     try:

@@ -159,3 +159,46 @@ def test_bench_stops_sending_controller_exits_cleanly(tmp_path):
     c = load_log(tmp_path / "ctrl")
     assert c.status == "bench_timeout" and len(c) > 100
     assert (tmp_path / "ctrl" / "_COMPLETE").exists()
+
+
+def _pause(pid, seconds):
+    """Stop a process for ``seconds`` (SIGSTOP, SIGCONT): a scheduler stall, made on demand."""
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        time.sleep(seconds)
+    finally:
+        os.kill(pid, signal.SIGCONT)
+
+
+def test_a_stalled_bench_does_not_trip_its_watchdog_on_the_controller(tmp_path):
+    # the bench's process is stopped for 3x its watchdog while the controller answers
+    # every measurement it was sent: the bench's own lateness is not the controller's
+    # silence (it counted as such before the watchdog ran from unanswered measurements)
+    bench, port = start_bench(tmp_path / "bench", "--duration", "3", "--watchdog", "0.1")
+    ctrl = start_rt(tmp_path / "ctrl", port, "--duration", "3")
+    wait_for(lambda: rows(tmp_path / "bench") >= 1, what="the bench's first log chunk")
+    _pause(bench.pid, 0.3)
+    out_b, _ = bench.communicate(timeout=60)
+    out_c, _ = ctrl.communicate(timeout=60)
+    b = load_log(tmp_path / "bench")
+    assert not [e for e in b.events if e.kind == "watchdog"], out_b
+    assert bench.returncode == 0 and b.status == "ok", out_b
+    assert np.all(b.watchdog == 0.0) and len(b) == 3001
+    assert ctrl.returncode == 0, out_c
+
+
+def test_a_stalled_controller_trips_the_bench_watchdog(tmp_path):
+    bench, port = start_bench(
+        tmp_path / "bench", "--duration", "5", "--watchdog", "0.1", "--after-trip", "0.2"
+    )
+    ctrl = start_rt(tmp_path / "ctrl", port, "--duration", "5")
+    wait_for(lambda: rows(tmp_path / "ctrl") >= 1, what="the controller's first log chunk")
+    _pause(ctrl.pid, 0.3)
+    out_b, _ = bench.communicate(timeout=60)
+    ctrl.communicate(timeout=60)
+    b = load_log(tmp_path / "bench")
+    assert bench.returncode == 1 and b.status == "watchdog", out_b
+    ev = next(e for e in b.events if e.kind == "watchdog")
+    assert ev.values["silent_s"] > 0.1 and "no valid command" in ev.message
+    k_trip = round(ev.t * 1000)
+    assert np.all(b.u[k_trip:] == 0.0) and np.all(b.watchdog[k_trip:] == 1.0)

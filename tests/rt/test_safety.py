@@ -299,7 +299,8 @@ def test_bench_drains_its_socket_before_judging_the_watchdog(tmp_path):
     ctrl.sendto(bytes(P.CommandPacker(1).pack(0, [0.5])), ep.address)
     assert select.select([ep.sock], [], [], 10)[0]  # the command waits in the bench's socket
     now = time.perf_counter_ns()
-    b.last_valid = now - 1_000_000_000  # nothing heard for 1 s, as if the bench had stalled
+    # measurement 0 left 1 s ago and nothing was read since, as if the bench had stalled
+    b.last_valid = b.unanswered = now - 1_000_000_000
     assert b.at_deadline(1, now, wd_ns=100_000_000) is False
     assert not b.tripped and b.counts["accepted"] == 1 and b.twin.u == 0.5
     ep.close()

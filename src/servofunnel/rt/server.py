@@ -26,7 +26,9 @@ watchdog trip), ``held = 1`` is logged and ``MEAS_HELD`` set in the next measure
 commands are dropped and counted, never replayed; every measurement echoes the input
 that was applied (``u_applied``).
 
-**Watchdog.** No valid command for ``watchdog`` seconds: input zero (latched),
+**Watchdog.** No valid command for ``watchdog`` seconds after a measurement was sent
+(bench-clocked: counted from the first measurement after the last applied command, so the
+bench's own lateness is not held against the controller): input zero (latched),
 ``MEAS_WATCHDOG`` in every later measurement, an event, and the run ends ``after_trip``
 seconds later with status ``watchdog``.
 
@@ -93,6 +95,7 @@ class _Bench:
         self.client: tuple | None = None
         self.version = P.VERSION
         self.last_valid = 0
+        self.unanswered = -1  # when the first measurement after the last command was sent
         self.last_cmd_seq = -1
         self.held_last = False
         self.trip_t = math.nan
@@ -266,6 +269,7 @@ class _Bench:
             self.u[:] = self.u_in
             self.counts["accepted"] += 1
             self.last_valid = now
+            self.unanswered = -1
             self.last_cmd_seq = seq
             self.applied = True
             self.advance(self.u, False, now - self.t0)
@@ -306,20 +310,38 @@ class _Bench:
         )
         self._start_ns = start - self.t0
         self.packer.pack(k, k * self.dt, self.y, self.u_applied, st)
-        self._send_ns = time.perf_counter_ns() - self.t0  # just before the syscall
+        send = time.perf_counter_ns()  # just before the syscall
+        self._send_ns = send - self.t0
+        if self.unanswered < 0:  # the time it left, which can be long after ``start``
+            self.unanswered = send
         if not self.tx(self.packer.buffer):
             self.counts["unreachable"] += 1  # the controller's port is closed (it died)
         self.sent = k
         self.counts["sent"] += 1
 
     def check_watchdog(self, now: int, wd_ns: int) -> None:
+        """Trip if the controller has been silent for more than ``wd_ns``.
+
+        Bench-clocked, the silence runs from the first measurement sent after the last
+        applied command, so a bench that was itself late (descheduled between deadlines)
+        does not count its own delay against the controller; polled (the controller sets
+        the pace), from the last applied command."""
+        if self.tripped:
+            return
         if self.sent < 0:  # before the first measurement: wait as long as for the hello
             wd_ns = max(wd_ns, self.wait_ns)
-        if not self.tripped and now - self.last_valid > wd_ns:
+            since = self.last_valid
+        elif self.polled:
+            since = self.last_valid
+        elif self.unanswered < 0:  # every measurement sent has been answered
+            return
+        else:
+            since = self.unanswered  # never before the last applied command
+        if now - since > wd_ns:
             self.tripped = True
             self.trip_t = self.k * self.dt
             self.u[:] = 0.0
-            silent = (now - self.last_valid) / 1e9
+            silent = (now - since) / 1e9
             self.log.event(
                 Event(
                     t=self.trip_t,
