@@ -174,10 +174,12 @@ def test_a_stalled_bench_does_not_trip_its_watchdog_on_the_controller(tmp_path):
     # the bench's process is stopped for 3x its watchdog while the controller answers
     # every measurement it was sent: the bench's own lateness is not the controller's
     # silence (it counted as such before the watchdog ran from unanswered measurements)
-    bench, port = start_bench(tmp_path / "bench", "--duration", "3", "--watchdog", "0.1")
-    ctrl = start_rt(tmp_path / "ctrl", port, "--duration", "3")
+    # (0.4 s and 1.2 s: a loaded test machine can stall the controller itself for 0.1 s;
+    # the controller's own timeout is raised above the stall)
+    bench, port = start_bench(tmp_path / "bench", "--duration", "3", "--watchdog", "0.4")
+    ctrl = start_rt(tmp_path / "ctrl", port, "--duration", "3", "--timeout", "5")
     wait_for(lambda: rows(tmp_path / "bench") >= 1, what="the bench's first log chunk")
-    _pause(bench.pid, 0.3)
+    _pause(bench.pid, 1.2)
     out_b, _ = bench.communicate(timeout=60)
     out_c, _ = ctrl.communicate(timeout=60)
     b = load_log(tmp_path / "bench")
