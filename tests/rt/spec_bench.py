@@ -130,6 +130,7 @@ class SpecBench(threading.Thread):
         self.tripped = False
         self.stopped = False
         self.last_valid = None
+        self.unanswered = None  # when the first measurement after the last command left
         self.applied: dict[int, list[float]] = {}
         self.trip_time = math.nan
         self.halt = False  # set by the test to end a bench that would run on
@@ -269,6 +270,8 @@ class SpecBench(threading.Thread):
         msg = HDR.pack(MAGIC, V, MEAS, self.m, seq, bits, 0)
         msg = self.seal(msg + struct.pack(f"<{1 + 2 * self.m}d", k * self.dt, *y, *echo))
         self.send_to(msg, self.client)
+        if self.unanswered is None:
+            self.unanswered = time.monotonic()
         if "seq_repeat" in self.broken and k == 10:
             self.send_to(msg, self.client)
         self.sent = k
@@ -312,6 +315,7 @@ class SpecBench(threading.Thread):
             self.got = u  # (broken) "the tag proves it is the controller's"
             self.last_cmd = seq
             self.last_valid = time.monotonic()
+            self.unanswered = None
             return
         if seq > self.sent:
             if "accept_future" in self.broken and not flags & STOP:
@@ -332,9 +336,11 @@ class SpecBench(threading.Thread):
             self.got = u
             self.last_cmd = seq
             self.last_valid = time.monotonic()
+            self.unanswered = None
         elif seq < self.sent and "accept_late" in self.broken:
             self.got = u
             self.last_valid = time.monotonic()
+            self.unanswered = None
         else:
             self.counts["late"] += 1
 
@@ -355,7 +361,10 @@ class SpecBench(threading.Thread):
     def check_watchdog(self):
         if "no_watchdog" in self.broken or self.tripped or self.last_valid is None:
             return
-        if time.monotonic() - self.last_valid > self.watchdog:
+        # polled: from the last command; bench-clocked: from the first measurement sent
+        # after it (the bench's own lateness is not the controller's silence)
+        since = self.last_valid if self.polled else self.unanswered
+        if since is not None and time.monotonic() - since > self.watchdog:
             self.tripped = True
             self.trip_time = time.monotonic()
             if "watchdog_no_zero" not in self.broken:
