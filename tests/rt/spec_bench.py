@@ -389,7 +389,7 @@ class SpecBench(threading.Thread):
     # -- the run ----------------------------------------------------------------
     def run(self):
         t_end = time.monotonic() + self.wait
-        while self.client is None and time.monotonic() < t_end:
+        while self.client is None and not self.halt and time.monotonic() < t_end:
             if select.select([self.sock], [], [], 0.05)[0]:
                 data, addr = self.sock.recvfrom(4096)
                 if not self.hello(data, addr) and "reply_malformed" in self.broken:
