@@ -7,6 +7,8 @@ Run: ``python benchmarks/bench_feedforward.py [--calls N]``. Prints a table:
   for the C Newton driver, the library's numpy loop (compiled residual/Jacobian kernels
   + ``numpy.linalg.solve``) and a plain-numpy implicit-Euler Newton step written out by
   hand for this model, all measured in the same run, with the ratio to the C driver;
+  and the held-input feedforward's online step (``exact`` on the speed, ``midpoint`` on
+  the angle), which has no C driver;
 * offline ``solve(15 s)`` at 2 kHz (30,001 steps), wall time (best and median of 7).
 
 Targets: online median <= 5 us, p99.9 <= 50 us; offline <= 50 ms.
@@ -20,17 +22,19 @@ import time
 import casadi as ca
 import numpy as np
 
-from servofunnel.core.feedforward import ServoConstraintFeedforward
+from servofunnel.core.feedforward import HeldInputFeedforward, ServoConstraintFeedforward
 from servofunnel.core.model import MultibodyModel
 from servofunnel.core.reference import paper_reference
 
 I1, I2, K, D = 0.136, 0.12, 33.6, 0.016
 
 
-def torsional() -> MultibodyModel:
+def torsional(output: str = "speed") -> MultibodyModel:
+    """The two-inertia oscillator; output the motor speed (r = 1) or its angle (r = 2)."""
     q, v, u = ca.SX.sym("q", 2), ca.SX.sym("v", 2), ca.SX.sym("u", 1)
     s = -D * (v[0] - v[1]) - K * (q[0] - q[1])
-    return MultibodyModel(q, v, u, ca.diag(ca.DM([I1, I2])), ca.vertcat(s, -s), ca.DM([1, 0]), v[0])
+    h = v[0] if output == "speed" else q[0]
+    return MultibodyModel(q, v, u, ca.diag(ca.DM([I1, I2])), ca.vertcat(s, -s), ca.DM([1, 0]), h)
 
 
 class PlainNumpyStep:
@@ -122,10 +126,17 @@ def main() -> None:
 
     rows = []
     n_slow = max(20_000, args.calls // 10)
+    # the held-input feedforward (the held value lands the continuous model on y_ref(t_{k+1})):
+    # its online step runs Newton (exact, r = 1) or the inverse model's RK4 and projection
+    # (midpoint, the angle, r = 2) in Python around compiled kernels
+    held_exact = HeldInputFeedforward(model, ref, dt)
+    held_mid = HeldInputFeedforward(torsional("angle"), ref, dt)
     for name, obj, n in (
         ("online step, C Newton driver", ff_c, args.calls),
         ("online step, library numpy loop", ff_py, n_slow),
         ("online step, plain numpy", plain, n_slow),
+        ("held-input step, exact (r = 1)", held_exact, n_slow),
+        ("held-input step, midpoint (r = 2)", held_mid, n_slow),
     ):
         samples = time_calls(obj.step, obj.reset, n, period)
         rows.append((name, n, *np.percentile(samples, [50, 99, 99.9])))

@@ -335,3 +335,21 @@ def test_midpoint4_removes_that_error_and_is_fourth_order():
     two = CallableReference(lambda t: STEP(t), 1, [lambda t: STEP(t, 1), lambda t: STEP(t, 2)])
     with pytest.raises(ValueError, match=r"'midpoint4' needs reference derivatives up to order 4"):
         HeldInputFeedforward(torsional("angle"), two, 1e-3, method="midpoint4")
+
+
+def test_exact_computes_a_symbolic_reference_in_its_kernel_and_a_callable_one_in_python():
+    """``"exact"`` evaluates ``y_ref(t_{k+1})`` inside its compiled kernel when the
+    reference has a symbolic face, and takes the value from Python when it has none: the
+    two agree to rounding, online and offline, and reach the reference at every sample."""
+    callable_ref = CallableReference(REF, 1, vectorized=True)
+    fast = HeldInputFeedforward(torsional(), REF, 1e-3)
+    slow = HeldInputFeedforward(torsional(), callable_ref, 1e-3)
+    assert fast.reference_compiled and not slow.reference_compiled
+    a, b = fast.solve(2.5), slow.solve(2.5)
+    np.testing.assert_allclose(a.u, b.u, rtol=1e-12, atol=1e-12)
+    assert np.array_equal(a.iterations, b.iterations)
+    # the held input lands the model's output on y_ref(t_{k+1}) (the output is v1)
+    np.testing.assert_allclose(a.v[1:, 0], REF(a.t[1:]).reshape(-1), rtol=0, atol=1e-11)
+    for ff, tr in ((fast, a), (slow, b)):
+        ff.reset()
+        assert np.array_equal(np.array([ff.step() for _ in tr.t]), tr.u)

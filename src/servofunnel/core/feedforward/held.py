@@ -236,6 +236,9 @@ class HeldInputFeedforward:
         The actuator delay compensated, samples.
     lag : float or None
         The actuator lag compensated, s.
+    reference_compiled : bool
+        Whether ``y_ref`` is evaluated inside the compiled kernels (the reference has a
+        symbolic face); otherwise its values are computed in numpy and passed in.
 
     Raises
     ------
@@ -333,16 +336,27 @@ class HeldInputFeedforward:
             else None
         )
         self.substeps = self._choose_substeps(substeps)
-        self.reference_compiled = False
         if method == "exact":
             x, u, dts, p_s, x1 = held_flow(model, self.substeps, self.lag)
-            yr = ca.SX.sym("yr", model.m)
+            # y_ref(t_{k+1}) inside the kernel when the reference has a symbolic face (its
+            # input is then t_{k+1}); else its value is the input
+            t1 = ca.SX.sym("t1")
+            yr = reference.symbolic(t1, 0)
+            self.reference_compiled = yr is not None
+            if self.reference_compiled:
+                a, yr = t1, ca.reshape(yr, model.m, 1)
+            else:
+                a = yr = ca.SX.sym("yr", model.m)
             n = model.n
             F = model.functions["h"](x1[:n], x1[n : 2 * n], p_s) - yr
-            args = [u, x, yr, dts, p_s]
-            names = ["u", "x", "yr", "dt", "p"]
+            args = [u, x, a, dts, p_s]
+            names = ["u", "x", "t1" if self.reference_compiled else "yr_in", "dt", "p"]
             res = ca.Function(
-                "sf_held_res", args, [F, x1, ca.jacobian(F, u)], names, ["F", "x1", "J"]
+                "sf_held_res",
+                args,
+                [F, x1, ca.jacobian(F, u), yr],
+                names,
+                ["F", "x1", "J", "yr"],
             )
             self._kernel = compile_functions([res]).kernel("sf_held_res")
         else:
@@ -393,14 +407,18 @@ class HeldInputFeedforward:
         return int(substeps)
 
     # ------------------------------------------------------------------ one sample
-    def _advance(self, x: np.ndarray, u: np.ndarray, y1: np.ndarray, t1: float):
-        """Newton on the held ``u`` for one sample from ``x``; returns ``(u, x1, it, norm)``."""
+    def _advance(self, x: np.ndarray, u: np.ndarray, t1: float, y1: np.ndarray | None = None):
+        """Newton on the held ``u`` for one sample from ``x`` onto ``y_ref(t1)`` (``y1``:
+        its value, when the kernel does not compute it); returns ``(u, x1, it, norm)``."""
         m = self.m
-        scale = 1.0 + np.abs(y1)
+        a = t1 if self.reference_compiled else y1
+        scale = None
         it = 0
         while True:
-            F, x1, J = self._kernel(u, x, y1, self.dt, self.p)
+            F, x1, J, yr = self._kernel(u, x, a, self.dt, self.p)
             F = F.reshape(-1)
+            if scale is None:
+                scale = 1.0 + np.abs(yr.reshape(-1))
             norm = float(np.max(np.abs(F) / scale))
             if not math.isfinite(norm):
                 reason = "non-finite residual or Jacobian"
@@ -408,6 +426,10 @@ class HeldInputFeedforward:
                 return u, x1.reshape(-1).copy(), it, norm
             elif it >= self.max_iter:
                 reason = "maximum number of iterations reached"
+            elif m == 1:  # the 1 x 1 system without LAPACK's call overhead
+                u = u - F / float(J.reshape(-1)[0])
+                it += 1
+                continue
             else:
                 u = u - np.linalg.solve(np.asarray(J, dtype=float).T.reshape(m, m), F)
                 it += 1
@@ -535,8 +557,12 @@ class HeldInputFeedforward:
             u, x1, it, _ = self._midpoint(self._k, self._x)
         else:
             t1 = self.t0 + (self._k + 1) * self.dt
-            y1 = np.asarray(self.reference(t1), dtype=float).reshape(self.m)
-            u, x1, it, _ = self._advance(self._x, self._u, y1, t1)
+            y1 = (
+                None
+                if self.reference_compiled
+                else np.asarray(self.reference(t1), dtype=float).reshape(self.m)
+            )
+            u, x1, it, _ = self._advance(self._x, self._u, t1, y1)
         self._u, self._x[:] = u, x1
         self._k += 1
         self.last_iterations = it
@@ -630,10 +656,15 @@ class HeldInputFeedforward:
                 (x1,) = self._hold(X[k], U[k], self.dt, self.p)
                 X[k + 1] = x1.reshape(-1)
         else:
-            Y = np.asarray(self.reference(t[1:]), dtype=float).reshape(total, m)
+            Y = (
+                None
+                if self.reference_compiled
+                else np.asarray(self.reference(t[1:]), dtype=float).reshape(total, m)
+            )
             u = self.u0.copy()
             for k in range(total):
-                u, X[k + 1], iters[k], resid[k] = self._advance(X[k], u, Y[k], t[k + 1])
+                yk = None if Y is None else Y[k]
+                u, X[k + 1], iters[k], resid[k] = self._advance(X[k], u, float(t[k + 1]), yk)
                 U[k] = u
         return FeedforwardTrajectory(
             t=t[:steps],
